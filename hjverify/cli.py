@@ -1,0 +1,146 @@
+"""Command line: thin commands over library calls. Data on stdout, progress and errors on stderr."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._json import dumps
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line on stderr, exit status 2."""
+
+
+def _progress_enabled(args) -> bool:
+    return getattr(args, "progress", None) is not False and sys.stderr.isatty()
+
+
+def parse_grid(text: str | None):
+    if text is None:
+        return None
+    try:
+        sizes = [int(t) for t in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--grid {text!r} is not a node count or a comma-separated list of counts") from None
+    bad = [n for n in sizes if n < 2]
+    if bad:
+        raise UsageError(f"--grid {text!r}: every axis needs at least 2 nodes")
+    return sizes[0] if len(sizes) == 1 else sizes
+
+
+def _table(rows: list[tuple[str, object]]) -> str:
+    w = max(len(k) for k, _ in rows)
+    out = []
+    for k, v in rows:
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        out.append(f"{k:<{w}}  {v}")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------------------------
+
+
+def cmd_solve(args) -> int:
+    from .artifacts import check_writable, default_solution_path, save_solution
+    from .grid import Grid
+    from .solver import SolverSettings, print_progress, solve
+    from .systems import get_system
+
+    try:
+        system = get_system(args.system)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if not (0.0 < args.gamma <= 1.0):
+        raise UsageError(f"--gamma {args.gamma} is outside (0, 1]; use e.g. 0.99, or 1 for the undiscounted kernel")
+    if args.max_iterations is not None and args.max_iterations < 0:
+        raise UsageError(f"--max-iterations {args.max_iterations} is negative")
+    try:
+        grid = Grid.for_system(system, parse_grid(args.grid))
+        kw = dict(gamma=args.gamma, tol=args.tol, dtype=args.dtype)
+        if args.max_iterations is not None:
+            kw["max_iterations"] = args.max_iterations
+        settings = SolverSettings(**kw)
+        out = args.out or default_solution_path(system.name, args.gamma, grid.shape)
+        out = check_writable(out)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    progress = print_progress if _progress_enabled(args) else None
+    sol = solve(system, grid, settings, progress=progress)
+    if progress:
+        print(file=sys.stderr)
+    save_solution(sol, out)
+    summary = {**sol.summary(), "output": str(out)}
+    if args.format == "json":
+        print(dumps(summary))
+    else:
+        print(
+            _table(
+                [
+                    ("system", summary["system"]),
+                    ("gamma", summary["gamma"]),
+                    ("grid", "x".join(map(str, summary["grid_shape"]))),
+                    ("dtype", summary["dtype"]),
+                    ("iterations", summary["iterations"]),
+                    ("converged", f"{summary['converged']} ({summary['status']}: {summary['message']})"),
+                    ("error bound", summary["error_bound"]),
+                    ("last change", summary["last_change"]),
+                    ("safe fraction", summary["safe_fraction"]),
+                    ("constraint fraction", summary["constraint_fraction"]),
+                    ("safe nodes exiting box", summary["box_exit_fraction"]),
+                    ("safe nodes on box face", summary["box_face_fraction"]),
+                    ("seconds", summary["seconds"]),
+                    ("output", summary["output"]),
+                ]
+            )
+        )
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    p = argparse.ArgumentParser(
+        prog="hjverify",
+        description="Hamilton-Jacobi reachability ground truth and verification of learned safety critics.",
+    )
+    p.add_argument("--version", action="version", version=f"hjverify {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("solve", help="grid value iteration for a system's safety value function")
+    s.add_argument("system", help="system name (cartpole, double-integrator, ...)")
+    s.add_argument("--gamma", type=float, default=0.99, help="discount in (0, 1]; 1 = undiscounted kernel")
+    s.add_argument("--grid", default=None, help="nodes per axis: N, or N1,N2,... (default: the system's)")
+    s.add_argument("--tol", type=float, default=1e-4, help="target error bound (γ<1) / accepted change (γ=1)")
+    s.add_argument("--max-iterations", type=int, default=None, help="hard cap on sweeps (honoured exactly)")
+    s.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
+    s.add_argument("--format", choices=("text", "json"), default="text", help="summary format on stdout")
+    s.set_defaults(func=cmd_solve)
+    return p
+
+
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"hjverify {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hjverify {args.command}: interrupted; no partial output was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,19 @@
+import os
+
+import numpy as np
+import pytest
+from hypothesis import settings
+
+settings.register_profile("default", deadline=None, max_examples=25, derandomize=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def _grids_in_tmp(tmp_path, monkeypatch):
+    """Never write into the project's grids/ from tests."""
+    monkeypatch.setenv("HJVERIFY_GRIDS", str(tmp_path / "grids"))

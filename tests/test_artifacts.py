@@ -1,0 +1,78 @@
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from hjverify import Grid, get_system, load_solution, save_solution, solve
+from hjverify.artifacts import ArtifactError, atomic_path
+
+
+@pytest.fixture(scope="module")
+def sol():
+    di = get_system("double-integrator")
+    return solve(di, Grid.for_system(di, 21), gamma=0.95)
+
+
+def test_round_trip_and_metadata(sol, tmp_path):
+    path = save_solution(sol, tmp_path / "s.npz")
+    with np.load(path, allow_pickle=False) as z:
+        assert set(z.files) >= {"values", "axis_0", "axis_1", "metadata"}
+        meta = json.loads(str(z["metadata"]))
+        np.testing.assert_array_equal(z["axis_1"], sol.grid.axes[1])
+    assert meta["format"] == "hjverify.solution" and meta["format_version"] == 1
+    assert meta["system"]["name"] == "double-integrator"
+    assert meta["system"]["params"]["tau"] == 0.05
+    assert meta["system"]["state_names"] == ["p", "v"]
+    assert meta["gamma"] == 0.95 and meta["convergence"]["converged"] is True
+    assert "numpy" in meta["libraries"] and "jax" in meta["libraries"]
+    back = load_solution(path)
+    np.testing.assert_array_equal(back.values, sol.values)
+    assert back.grid == sol.grid and back.gamma == sol.gamma and back.iterations == sol.iterations
+
+
+def test_tampered_values_are_refused(sol, tmp_path):
+    path = save_solution(sol, tmp_path / "s.npz")
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["values"] = arrays["values"] + 1e-3
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(ArtifactError, match="hash"):
+        load_solution(tmp_path / "bad.npz")
+
+
+def test_wrong_format_and_garbage_are_refused(sol, tmp_path):
+    np.savez(tmp_path / "other.npz", metadata=np.array(json.dumps({"format": "x"})), values=np.zeros(3))
+    with pytest.raises(ArtifactError, match="format"):
+        load_solution(tmp_path / "other.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ArtifactError):
+        load_solution(tmp_path / "junk.npz")
+    # an object array (pickle) inside is never loaded
+    np.savez(tmp_path / "pickled.npz", metadata=np.array([{"a": 1}], dtype=object), values=np.zeros(3))
+    with pytest.raises(ArtifactError):
+        load_solution(tmp_path / "pickled.npz")
+
+
+def test_atomic_write_leaves_nothing_on_error(tmp_path):
+    target = tmp_path / "out.npz"
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_bytes(b"partial")
+        raise RuntimeError("crash mid-write")
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupted_save_keeps_previous_file(sol, tmp_path, monkeypatch):
+    path = save_solution(sol, tmp_path / "s.npz")
+    before = path.read_bytes()
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez_compressed", boom)
+    with pytest.raises(KeyboardInterrupt):
+        save_solution(sol, path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.npz"]
+    assert zipfile.is_zipfile(path)
