@@ -15,6 +15,15 @@ from .solver import Solution, SolverSettings, solve
 from .systems import available as available_systems
 from .systems import get_system
 
+
+def _register() -> None:
+    from .envs import register_envs
+
+    register_envs()
+
+
+_register()
+
 __all__ = [
     "Grid",
     "Solution",

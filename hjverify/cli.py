@@ -98,6 +98,28 @@ def cmd_solve(args) -> int:
     return 0
 
 
+def cmd_plot(args) -> int:
+    from .artifacts import ArtifactError, load_solution
+    from .plotting import plot_solutions
+
+    try:
+        sols = [load_solution(p) for p in args.solutions]
+    except ArtifactError as exc:
+        raise UsageError(str(exc)) from None
+    names = {s.system.name for s in sols}
+    if len(names) > 1:
+        raise UsageError(f"solutions are of different systems ({', '.join(sorted(names))}); plot them separately")
+    if len({s.grid for s in sols}) > 1:
+        raise UsageError("solutions are on different grids; plot them separately")
+    out = args.out or f"reports/{sols[0].system.name}"
+    paths = plot_solutions(sols, out)
+    if args.format == "json":
+        print(dumps({"figures": [str(p) for p in paths]}))
+    else:
+        print("\n".join(str(p) for p in paths))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -121,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
     s.add_argument("--format", choices=("text", "json"), default="text", help="summary format on stdout")
     s.set_defaults(func=cmd_solve)
+
+    s = sub.add_parser("plot", help="PNG slices of the safe set of one or more solutions")
+    s.add_argument("solutions", nargs="+", help="solution .npz files of one system and grid (e.g. γ=0.99 and γ=1)")
+    s.add_argument("--out", default=None, help="output folder (default: reports/<system>)")
+    s.add_argument("--format", choices=("text", "json"), default="text")
+    s.set_defaults(func=cmd_plot)
     return p
 
 

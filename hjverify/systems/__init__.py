@@ -7,6 +7,7 @@ from collections.abc import Callable
 from .base import StateVar, System
 from .cartpole import CartPole, CartPoleParams
 from .double_integrator import DoubleIntegrator, DoubleIntegratorParams
+from .kart import Kart, KartParams, kart_rk4
 
 _REGISTRY: dict[str, Callable[..., System]] = {}
 
@@ -37,15 +38,19 @@ def get_system(name: str, params: dict | None = None) -> System:
 
 register("cartpole", CartPole)
 register("double-integrator", DoubleIntegrator)
+register("kart", Kart)
 
 __all__ = [
     "CartPole",
     "CartPoleParams",
     "DoubleIntegrator",
     "DoubleIntegratorParams",
+    "Kart",
+    "KartParams",
     "StateVar",
     "System",
     "available",
     "get_system",
+    "kart_rk4",
     "register",
 ]
