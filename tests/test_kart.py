@@ -1,3 +1,5 @@
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -56,7 +58,7 @@ def test_env_seeding_is_reproducible():
 def test_env_truncates_at_time_limit():
     env = gym.make("hjverify/Kart-v0", max_episode_steps=5)
     env.reset(seed=0, options={"state": [0.0, 0.0, 2.0]})
-    for k in range(5):
+    for _ in range(5):
         _, _, term, trunc, _ = env.step(7)  # straight steering, coast: stays on track for 5 steps at 2 m/s
         assert not term
     assert trunc
@@ -81,8 +83,8 @@ def test_parameters_are_frozen_and_derived():
     p = KartParams(radius=20.0, a_lat=9.81)
     assert p.curvature == pytest.approx(0.05)
     assert p.steady_speed_limit == pytest.approx(np.sqrt(196.2))
-    with pytest.raises(Exception):
-        p.radius = 3.0  # frozen
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.radius = 3.0
     assert len(STEERING) * len(ACCELERATION) == get_system("kart").n_actions == 15
 
 
