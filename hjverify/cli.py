@@ -120,6 +120,97 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _bar(done: int, total: int, extra: str = "") -> None:
+    w = 30
+    k = int(w * done / max(total, 1))
+    print(f"\r[{'#' * k}{'.' * (w - k)}] {done}/{total} {extra}", end="", file=sys.stderr, flush=True)
+
+
+def cmd_train(args) -> int:
+    import json as _json
+
+    from .artifacts import atomic_path, check_writable
+    from .learning import TrainConfig, save_checkpoint, train
+    from .learning.envs import ENV_IDS
+
+    if args.system not in ENV_IDS:
+        raise UsageError(f"cannot train on {args.system!r}; trainable systems: {', '.join(ENV_IDS)}")
+    try:
+        kw = {"seed": args.seed, "filter": args.filter, "gamma_safety": args.gamma_safety}
+        if args.episodes is not None:
+            kw["episodes"] = args.episodes
+        if args.threshold is not None:
+            kw["threshold"] = args.threshold
+        cfg = TrainConfig(**kw)
+        out = check_writable(args.out or f"reports/train/{args.system}_{cfg.filter}_seed{cfg.seed}.pt")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    log_path = out.with_suffix(".jsonl")
+    show = _progress_enabled(args)
+
+    def progress(rec):
+        if show:
+            _bar(rec["episode"] + 1, cfg.episodes, f"return {rec['return']:.0f} shield {rec['shield_rate']:.2f}")
+
+    res = train(args.system, cfg, progress=progress)
+    if show:
+        print(file=sys.stderr)
+    summary = res.summary()
+    save_checkpoint(res.agent, _system(args.system), cfg, out, extra={"training_summary": {k: v for k, v in summary.items() if k != "returns"}})
+    with atomic_path(log_path) as tmp:
+        tmp.write_text("".join(_json.dumps(r) + "\n" for r in res.log))
+    summary.update({"checkpoint": str(out), "log": str(log_path)})
+    if args.format == "json":
+        print(dumps(summary))
+    else:
+        print(_table([
+            ("system", summary["system"]), ("filter", summary["filter"]), ("seed", summary["seed"]),
+            ("episodes", summary["episodes"]), ("env steps", summary["env_steps"]),
+            ("mean return", summary["mean_return"]), ("mean return, first 10", summary["mean_return_first10"]),
+            ("mean return, last 10", summary["mean_return_last10"]), ("failures", summary["failures"]),
+            ("shield rate", summary["shield_rate"]), ("seconds", summary["seconds"]),
+            ("env steps / s", summary["steps_per_second"]), ("checkpoint", summary["checkpoint"]),
+            ("log", summary["log"]),
+        ]))
+    return 0
+
+
+def _system(name):
+    from .systems import get_system
+
+    return get_system(name)
+
+
+def cmd_experiment(args) -> int:
+    from .learning.envs import ENV_IDS
+    from .learning.experiment import analyse, run_experiment, write_report
+
+    if args.system not in ENV_IDS:
+        raise UsageError(f"cannot train on {args.system!r}; trainable systems: {', '.join(ENV_IDS)}")
+    if args.seeds < 2:
+        raise UsageError(f"--seeds {args.seeds}: need at least 2 seeds for an interval")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes {args.episodes} must be >= 1")
+    show = _progress_enabled(args)
+    exp = run_experiment(args.system, args.seeds, args.episodes, workers=args.workers,
+                         progress=(lambda d, t: _bar(d, t, "runs")) if show else None)
+    if show:
+        print(file=sys.stderr)
+    analysis = analyse(exp)
+    command = f"hjverify experiment {args.system} --seeds {args.seeds} --episodes {args.episodes}"
+    paths = write_report(analysis, args.out or f"reports/experiment_{args.system}", command)
+    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict)} for f, a in analysis["agents"].items()}
+    result = {"system": args.system, "seeds": args.seeds, "episodes": args.episodes, "agents": brief,
+              "outputs": [str(p) for p in paths]}
+    if args.format == "json":
+        print(dumps(result))
+    else:
+        for f, a in brief.items():
+            print(f"[{f}] " + ", ".join(f"{k} {v['mean']:.1f} [{v['lo']:.1f}, {v['hi']:.1f}]" for k, v in a.items()))
+        print("\n".join(str(p) for p in paths))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -149,6 +240,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output folder (default: reports/<system>)")
     s.add_argument("--format", choices=("text", "json"), default="text")
     s.set_defaults(func=cmd_plot)
+
+    s = sub.add_parser("train", help="discrete SAC with a safety critic and a least-restrictive filter")
+    s.add_argument("system", help="cartpole or kart")
+    s.add_argument("--episodes", type=int, default=None, help="training episodes (default 100)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--filter", choices=("lrsf", "none"), default="lrsf", help="lrsf (default) or none (baseline)")
+    s.add_argument("--gamma-safety", type=float, default=0.99, help="discount of the safety critic, in (0, 1)")
+    s.add_argument("--threshold", type=float, default=None, help="filter threshold on Q_safe (default 0)")
+    s.add_argument("--out", default=None, help="checkpoint path (default reports/train/<system>_<filter>_seed<S>.pt)")
+    s.add_argument("--format", choices=("text", "json"), default="text")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("experiment", help="baseline vs filtered SAC over seeds, with bootstrap intervals")
+    s.add_argument("system", help="cartpole or kart")
+    s.add_argument("--seeds", type=int, default=5)
+    s.add_argument("--episodes", type=int, default=100)
+    s.add_argument("--workers", type=int, default=2, help="parallel training processes")
+    s.add_argument("--out", default=None, help="output folder (default reports/experiment_<system>)")
+    s.add_argument("--format", choices=("text", "json"), default="text")
+    s.set_defaults(func=cmd_experiment)
     return p
 
 

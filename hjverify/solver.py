@@ -258,9 +258,10 @@ class Solution:
         """Per-action Q_γ(s, a) = backup of the stored values, shape [n_actions, *grid.shape]."""
         import jax.numpy as jnp
 
-        op = self.operator()
-        q = op.q_values(jnp.asarray(self.values.reshape(-1)))
-        return np.asarray(q).reshape((-1, *self.grid.shape))
+        with _x64_context(str(self.values.dtype)):
+            op = self.operator()
+            q = op.q_values(jnp.asarray(self.values.reshape(-1)))
+            return np.asarray(q).reshape((-1, *self.grid.shape))
 
     def greedy_policy(self) -> np.ndarray:
         """Index of the safest action at each node (argmax_a Q), shape grid.shape."""

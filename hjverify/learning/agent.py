@@ -1,0 +1,122 @@
+"""Discrete SAC (Christodoulou, 2019) with a twin safety critic trained on the discounted safety target."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..bellman import safety_backup
+from .config import TrainConfig
+from .networks import MLP, SafetyCritic
+
+
+def safety_target(g, g_next, failed, q_next_target, gamma: float):
+    """Target of the safety critic for a batch of transitions (torch tensors, shape [B]).
+
+    ``y = (1 − γ)·g(s) + γ·min{g(s), V'}`` with ``V' = g(s')`` at a failure transition (the failed state's
+    margin; the episode ends there) and ``V' = max_a' Q̄_safe(s', a')`` otherwise (ordinary steps and time-limit
+    truncations bootstrap). ``q_next_target`` is ``[B, n_actions]``, already the min over the twin targets.
+    The backup is :func:`hjverify.bellman.safety_backup`, the solver's.
+    """
+    v_next = torch.where(failed, g_next, q_next_target.max(dim=1).values)
+    return safety_backup(g, v_next, gamma)
+
+
+class Agent(torch.nn.Module):
+    def __init__(self, obs_dim: int, n_actions: int, cfg: TrainConfig, obs_scale, margin_scale: float):
+        super().__init__()
+        h = cfg.hidden
+        self.cfg = cfg
+        self.n_actions = n_actions
+        self.policy = MLP(obs_dim, n_actions, h, obs_scale)
+        self.q1 = MLP(obs_dim, n_actions, h, obs_scale)
+        self.q2 = MLP(obs_dim, n_actions, h, obs_scale)
+        self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
+        self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
+        self.safety = SafetyCritic(obs_dim, n_actions, h, obs_scale, margin_scale)
+        self.safety_target = copy.deepcopy(self.safety).requires_grad_(False)
+        self.log_alpha = torch.nn.Parameter(torch.zeros(()))
+        self.target_entropy = cfg.target_entropy_scale * float(np.log(n_actions))
+        self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
+        self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr)
+        self.opt_safety = torch.optim.Adam(self.safety.parameters(), lr=cfg.safety_lr)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> int:
+        logits = self.policy(torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+        if greedy:
+            return int(torch.argmax(logits))
+        p = torch.softmax(logits, -1).numpy().astype(np.float64)
+        return int(rng.choice(self.n_actions, p=p / p.sum()))
+
+    @torch.no_grad()
+    def q_safe(self, obs: np.ndarray) -> np.ndarray:
+        return self.safety(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+
+    def update_safety(self, b) -> float:
+        with torch.no_grad():
+            q_next = self.safety_target(b["obs2"])
+            y = safety_target(b["g"], b["g2"], b["failed"], q_next, self.cfg.gamma_safety)
+        qa, qb = self.safety.both(b["obs"])
+        idx = b["act"][:, None]
+        scale = self.safety.out_scale
+        # loss in units of the margin scale, so its size does not depend on the system
+        loss = F.mse_loss(qa.gather(1, idx)[:, 0] / scale, y / scale) + F.mse_loss(
+            qb.gather(1, idx)[:, 0] / scale, y / scale
+        )
+        self.opt_safety.zero_grad()
+        loss.backward()
+        self.opt_safety.step()
+        _polyak(self.safety, self.safety_target, self.cfg.tau)
+        return float(loss.detach())
+
+    def update_sac(self, b) -> dict:
+        cfg = self.cfg
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            logits2 = self.policy(b["obs2"])
+            logp2 = F.log_softmax(logits2, -1)
+            p2 = logp2.exp()
+            qn = torch.minimum(self.q1_target(b["obs2"]), self.q2_target(b["obs2"]))
+            v2 = (p2 * (qn - alpha * logp2)).sum(-1)
+            y = b["rew"] + cfg.gamma * (1.0 - b["term"].float()) * v2
+        idx = b["act"][:, None]
+        q1 = self.q1(b["obs"]).gather(1, idx)[:, 0]
+        q2 = self.q2(b["obs"]).gather(1, idx)[:, 0]
+        q_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
+        self.opt_q.zero_grad()
+        q_loss.backward()
+        self.opt_q.step()
+
+        logits = self.policy(b["obs"])
+        logp = F.log_softmax(logits, -1)
+        p = logp.exp()
+        with torch.no_grad():
+            qmin = torch.minimum(self.q1(b["obs"]), self.q2(b["obs"]))
+        pi_loss = (p * (alpha * logp - qmin)).sum(-1).mean()
+        self.opt_policy.zero_grad()
+        pi_loss.backward()
+        self.opt_policy.step()
+
+        entropy = -(p * logp).sum(-1).detach().mean()
+        a_loss = self.log_alpha * (entropy - self.target_entropy)
+        self.opt_alpha.zero_grad()
+        a_loss.backward()
+        self.opt_alpha.step()
+        _polyak(self.q1, self.q1_target, cfg.tau)
+        _polyak(self.q2, self.q2_target, cfg.tau)
+        return {"q_loss": float(q_loss.detach()), "policy_loss": float(pi_loss.detach()), "entropy": float(entropy)}
+
+
+@torch.no_grad()
+def _polyak(src: torch.nn.Module, dst: torch.nn.Module, tau: float) -> None:
+    for ps, pd in zip(src.parameters(), dst.parameters()):
+        pd.mul_(1.0 - tau).add_(ps, alpha=tau)

@@ -1,0 +1,137 @@
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from hjverify import Grid, get_system, solve
+from hjverify.bellman import safety_backup
+from hjverify.cli import main
+from hjverify.learning import CheckpointError, TrainConfig, least_restrictive, load_checkpoint, train
+from hjverify.learning.agent import safety_target
+from hjverify.learning.checkpoint import save_checkpoint
+
+
+def test_safety_target_on_hand_made_batch():
+    gamma = 0.9
+    g = torch.tensor([1.0, 0.5, 0.2, 0.3])
+    g2 = torch.tensor([0.8, -0.1, 0.1, 0.7])
+    failed = torch.tensor([False, True, False, False])  # row 1 is a failure transition
+    q_next = torch.tensor([[0.3, 0.6], [5.0, 5.0], [0.05, -0.2], [9.0, 1.0]])
+    y = safety_target(g, g2, failed, q_next, gamma)
+    expect = torch.tensor([
+        0.1 * 1.0 + 0.9 * min(1.0, 0.6),  # ordinary: exact max over next actions
+        0.1 * 0.5 + 0.9 * min(0.5, -0.1),  # failure: margin of the failed state, the bootstrap is ignored
+        0.1 * 0.2 + 0.9 * min(0.2, 0.05),
+        0.1 * 0.3 + 0.9 * min(0.3, 9.0),  # truncation is an ordinary (bootstrapped) step: min with g
+    ])
+    torch.testing.assert_close(y, expect)
+
+
+def test_learner_backup_is_the_solver_backup_on_a_tiny_problem():
+    """Fitted Q-iteration with the learner's target on every grid transition reproduces the grid Q."""
+    di = get_system("double-integrator")
+    grid = Grid.for_system(di, 7)
+    gamma = 0.8
+    sol = solve(di, grid, gamma=gamma, dtype="float64", tol=1e-12)
+    q_grid = sol.q_values().reshape(di.n_actions, -1).T  # [N, A]
+    # the learner's target, applied with exact next-state values, must equal the solver's Q
+    states = grid.states().reshape(-1, 2)
+    g = torch.tensor(di.margin(states))
+    for a in range(di.n_actions):
+        nxt = di.step(states, a)
+        v_next = torch.tensor(sol.value_at(nxt))
+        g2 = torch.tensor(di.margin(nxt))
+        outside = torch.isnan(v_next)
+        # outside the grid the solver uses g(s') for failures: the learner's failure rule
+        failed = outside & (g2 < 0)
+        q_like = torch.where(torch.isnan(v_next), torch.zeros_like(v_next), v_next)[:, None].repeat(1, 2)
+        y = safety_target(g, g2, failed, q_like, gamma)
+        ok = ~outside | failed
+        np.testing.assert_allclose(y[ok].numpy(), q_grid[ok.numpy(), a], atol=1e-9)
+    assert safety_backup(0.5, 0.2, 1.0) == 0.2
+
+
+def test_filter_choice_rule():
+    q = np.array([[0.2, -0.1, 0.05], [-0.3, -0.2, -0.5], [0.0, 0.1, -1.0]])
+    nominal = np.array([1, 0, 0])
+    act, hit = least_restrictive(q, nominal, threshold=0.0)
+    assert act.tolist() == [0, 1, 1]  # unsafe nominal -> argmax; q == threshold is not trusted
+    assert hit.tolist() == [True, True, True]
+    act, hit = least_restrictive(q, np.array([0, 0, 1]), threshold=0.0)
+    assert act.tolist() == [0, 1, 1] and hit.tolist() == [False, True, False]
+    a, h = least_restrictive(q[0], 2, threshold=0.1)
+    assert (a, h) == (0, True)
+
+
+@pytest.fixture(scope="module")
+def tiny_run():
+    return train("cartpole", TrainConfig(episodes=4, learning_starts=20, batch_size=16, seed=3))
+
+
+def test_training_logs_and_seeding(tiny_run):
+    log = tiny_run.log
+    assert len(log) == 4
+    for rec in log:
+        for key in ("return", "length", "failed", "truncated", "interventions", "shield_rate", "alpha",
+                    "q_loss", "safety_loss", "policy_loss"):
+            assert key in rec
+        assert rec["failed"] != rec["truncated"] or not rec["failed"]
+    again = train("cartpole", TrainConfig(episodes=4, learning_starts=20, batch_size=16, seed=3))
+    assert [r["return"] for r in again.log] == [r["return"] for r in log]
+
+
+def test_checkpoint_round_trip_and_system_check(tiny_run, tmp_path):
+    path = save_checkpoint(tiny_run.agent, get_system("cartpole"), tiny_run.config, tmp_path / "c.pt")
+    raw = torch.load(path, weights_only=True)
+    meta = json.loads(raw["metadata"])
+    assert meta["system"]["name"] == "cartpole" and meta["gamma_safety"] == 0.99
+    assert meta["observation"]["names"] == ["x", "x_dot", "theta", "theta_dot"]
+    assert meta["architecture"]["hidden"] == [64, 64] and "torch" in meta["libraries"]
+    agent, meta2 = load_checkpoint(path, "cartpole")
+    x = torch.randn(5, 4)
+    torch.testing.assert_close(agent.safety(x), tiny_run.agent.safety(x))
+    torch.testing.assert_close(agent.policy(x), tiny_run.agent.policy(x))
+    with pytest.raises(CheckpointError, match="not 'kart'"):
+        load_checkpoint(path, "kart")
+
+
+class _Evil:
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("touch /tmp/hjverify-pwned",))
+
+
+def test_malicious_checkpoint_is_refused_and_runs_nothing(tmp_path):
+    import os
+
+    if os.path.exists("/tmp/hjverify-pwned"):
+        os.unlink("/tmp/hjverify-pwned")
+    path = tmp_path / "evil.pt"
+    with open(path, "wb") as f:
+        pickle.dump({"format": "hjverify.checkpoint", "x": _Evil()}, f)
+    with pytest.raises(CheckpointError, match="refused"):
+        load_checkpoint(path)
+    assert not os.path.exists("/tmp/hjverify-pwned")
+
+
+def test_train_cli_tiny(tmp_path, capsys):
+    out = tmp_path / "ck.pt"
+    rc = main(["train", "cartpole", "--episodes", "2", "--seed", "1", "--filter", "none", "--out", str(out),
+               "--format", "json"])
+    s = json.loads(capsys.readouterr().out)
+    assert rc == 0 and s["episodes"] == 2 and s["filter"] == "none" and s["shield_rate"] == 0.0
+    for key in ("returns", "failures", "shield_rate", "checkpoint", "log"):
+        assert key in s
+    assert out.exists() and (tmp_path / "ck.jsonl").read_text().count("\n") == 2
+    rc = main(["train", "double-integrator"])
+    assert rc == 2 and "trainable systems" in capsys.readouterr().err
+    rc = main(["train", "cartpole", "--gamma-safety", "1.0"])
+    assert rc == 2 and "gamma_safety" in capsys.readouterr().err
+
+
+def test_train_kart_tiny():
+    r = train("kart", TrainConfig(episodes=2, learning_starts=10, batch_size=8, max_episode_steps=30))
+    assert len(r.log) == 2 and r.env_steps > 0
