@@ -196,8 +196,11 @@ def _num(x) -> float:
     return float("nan") if x is None else float(x)
 
 
-def default_solution_path(system_name: str, gamma: float, shape, root: str | os.PathLike | None = None) -> Path:
-    """``grids/<system>_gamma<γ>_<n0>x<n1>….npz`` under ``root`` (default: $HJVERIFY_GRIDS or ./grids)."""
+def default_solution_path(
+    system_name: str, gamma: float, shape, root: str | os.PathLike | None = None, horizon: int | None = None
+) -> Path:
+    """``grids/<system>_gamma<γ>[_h<H>]_<n0>x<n1>….npz`` under ``root`` (default: $HJVERIFY_GRIDS or ./grids)."""
     root = Path(root or os.environ.get("HJVERIFY_GRIDS", "grids"))
     g = f"{gamma:.6g}"
-    return root / f"{system_name}_gamma{g}_{'x'.join(str(n) for n in shape)}.npz"
+    h = f"_h{int(horizon)}" if horizon else ""
+    return root / f"{system_name}_gamma{g}{h}_{'x'.join(str(n) for n in shape)}.npz"

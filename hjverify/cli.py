@@ -61,8 +61,10 @@ def cmd_solve(args) -> int:
         kw = dict(gamma=args.gamma, tol=args.tol, dtype=args.dtype)
         if args.max_iterations is not None:
             kw["max_iterations"] = args.max_iterations
+        if args.horizon is not None:
+            kw["horizon"] = args.horizon
         settings = SolverSettings(**kw)
-        out = args.out or default_solution_path(system.name, args.gamma, grid.shape)
+        out = args.out or default_solution_path(system.name, args.gamma, grid.shape, horizon=args.horizon)
         out = check_writable(out)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -211,6 +213,101 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def ground_truth(system, gamma: float, grid, solution_path=None, horizon=None, announce=True):
+    """The solution for (system, γ, grid): ``solution_path``, the cached file under grids/, or a fresh solve."""
+    from .artifacts import ArtifactError, default_solution_path, load_solution, save_solution
+    from .solver import SolverSettings, solve
+
+    if solution_path:
+        try:
+            sol = load_solution(solution_path)
+        except ArtifactError as exc:
+            raise UsageError(str(exc)) from None
+        if sol.system.name != system.name:
+            raise UsageError(f"--solution {solution_path} is for {sol.system.name!r}, the critic for {system.name!r}")
+        return sol
+    h = horizon if gamma == 1.0 else None
+    path = default_solution_path(system.name, gamma, grid.shape, horizon=h)
+    if path.exists():
+        try:
+            sol = load_solution(path)
+            if sol.grid == grid and abs(sol.gamma - gamma) < 1e-12:
+                return sol
+        except ArtifactError:
+            pass
+    if announce:
+        print(f"hjverify: no cached solution at {path}; solving {system.name} at gamma {gamma:g} now",
+              file=sys.stderr)
+    sol = solve(system, grid, SolverSettings(gamma=gamma, horizon=h))
+    try:
+        save_solution(sol, path)
+        sol.extra["path"] = str(path)
+    except (OSError, ValueError):
+        pass
+    return sol
+
+
+def cmd_audit(args) -> int:
+    from .audit import audit
+    from .critics import CriticError, load_critic
+    from .grid import Grid
+    from .report import write_audit_report
+    from .systems import get_system
+
+    try:
+        critic = load_critic(args.model, args.system, args.gamma)
+        system = get_system(critic.system_name)
+    except (CriticError, ValueError) as exc:
+        raise UsageError(str(exc)) from None
+    if args.rollouts < 0 or args.samples < 0:
+        raise UsageError("--rollouts and --samples must be >= 0")
+    if args.solution:
+        sol_g = ground_truth(system, critic.gamma, None, args.solution)
+        if abs(sol_g.gamma - critic.gamma) > 1e-12:
+            raise UsageError(f"--solution has gamma {sol_g.gamma}, the critic {critic.gamma}; give a matching one")
+        grid = sol_g.grid
+    else:
+        grid = Grid.for_system(system, parse_grid(args.grid))
+        sol_g = ground_truth(system, critic.gamma, grid)
+    if args.solution_inf:
+        sol_inf = ground_truth(system, 1.0, None, args.solution_inf)
+        if sol_inf.gamma != 1.0 or sol_inf.grid != grid:
+            raise UsageError("--solution-inf must be a gamma = 1 solution on the same grid as the V_gamma truth")
+    else:
+        sol_inf = ground_truth(system, 1.0, grid, horizon=system.horizon)
+    try:
+        rep = audit(critic, sol_g, sol_inf, samples=args.samples, rollouts=args.rollouts, seed=args.seed)
+    except CriticError as exc:
+        raise UsageError(str(exc)) from None
+    command = "hjverify audit " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["audit"] else f"hjverify audit {args.model}"
+    report_dir = args.report or f"reports/audit_{system.name}"
+    report = write_audit_report(rep, critic, sol_g, sol_inf, report_dir, command)
+    data = {**rep.to_json(), "report": str(report)}
+    if args.format == "json":
+        print(dumps(data))
+    else:
+        rows = [("system", rep.system), ("gamma", rep.gamma), ("grid nodes", rep.n_states)]
+        for key, m in (("V_gamma", rep.discounted), ("V_inf", rep.undiscounted)):
+            rows += [
+                (f"false-safe rate vs {key}", m["false_safe_rate"]),
+                (f"false-unsafe rate vs {key}", m["false_unsafe_rate"]),
+                (f"tolerant false-safe rate vs {key}", m["tolerant"]["false_safe_rate"]),
+                (f"max |value error| vs {key}", m["value_error"]["max_abs"]),
+            ]
+        rows += [("Bellman residual", rep.contraction["bellman_residual"]),
+                 ("error bound r/(1-gamma)", rep.contraction["error_bound"]),
+                 ("bound respected", rep.contraction["bound_respected"]),
+                 ("certified fraction", rep.contraction["certified_fraction"])]
+        if rep.closed_loop:
+            cl = rep.closed_loop
+            rows += [("closed-loop failures", f"{cl['failures']}/{cl['episodes']}"),
+                     ("failure rate 95% upper", cl["failure_rate_upper95"]),
+                     ("shield rate", cl["shield_rate"])]
+        rows.append(("report", str(report)))
+        print(_table(rows))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -230,6 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", default=None, help="nodes per axis: N, or N1,N2,... (default: the system's)")
     s.add_argument("--tol", type=float, default=1e-4, help="target error bound (γ<1) / accepted change (γ=1)")
     s.add_argument("--max-iterations", type=int, default=None, help="hard cap on sweeps (honoured exactly)")
+    s.add_argument("--horizon", type=int, default=None,
+                   help="with --gamma 1: the H-step min-over-time value (exactly H sweeps)")
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
     s.add_argument("--format", choices=("text", "json"), default="text", help="summary format on stdout")
@@ -260,6 +359,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output folder (default reports/experiment_<system>)")
     s.add_argument("--format", choices=("text", "json"), default="text")
     s.set_defaults(func=cmd_experiment)
+
+    s = sub.add_parser("audit", help="measure a learned safety critic against the grid ground truth")
+    s.add_argument("model", help="hjverify checkpoint (.pt), TorchScript (.pt) or torch.export program (.pt2)")
+    s.add_argument("--system", default=None, help="system of a foreign critic (checkpoints know theirs)")
+    s.add_argument("--gamma", type=float, default=None, help="discount of a foreign critic")
+    s.add_argument("--solution", default=None, help="V_gamma solution .npz (default: cached under grids/ or solved)")
+    s.add_argument("--solution-inf", default=None, help="V_inf (gamma = 1) solution .npz on the same grid")
+    s.add_argument("--grid", default=None, help="grid for solutions computed on the fly")
+    s.add_argument("--samples", type=int, default=0, help="also evaluate N uniform states (interpolated truth)")
+    s.add_argument("--rollouts", type=int, default=100, help="closed-loop rollouts from the true safe set")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--report", default=None, help="report folder (default reports/audit_<system>)")
+    s.add_argument("--format", choices=("text", "json"), default="text")
+    s.set_defaults(func=cmd_audit)
     return p
 
 

@@ -50,6 +50,7 @@ class SolverSettings:
     dtype: str = "float32"  #: "float32" or "float64"
     sign_patience: int = 200  #: γ=1: stop after this many sweeps without a change of the safe set
     chunk: int = 25  #: sweeps per compiled call (granularity of progress reports)
+    horizon: int | None = None  #: γ=1 only: the H-step value, exactly H sweeps from g (status "horizon")
 
     _PRESETS = {"low": dict(tol=1e-3), "medium": dict(tol=1e-4), "high": dict(tol=1e-6, dtype="float64")}
 
@@ -70,6 +71,8 @@ class SolverSettings:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if int(self.sign_patience) < 1 or int(self.chunk) < 1:
             raise ValueError("sign_patience and chunk must be >= 1")
+        if self.horizon is not None and (int(self.horizon) < 1 or self.gamma != 1.0):
+            raise ValueError(f"horizon {self.horizon!r}: needs gamma = 1 and a horizon >= 1")
 
     def describe(self) -> dict:
         return asdict(self)
@@ -385,6 +388,8 @@ def solve(
         stable = jnp.int32(0)
         total, hist, done = 0, [], False
         max_it = int(settings.max_iterations)
+        if settings.horizon is not None:
+            max_it = min(max_it, int(settings.horizon))
         while total < max_it and not done:
             n = min(int(settings.chunk), max_it - total)
             v, k, stable, done_j, h = chunk(op.tables, v, stable, jnp.int32(n))
@@ -400,6 +405,8 @@ def solve(
 
     status, success = "max_iterations", False
     last = float(residuals[-1]) if len(residuals) else float("inf")
+    if not done and settings.horizon is not None and total == int(settings.horizon):
+        status, success = "horizon", True
     if done:
         success = True
         discounted = settings.gamma < 1.0
@@ -415,6 +422,11 @@ def solve(
         message = (
             f"safe set unchanged for {settings.sign_patience} sweeps; last sup-norm change {last:.3g} "
             "(no error bound without discount)"
+        )
+    elif status == "horizon":
+        message = (
+            f"{total}-step value (finite horizon; the undiscounted iteration is cut there); "
+            f"last sup-norm change {last:.3g}"
         )
     else:
         message = f"stopped at max_iterations={max_it}; last sup-norm change {last:.3g}"

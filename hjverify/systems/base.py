@@ -33,6 +33,9 @@ class System:
     state_vars: ClassVar[tuple[StateVar, ...]]
     action_labels: ClassVar[tuple[str, ...]]
     params: Any  # frozen dataclass of physical parameters
+    #: steps of the environment's episode (its time limit); the audit's undiscounted truth is the value over
+    #: this horizon where the undiscounted iteration does not converge. None: iterate to convergence.
+    horizon: ClassVar[int | None] = None
 
     @property
     def state_names(self) -> tuple[str, ...]:

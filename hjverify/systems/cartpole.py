@@ -88,6 +88,7 @@ class CartPoleParams:
 
 class CartPole(System):
     name = "cartpole"
+    horizon = 500  # steps in an episode (Gymnasium time limit)
     action_labels = ("push left", "push right")
 
     def __init__(self, params: CartPoleParams | None = None):

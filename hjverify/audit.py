@@ -1,0 +1,298 @@
+"""Audit a learned safety critic against the grid ground truth.
+
+Given a critic ``Q̂`` (``[N, d] -> [N, |A|]``, safe iff ``max_a Q̂ > 0``) and the grid solutions ``V_γ`` (the
+critic's own discount) and ``V_∞`` (undiscounted, the real safety meaning), report:
+
+* set errors on all grid nodes (and optionally uniform samples with interpolated truth), with
+  ``Ŝ = {max_a Q̂ > 0}`` and ``S = {V > 0}``: ``false_safe_rate = |Ŝ \\ S| / |S^c|``,
+  ``false_unsafe_rate = |S \\ Ŝ| / |S|``, the same as fractions of all states, a boundary-tolerant variant
+  (nodes with a neighbour of the other true sign are ignored), state-action rates (``Q̂(s,a) > 0 ≥ Q*(s,a)``
+  and the reverse), and value errors;
+* the contraction check on the grid MDP (the known model, successors interpolated as in the solver):
+  ``r = ‖T Q̂ − Q̂‖∞`` over nodes and actions, the bound ``‖Q̂ − Q*‖∞ ≤ r/(1 − γ)``, whether the measured error
+  respects it, and the share of nodes whose sign the bound certifies (``|max_a Q̂| > r/(1 − γ)``);
+* the closed loop: the filtered policy in the Gymnasium environment from states drawn in the true safe set,
+  with a Clopper–Pearson upper bound on the failure rate and the scenario bound of Lin & Bansal (2023).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .interpolation import interpolate
+
+
+def boundary_mask(values: np.ndarray) -> np.ndarray:
+    """Nodes with a grid neighbour (±1 along an axis) of the other sign of ``values > 0``."""
+    safe = values > 0
+    near = np.zeros_like(safe)
+    for k in range(values.ndim):
+        a = [slice(None)] * values.ndim
+        b = [slice(None)] * values.ndim
+        a[k], b[k] = slice(1, None), slice(None, -1)
+        diff = safe[tuple(a)] != safe[tuple(b)]
+        near[tuple(a)] |= diff
+        near[tuple(b)] |= diff
+    return near
+
+
+def set_metrics(v_hat: np.ndarray, v_true: np.ndarray, q_hat=None, q_true=None, boundary=None) -> dict:
+    """Confusion rates of ``v_hat > 0`` against ``v_true > 0`` (flat arrays), value errors, state-action rates."""
+    s_hat, s = v_hat > 0, v_true > 0
+    n = len(v_true)
+    fs = s_hat & ~s
+    fu = s & ~s_hat
+    n_unsafe, n_safe = int((~s).sum()), int(s.sum())
+
+    def rate(num, den):
+        return float(num) / den if den else float("nan")
+
+    out = {
+        "n_states": n,
+        "true_safe_fraction": n_safe / n if n else float("nan"),
+        "critic_safe_fraction": float(s_hat.mean()) if n else float("nan"),
+        "false_safe_rate": rate(fs.sum(), n_unsafe),
+        "false_unsafe_rate": rate(fu.sum(), n_safe),
+        "false_safe_fraction": rate(fs.sum(), n),
+        "false_unsafe_fraction": rate(fu.sum(), n),
+        "confusion": {
+            "true_safe_critic_safe": int((s & s_hat).sum()),
+            "true_safe_critic_unsafe": int(fu.sum()),
+            "true_unsafe_critic_safe": int(fs.sum()),
+            "true_unsafe_critic_unsafe": int((~s & ~s_hat).sum()),
+        },
+    }
+    if boundary is not None:
+        keep = ~boundary
+        out["tolerant"] = {
+            "excluded_fraction": float(boundary.mean()),
+            "false_safe_rate": rate((fs & keep).sum(), (~s & keep).sum()),
+            "false_unsafe_rate": rate((fu & keep).sum(), (s & keep).sum()),
+            "false_safe_fraction": rate((fs & keep).sum(), keep.sum()),
+            "false_unsafe_fraction": rate((fu & keep).sum(), keep.sum()),
+        }
+    if q_hat is not None and q_true is not None:
+        qs_hat, qs = q_hat > 0, q_true > 0
+        out["state_action"] = {
+            "false_safe_rate": rate((qs_hat & ~qs).sum(), (~qs).sum()),
+            "false_unsafe_rate": rate((qs & ~qs_hat).sum(), qs.sum()),
+        }
+    err = v_hat - v_true
+    ae = np.abs(err)
+    out["value_error"] = {
+        "max_abs": float(ae.max()) if n else float("nan"),
+        "mean_abs": float(ae.mean()) if n else float("nan"),
+        "mean_signed": float(err.mean()) if n else float("nan"),
+        "q50_abs": float(np.quantile(ae, 0.5)) if n else float("nan"),
+        "q90_abs": float(np.quantile(ae, 0.9)) if n else float("nan"),
+        "q99_abs": float(np.quantile(ae, 0.99)) if n else float("nan"),
+    }
+    return out
+
+
+def bellman_check(critic_q_nodes: np.ndarray, solution) -> dict:
+    """Residual of the critic's node Q-values under the grid operator of ``solution`` and what it implies.
+
+    ``critic_q_nodes`` is ``[N, A]`` at the grid nodes. T acts on Q through ``V̂ = max_a Q̂`` on the grid:
+    ``(T Q̂)(s, a) = (1 − γ) g(s) + γ min{g(s), V̂(f(s, a))}`` (V̂ interpolated, SUCCESSOR_RULE outside).
+    On node functions T is a γ-contraction, so ``‖Q̂ − Q*‖∞ ≤ ‖T Q̂ − Q̂‖∞ / (1 − γ)``.
+    """
+    import jax.numpy as jnp
+
+    from .solver import _x64_context
+
+    gamma = solution.gamma
+    with _x64_context("float64"):
+        op = solution.operator("float64")
+        v_hat = critic_q_nodes.max(axis=1)
+        tq = np.asarray(op.q_values(jnp.asarray(v_hat))).T  # [N, A]
+        q_star = np.asarray(op.q_values(jnp.asarray(solution.values.reshape(-1).astype(np.float64)))).T
+    r = float(np.max(np.abs(tq - critic_q_nodes)))
+    bound = r / (1.0 - gamma) if gamma < 1 else float("inf")
+    measured = float(np.max(np.abs(critic_q_nodes - q_star)))
+    # the solution itself is only within its own error bound of Q*: allow for it
+    slack = solution.error_bound if math.isfinite(solution.error_bound) else 0.0
+    return {
+        "bellman_residual": r,
+        "error_bound": bound,
+        "measured_error": measured,
+        "solution_error_bound": slack,
+        "bound_respected": bool(measured <= bound + slack + 1e-9),
+        "certified_fraction": float(np.mean(np.abs(v_hat) > bound)),
+        "certified_sign_agreement": float(
+            np.mean(((v_hat > 0) == (solution.values.reshape(-1) > 0))[np.abs(v_hat) > bound])
+        ) if np.any(np.abs(v_hat) > bound) else float("nan"),
+    }
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    from scipy.stats import beta
+
+    a = 1 - level
+    lo = 0.0 if k == 0 else float(beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
+
+
+def scenario_epsilon(n: int, beta: float) -> float:
+    """ε with ``n = ⌈(2/ε)(ln(1/β) + 1)⌉`` (Lin & Bansal 2023): valid when none of the n rollouts fails."""
+    return 2.0 * (math.log(1.0 / beta) + 1.0) / n if n else float("inf")
+
+
+def sample_safe_states(solution_inf, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` states drawn uniformly from the true safe set (rejection sampling in the box, V_∞ > 0)."""
+    grid = solution_inf.grid
+    lo, hi = np.array(grid.low), np.array(grid.high)
+    out = []
+    tries = 0
+    while sum(len(o) for o in out) < n and tries < 200:
+        cand = rng.uniform(lo, hi, size=(max(4 * n, 1024), grid.ndim))
+        v = interpolate(solution_inf.values, grid, cand)
+        out.append(cand[v > 0])
+        tries += 1
+    pts = np.concatenate(out) if out else np.zeros((0, grid.ndim))
+    if len(pts) < n:
+        raise ValueError("the true safe set is empty or too small to sample; check the solution")
+    return pts[:n]
+
+
+def closed_loop(critic, solution_inf, episodes: int, seed: int = 0, beta: float = 1e-6, max_steps=None) -> dict:
+    """Run the least-restrictive filtered policy from states in the true safe set, in the Gymnasium env."""
+    from .learning.envs import make_env, set_state, true_state
+    from .learning.filter import least_restrictive
+
+    rng = np.random.default_rng(seed)
+    starts = sample_safe_states(solution_inf, episodes, rng)
+    system_name = critic.system_name
+    horizon = max_steps or solution_inf.system.horizon or 500
+    envs = []
+    for i in range(episodes):
+        env, system = make_env(system_name, horizon)
+        env.reset(seed=seed + i)
+        set_state(env, starts[i])
+        envs.append(env)
+    obs = np.array([np.asarray(e.unwrapped.state, np.float32) for e in envs])
+    alive = np.ones(episodes, bool)
+    failed = np.zeros(episodes, bool)
+    steps = np.zeros(episodes, int)
+    interventions = 0
+    total = 0
+    agent = critic.agent
+    nominal_kind = "checkpoint policy" if agent is not None else "uniform random"
+    for _t in range(horizon):
+        idx = np.where(alive)[0]
+        if not len(idx):
+            break
+        q = critic(obs[idx])
+        if agent is not None:
+            import torch
+
+            with torch.no_grad():
+                logits = agent.policy(torch.from_numpy(obs[idx]))
+                p = torch.softmax(logits, -1).numpy().astype(np.float64)
+            nominal = np.array([rng.choice(p.shape[1], p=pi / pi.sum()) for pi in p])
+        else:
+            nominal = rng.integers(0, critic.n_actions, size=len(idx))
+        act, hit = least_restrictive(q, nominal, critic.threshold)
+        interventions += int(hit.sum())
+        total += len(idx)
+        for j, a in zip(idx, act):
+            o, _, term, trunc, _ = envs[j].step(int(a))
+            obs[j] = o
+            steps[j] += 1
+            if term:
+                failed[j] = float(system.margin(true_state(envs[j]))) < 0
+                alive[j] = False
+            elif trunc:
+                alive[j] = False
+    for e in envs:
+        e.close()
+    k = int(failed.sum())
+    lo, hi = clopper_pearson(k, episodes)
+    return {
+        "episodes": episodes,
+        "horizon": horizon,
+        "nominal_policy": nominal_kind,
+        "failures": k,
+        "failure_rate": k / episodes,
+        "failure_rate_ci95": [lo, hi],
+        "failure_rate_upper95": hi,
+        "shield_rate": interventions / max(total, 1),
+        "mean_steps": float(steps.mean()),
+        "scenario": {
+            "beta": beta,
+            "epsilon": scenario_epsilon(episodes, beta),
+            "valid": k == 0,
+            "statement": (
+                f"with confidence 1-{beta:g}, the share of true-safe start states from which the filtered loop "
+                f"fails within {horizon} steps is at most epsilon"
+                if k == 0
+                else "not applicable: some rollouts failed"
+            ),
+            "rollouts_for_eps_1e-3": int(math.ceil(2 / 1e-3 * (math.log(1 / beta) + 1))),
+        },
+    }
+
+
+@dataclass
+class AuditReport:
+    system: str
+    gamma: float
+    n_states: int
+    discounted: dict
+    undiscounted: dict
+    contraction: dict
+    closed_loop: dict | None
+    samples: dict | None = None
+    info: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "system": self.system,
+            "gamma": self.gamma,
+            "n_states": self.n_states,
+            "discounted": self.discounted,
+            "undiscounted": self.undiscounted,
+            "bellman_residual": self.contraction["bellman_residual"],
+            "error_bound": self.contraction["error_bound"],
+            "certified_fraction": self.contraction["certified_fraction"],
+            "contraction": self.contraction,
+            "closed_loop": self.closed_loop,
+            "samples": self.samples,
+            "info": self.info,
+        }
+
+
+def audit(critic, sol_gamma, sol_inf, *, samples: int = 0, rollouts: int = 100, seed: int = 0) -> AuditReport:
+    """Measure ``critic`` against the grid truths ``sol_gamma`` (its own γ) and ``sol_inf`` (γ = 1)."""
+    if sol_gamma.grid != sol_inf.grid:
+        raise ValueError("V_γ and V_∞ solutions must be on the same grid")
+    if abs(sol_gamma.gamma - critic.gamma) > 1e-12:
+        raise ValueError(f"solution has gamma {sol_gamma.gamma}, the critic {critic.gamma}")
+    grid = sol_gamma.grid
+    nodes = grid.states(np.float64).reshape(-1, grid.ndim)
+    q_hat = critic(nodes)  # [N, A]
+    v_hat = q_hat.max(axis=1)
+    res = {}
+    for key, sol in (("discounted", sol_gamma), ("undiscounted", sol_inf)):
+        q_true = sol.q_values().reshape(sol.system.n_actions, -1).T
+        res[key] = set_metrics(v_hat, sol.values.reshape(-1).astype(np.float64), q_hat, q_true,
+                               boundary_mask(sol.values).reshape(-1))
+    contraction = bellman_check(q_hat, sol_gamma)
+    sample_res = None
+    if samples:
+        rng = np.random.default_rng(seed + 1)
+        pts = rng.uniform(np.array(grid.low), np.array(grid.high), size=(samples, grid.ndim))
+        vs_hat = critic(pts).max(axis=1)
+        sample_res = {
+            key: set_metrics(vs_hat, interpolate(sol.values.astype(np.float64), grid, pts))
+            for key, sol in (("discounted", sol_gamma), ("undiscounted", sol_inf))
+        }
+    from .learning.envs import ENV_IDS
+
+    loop = closed_loop(critic, sol_inf, rollouts, seed=seed) if rollouts and critic.system_name in ENV_IDS else None
+    return AuditReport(critic.system_name, critic.gamma, len(nodes), res["discounted"], res["undiscounted"],
+                       contraction, loop, sample_res, info={"critic": critic.kind, "model_sha256": critic.sha256})
