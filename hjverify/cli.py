@@ -277,7 +277,7 @@ def cmd_audit(args) -> int:
         sol_inf = ground_truth(system, 1.0, grid, horizon=system.horizon)
     try:
         rep = audit(critic, sol_g, sol_inf, samples=args.samples, rollouts=args.rollouts, seed=args.seed)
-    except CriticError as exc:
+    except (CriticError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     command = "hjverify audit " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["audit"] else f"hjverify audit {args.model}"
     report_dir = args.report or f"reports/audit_{system.name}"
