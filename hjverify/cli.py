@@ -69,7 +69,10 @@ def cmd_solve(args) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     progress = print_progress if _progress_enabled(args) else None
-    sol = solve(system, grid, settings, progress=progress)
+    try:
+        sol = solve(system, grid, settings, progress=progress)
+    except MemoryError as exc:
+        raise UsageError(str(exc)) from None
     if progress:
         print(file=sys.stderr)
     save_solution(sol, out)
@@ -308,6 +311,29 @@ def cmd_audit(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import DEFAULT_CASES, format_table, run_bench
+
+    systems = args.systems or None
+    for name in systems or []:
+        if name not in DEFAULT_CASES:
+            raise UsageError(f"no benchmark cases for {name!r}; choose from {', '.join(DEFAULT_CASES)}")
+    show = _progress_enabled(args)
+
+    def progress(row):
+        if show:
+            print(f"{row['system']} {row['grid']}: {row['speedup']:.2f}x", file=sys.stderr)
+
+    res = run_bench(systems, quick=args.quick, progress=progress)
+    if args.format == "json":
+        print(dumps(res))
+    else:
+        m = res["machine"]
+        print(f"machine: {m['cpus']} CPUs, {m['processor']}, {m['platform']}, jax {m['jax']} on {m['device']}")
+        print(format_table(res))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -373,6 +399,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--report", default=None, help="report folder (default reports/audit_<system>)")
     s.add_argument("--format", choices=("text", "json"), default="text")
     s.set_defaults(func=cmd_audit)
+
+    s = sub.add_parser("bench", help="sweep speed of the fast kernels against the straightforward gather")
+    s.add_argument("systems", nargs="*", help="systems to benchmark (default: all)")
+    s.add_argument("--quick", action="store_true", help="smallest grid of each system only")
+    s.add_argument("--format", choices=("text", "json"), default="text")
+    s.set_defaults(func=cmd_bench)
     return p
 
 

@@ -20,6 +20,7 @@ rule; the last change is reported). Both count as success.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -29,7 +30,8 @@ import numpy as np
 
 from .bellman import safety_backup
 from .grid import Grid
-from .interpolation import corners, interpolate, stencil
+from .interpolation import interpolate
+from .kernels import GatherOperator, estimate_bytes, make_operator
 from .systems import System
 
 #: The rule for successors the grid cannot interpolate, stored in every artifact.
@@ -51,6 +53,9 @@ class SolverSettings:
     sign_patience: int = 200  #: γ=1: stop after this many sweeps without a change of the safe set
     chunk: int = 25  #: sweeps per compiled call (granularity of progress reports)
     horizon: int | None = None  #: γ=1 only: the H-step value, exactly H sweeps from g (status "horizon")
+    kernel: str = "auto"  #: sweep kernel: "auto" (fastest for the system), "gather", "weights", "separable"
+    memory_limit: int | None = None  #: bytes the solve may use (default: available memory of the device)
+    devices: int = 1  #: shard the grid's tables across this many JAX devices (uses the gather kernel)
 
     _PRESETS = {"low": dict(tol=1e-3), "medium": dict(tol=1e-4), "high": dict(tol=1e-6, dtype="float64")}
 
@@ -80,36 +85,6 @@ class SolverSettings:
 
 # ---------------------------------------------------------------------------------------------------------
 # Successor tables (computed once per solve, in float64)
-
-
-@dataclass
-class Successors:
-    """Where every node goes under every action: interpolation stencils and the box-exit values."""
-
-    lower: np.ndarray  #: int64 [A, N, d]
-    frac: np.ndarray  #: float64 [A, N, d]
-    interp: np.ndarray  #: bool [A, N], the successor's value is interpolated
-    fixed_value: np.ndarray  #: float64 [A, N], the value used where ``interp`` is False (SUCCESSOR_RULE)
-    box_exit: np.ndarray  #: bool [A, N], left the box although g(s') >= 0 (an artefact of the box)
-    exit_value: float  #: the constant value of a box exit
-
-
-def successors(system: System, grid: Grid) -> Successors:
-    """Successor stencils of every node under every action, and the fixed values of SUCCESSOR_RULE."""
-    states = grid.states(np.float64).reshape(-1, grid.ndim)
-    g = np.asarray(system.margin(states, xp=np), dtype=np.float64)
-    exit_value = -float(np.max(np.abs(g)))
-    lo, fr, ip, fv, bx = [], [], [], [], []
-    for a in range(system.n_actions):
-        nxt = np.asarray(system.step(states, a, xp=np), dtype=np.float64)
-        lower, frac, inside = stencil(grid, nxt)
-        gn = np.asarray(system.margin(nxt, xp=np), dtype=np.float64)
-        lo.append(lower)
-        fr.append(frac)
-        ip.append(inside)
-        fv.append(np.where(gn < 0, gn, exit_value))
-        bx.append(~inside & (gn >= 0))
-    return Successors(np.stack(lo), np.stack(fr), np.stack(ip), np.stack(fv), np.stack(bx), exit_value)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -142,62 +117,8 @@ def reference_backup(values: np.ndarray, system: System, grid: Grid, gamma: floa
     return safety_backup(g, nxt.max(axis=0), gamma)
 
 
-class GridOperator:
-    """T_γ on one grid, as JAX functions of the flat value vector. Build once, apply many times."""
-
-    def __init__(self, system: System, grid: Grid, gamma: float, dtype: str = "float32", succ=None):
-        import jax.numpy as jnp
-
-        self.system, self.grid, self.gamma, self.dtype = system, grid, float(gamma), dtype
-        self.succ = succ if succ is not None else successors(system, grid)
-        A, N, d = self.succ.lower.shape
-        strides = np.array([int(np.prod(grid.shape[k + 1 :])) for k in range(d)], dtype=np.int64)
-        if N >= 2**31:
-            raise ValueError(f"grid of {N} nodes is too large for 32-bit indices")
-        base = (self.succ.lower * strides).sum(-1)
-        self._offsets = [int(np.dot(c, strides)) for c in corners(d)]
-        self._corners = corners(d)
-        # Clamp so that corner reads stay in range even where the point is outside (masked later).
-        self._base = jnp.asarray(np.clip(base, 0, N - 1 - max(self._offsets)).astype(np.int32))
-        self._frac = jnp.asarray(np.moveaxis(self.succ.frac, -1, 1).astype(dtype))  # [A, d, N]
-        self._interp = jnp.asarray(self.succ.interp)
-        self._fixed = jnp.asarray(self.succ.fixed_value.astype(dtype))
-        states = grid.states(np.float64).reshape(-1, d)
-        self.g_np = np.asarray(system.margin(states, xp=np), dtype=np.float64)
-        self.g = jnp.asarray(self.g_np.astype(dtype))
-
-    @property
-    def tables(self):
-        """The arrays the kernels read; passed to jitted code as arguments (never baked in as constants)."""
-        return (self._base, self._frac, self._interp, self._fixed, self.g)
-
-    def next_values(self, v, tables=None):
-        """``V(f(s, a))`` for every action: [A, N] from the flat values ``v`` [N]."""
-        import jax.numpy as jnp
-
-        base_all, frac_all, interp, fixed, _ = tables if tables is not None else self.tables
-        outs = []
-        for a in range(base_all.shape[0]):
-            base, frac = base_all[a], frac_all[a]
-            acc = jnp.zeros_like(v)
-            for c, off in zip(self._corners, self._offsets):
-                w = None
-                for k, bit in enumerate(c):
-                    wk = frac[k] if bit else 1.0 - frac[k]
-                    w = wk if w is None else w * wk
-                acc = acc + w * jnp.take(v, base + off, mode="clip")
-            outs.append(jnp.where(interp[a], acc, fixed[a]))
-        return jnp.stack(outs)
-
-    def q_values(self, v, tables=None):
-        """Per-action Q_γ(s, a), shape [A, N]."""
-        g = (tables if tables is not None else self.tables)[-1]
-        return safety_backup(g[None, :], self.next_values(v, tables), self.gamma)
-
-    def apply(self, v, tables=None):
-        """``T_γ v`` for flat ``v`` [N]."""
-        g = (tables if tables is not None else self.tables)[-1]
-        return safety_backup(g, self.next_values(v, tables).max(axis=0), self.gamma)
+#: The straightforward reference kernel (see :mod:`hjverify.kernels`).
+GridOperator = GatherOperator
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -255,6 +176,7 @@ class Solution:
         return float(np.mean(self.values > 0))
 
     def operator(self, dtype: str | None = None) -> GridOperator:
+        """The reference (gather) operator of this solution's problem."""
         return GridOperator(self.system, self.grid, self.gamma, dtype or str(self.values.dtype))
 
     def q_values(self) -> np.ndarray:
@@ -298,44 +220,6 @@ class Solution:
 # Iteration
 
 
-def _make_chunk(op: GridOperator, settings: SolverSettings):
-    """A jitted function running up to ``n`` sweeps, stopping early at the stopping rule."""
-    import jax
-    import jax.numpy as jnp
-
-    gamma = settings.gamma
-    discounted = gamma < 1.0
-    thr = settings.tol * (1.0 - gamma) / gamma if discounted else settings.tol
-    patience = int(settings.sign_patience)
-    size = int(settings.chunk)
-
-    def chunk(tables, v, stable, n):
-        hist0 = jnp.full((size,), jnp.nan, dtype=v.dtype)
-
-        def cond(c):
-            v, k, stable, done, hist = c
-            return (k < n) & (~done)
-
-        def body(c):
-            v, k, stable, done, hist = c
-            v_new = op.apply(v, tables)
-            res = jnp.max(jnp.abs(v_new - v))
-            same = jnp.all((v_new > 0) == (v > 0))
-            stable = jnp.where(same, stable + 1, 0)
-            if discounted:
-                done = res <= thr
-            else:
-                done = (res == 0) | ((stable >= patience) & (res <= thr))
-            return v_new, k + 1, stable, done, hist.at[k].set(res)
-
-        v, k, stable, done, hist = jax.lax.while_loop(
-            cond, body, (v, jnp.int32(0), stable, jnp.bool_(False), hist0)
-        )
-        return v, k, stable, done, hist
-
-    return jax.jit(chunk)
-
-
 def _x64_context(dtype: str):
     import contextlib
 
@@ -373,34 +257,52 @@ def solve(
     if grid.ndim != system.state_dim:
         raise ValueError(f"grid has {grid.ndim} axes, {system.name} has {system.state_dim} states")
     t0 = time.perf_counter()
+    from .kernels import default_kernel
+
+    kind = settings.kernel if settings.kernel != "auto" else default_kernel(system)
+    if settings.devices > 1:
+        kind = "gather"
+    need = estimate_bytes(system, grid, settings.dtype, kind)
+    avail = settings.memory_limit or available_memory() * max(1, settings.devices)
+    if need > avail:
+        raise MemoryError(
+            f"grid {'x'.join(map(str, grid.shape))} needs about {need / 2**30:.1f} GiB with kernel {kind!r} but "
+            f"{avail / 2**30:.1f} GiB is available; use fewer nodes, float32, or shard across devices"
+        )
     with _x64_context(settings.dtype):
         dtype = np.dtype(settings.dtype)
-        succ = successors(system, grid)
-        op = GridOperator(system, grid, settings.gamma, settings.dtype, succ=succ)
+        op = make_operator(system, grid, settings.gamma, settings.dtype, kind)
+        if settings.devices > 1:
+            op.shard(settings.devices)
         if initial is None:
-            v = jnp.asarray(op.g_np.astype(dtype))
+            v = op.tables["g"]  # V_0 = g, already in the kernel's internal (padded, sharded) layout
         else:
             initial = np.asarray(initial, dtype=dtype)
             if initial.shape != grid.shape:
                 raise ValueError(f"initial values have shape {initial.shape}, grid has {grid.shape}")
-            v = jnp.asarray(initial.reshape(-1))
-        chunk = _make_chunk(op, settings)
-        stable = jnp.int32(0)
-        total, hist, done = 0, [], False
+            v = op.to_internal(jnp.asarray(initial.reshape(-1)))
+        step = op.make_step()
+        gamma = settings.gamma
+        thr = settings.tol * (1.0 - gamma) / gamma if gamma < 1.0 else settings.tol
         max_it = int(settings.max_iterations)
         if settings.horizon is not None:
             max_it = min(max_it, int(settings.horizon))
+        hist: list[float] = []
+        stable, done, total = 0, False, 0
         while total < max_it and not done:
-            n = min(int(settings.chunk), max_it - total)
-            v, k, stable, done_j, h = chunk(op.tables, v, stable, jnp.int32(n))
-            k = int(k)
-            hist.append(np.asarray(h[:k], dtype=np.float64))
-            total += k
-            done = bool(done_j)
-            if progress is not None and k:
-                progress(total, float(hist[-1][-1]))
-        values = np.asarray(v).reshape(grid.shape)
-    residuals = np.concatenate(hist) if hist else np.zeros(0)
+            v, res, same = step(v)
+            res = float(res)
+            hist.append(res)
+            total += 1
+            stable = stable + 1 if bool(same) else 0
+            if gamma < 1.0:
+                done = res <= thr
+            else:
+                done = res == 0.0 or (stable >= settings.sign_patience and res <= thr)
+            if progress is not None and (total % settings.chunk == 0 or done):
+                progress(total, res)
+        values = np.asarray(op.to_natural(v)).reshape(grid.shape)
+    residuals = np.asarray(hist, dtype=np.float64)
     seconds = time.perf_counter() - t0
 
     status, success = "max_iterations", False
@@ -433,7 +335,7 @@ def solve(
 
     safe = values.reshape(-1) > 0
     n_safe = max(int(safe.sum()), 1)
-    box_exit = succ.box_exit.any(axis=0)
+    box_exit = op.box_exit
     on_face = _box_face_mask(system, grid)
     sol = Solution(
         system=system,
@@ -450,6 +352,28 @@ def solve(
         box_face_fraction=float((safe & on_face).sum() / n_safe),
     )
     return sol
+
+
+def available_memory() -> int:
+    """Bytes free for a solve: the default JAX device's limit on accelerators, MemAvailable on the host."""
+    import jax
+
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        try:
+            stats = dev.memory_stats() or {}
+            if "bytes_limit" in stats:
+                return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+        except Exception:  # memory_stats is not available on every backend
+            pass
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
 def _box_face_mask(system: System, grid: Grid) -> np.ndarray:

@@ -18,11 +18,11 @@ class TrainConfig:
     safety_lr: float = 1e-3  #: Adam learning rate of the safety critics
     batch_size: int = 256  #: minibatch size
     buffer_size: int = 100_000  #: replay capacity (transitions)
-    learning_starts: int = 200  #: environment steps of uniform random nominal actions before updates begin
+    learning_starts: int = 64  #: environment steps of uniform random nominal actions before updates begin
     tau: float = 0.005  #: Polyak averaging rate of all target networks
     target_entropy_scale: float = 0.75  #: target entropy = scale * log(n_actions); < 0.98 for few actions
     updates_per_step: int = 1  #: gradient updates per environment step
-    safety_updates_per_step: int = 2  #: safety-critic updates per environment step
+    safety_updates_per_step: int = 4  #: safety-critic updates per environment step (it must learn fast to matter early)
     max_episode_steps: int | None = None  #: override the environment's time limit
     torch_threads: int = 1  #: torch intra-op threads (small networks are fastest on one)
 

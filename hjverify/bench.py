@@ -1,0 +1,111 @@
+"""``hjverify bench``: sweep speed of the fast kernels against the straightforward gather, in the same run."""
+
+from __future__ import annotations
+
+import platform
+import time
+
+DEFAULT_CASES = {
+    "cartpole": [31, 41, 51],
+    "kart": [None, 2],  # None: default grid; 2: about twice the nodes per axis
+    "double-integrator": [201, 801],
+}
+
+
+def _grid(system, size):
+    from .grid import Grid
+
+    if size is None:
+        return Grid.for_system(system)
+    if system.name == "kart" and size == 2:
+        _, _, n = system.default_domain()
+        return Grid.for_system(system, tuple(2 * k - 1 for k in n))
+    return Grid.for_system(system, size)
+
+
+def time_sweeps(op, repeats: int = 3, sweeps: int = 5) -> float:
+    """Best-of-``repeats`` mean seconds per sweep over ``sweeps`` consecutive sweeps (after a warm-up)."""
+    step = op.make_step()
+    v = op.tables["g"]
+    v = step(v)[0]
+    v.block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(sweeps):
+            v = step(v)[0]
+        v.block_until_ready()
+        best = min(best, (time.perf_counter() - t0) / sweeps)
+    return best
+
+
+def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_tol: bool = True) -> dict:
+    from .kernels import default_kernel, estimate_bytes, make_operator
+    from .solver import solve
+
+    fast = default_kernel(system)
+    if fast == "gather":
+        fast = "weights"  # the general precomputed-weights path, measured against the gather
+    row = {"system": system.name, "grid": list(grid.shape), "nodes": grid.size, "actions": system.n_actions,
+           "fast_kernel": fast}
+    for kind in dict.fromkeys([fast, "gather"]):
+        op = make_operator(system, grid, gamma, "float32", kind)
+        t = time_sweeps(op)
+        row[f"{kind}_ms_per_sweep"] = 1e3 * t
+        row[f"{kind}_updates_per_s"] = grid.size * system.n_actions / t
+        row[f"{kind}_bytes_per_node"] = estimate_bytes(system, grid, "float32", kind, transient=False) / grid.size
+        del op
+    row["speedup"] = row["gather_ms_per_sweep"] / row[f"{fast}_ms_per_sweep"]
+    if solve_to_tol:
+        for kind in dict.fromkeys([fast, "gather"]):
+            sol = solve(system, grid, gamma=gamma, tol=tol, kernel=kind)
+            row[f"{kind}_sweeps_to_tol"] = sol.iterations
+            row[f"{kind}_seconds_to_tol"] = sol.seconds
+    return row
+
+
+def machine() -> dict:
+    import os
+
+    import jax
+
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "jax": jax.__version__,
+        "device": str(jax.devices()[0]),
+    }
+
+
+def run_bench(systems=None, quick: bool = False, progress=None) -> dict:
+    from .systems import get_system
+
+    rows = []
+    for name in systems or DEFAULT_CASES:
+        system = get_system(name)
+        sizes = DEFAULT_CASES.get(name, [None])
+        if quick:
+            sizes = sizes[:1]
+        for size in sizes:
+            grid = _grid(system, size)
+            rows.append(bench_case(system, grid, solve_to_tol=not quick or name != "cartpole"))
+            if progress:
+                progress(rows[-1])
+    return {"machine": machine(), "gamma": 0.99, "tol": 1e-4, "dtype": "float32", "rows": rows}
+
+
+def format_table(res: dict) -> str:
+    lines = [
+        "| system | grid | kernel | ms/sweep | gather ms/sweep | speed-up | updates/s | B/node | sweeps to 1e-4 | s to 1e-4 (gather) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        k = r["fast_kernel"]
+        lines.append(
+            f"| {r['system']} | {'x'.join(map(str, r['grid']))} | {k} | {r[f'{k}_ms_per_sweep']:.2f} | "
+            f"{r['gather_ms_per_sweep']:.2f} | {r['speedup']:.2f}x | {r[f'{k}_updates_per_s']:.3g} | "
+            f"{r[f'{k}_bytes_per_node']:.0f} | {r.get(f'{k}_sweeps_to_tol', '-')} | "
+            f"{r.get(f'{k}_seconds_to_tol', float('nan')):.1f} ({r.get('gather_seconds_to_tol', float('nan')):.1f}) |"
+        )
+    return "\n".join(lines)
