@@ -63,6 +63,8 @@ def cmd_solve(args) -> int:
             kw["max_iterations"] = args.max_iterations
         if args.horizon is not None:
             kw["horizon"] = args.horizon
+        kw["kernel"] = args.kernel
+        kw["devices"] = args.devices
         settings = SolverSettings(**kw)
         out = args.out or default_solution_path(system.name, args.gamma, grid.shape, horizon=args.horizon)
         out = check_writable(out)
@@ -71,7 +73,7 @@ def cmd_solve(args) -> int:
     progress = print_progress if _progress_enabled(args) else None
     try:
         sol = solve(system, grid, settings, progress=progress)
-    except MemoryError as exc:
+    except (MemoryError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     if progress:
         print(file=sys.stderr)
@@ -356,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--horizon", type=int, default=None,
                    help="with --gamma 1: the H-step min-over-time value (exactly H sweeps)")
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    s.add_argument("--kernel", choices=("auto", "gather", "weights", "separable"), default="auto",
+                   help="sweep kernel (auto: the fastest for the system)")
+    s.add_argument("--devices", type=int, default=1, help="shard the grid across this many JAX devices")
     s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
     s.add_argument("--format", choices=("text", "json"), default="text", help="summary format on stdout")
     s.set_defaults(func=cmd_solve)

@@ -6,7 +6,7 @@ and sum to one (a convex combination), which is why the grid Bellman operator ke
 γ-contraction of the continuous one.
 
 Off-domain points: :func:`interpolate` returns NaN (never extrapolates silently). What the *solver* does with a
-successor that leaves the box is a separate, documented rule (:data:`hjverify.solver.BOX_EXIT_RULE`).
+successor that leaves the box is a separate, documented rule (:data:`hjverify.solver.SUCCESSOR_RULE`).
 """
 
 from __future__ import annotations

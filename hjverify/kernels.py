@@ -397,10 +397,6 @@ class SeparableOperator(Operator):
 
         return step
 
-    # the generic (fused) path is kept for q_values and tests
-    def next_values(self, v, tables=None):
-        return super().next_values(v, tables)
-
 
 def _shifted(X, shifts, axis):
     """``[X shifted by m along axis for m in shifts]`` (edge values repeated; their coefficients are 0)."""

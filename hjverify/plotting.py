@@ -38,6 +38,14 @@ def slice_values(sol, values: np.ndarray, cut: dict[int, float]) -> np.ndarray:
     return interpolate(values, sol.grid, pts)
 
 
+def _label(sol) -> str:
+    if sol.gamma < 1:
+        return f"V_γ, γ={sol.gamma:g}"
+    if sol.status == "horizon":
+        return f"V_∞, {sol.iterations}-step"
+    return "V_∞ (γ=1)"
+
+
 def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> list[Path]:
     """Save one PNG per cut: the zero level sets of every solution (same system and grid axes).
 
@@ -56,7 +64,7 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
     i, j = spec["axes"]
     names = base.system.state_names
     units = base.system.state_units
-    labels = labels or [f"V_γ, γ={s.gamma:g}" if s.gamma < 1 else "V_∞ (γ=1)" for s in solutions]
+    labels = labels or [_label(s) for s in solutions]
     layers = [(lab, s, s.values) for lab, s in zip(labels, solutions)]
     for lab, vals in extra or []:
         layers.append((lab, base, vals))

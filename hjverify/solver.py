@@ -74,6 +74,10 @@ class SolverSettings:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.kernel not in ("auto", "gather", "weights", "separable"):
+            raise ValueError(f"kernel must be auto, gather, weights or separable, got {self.kernel!r}")
+        if int(self.devices) < 1:
+            raise ValueError(f"devices must be >= 1, got {self.devices!r}")
         if int(self.sign_patience) < 1 or int(self.chunk) < 1:
             raise ValueError("sign_patience and chunk must be >= 1")
         if self.horizon is not None and (int(self.horizon) < 1 or self.gamma != 1.0):

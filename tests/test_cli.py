@@ -52,6 +52,8 @@ def test_max_iterations_exact_and_reported(capsys, tmp_path):
         (["solve", "double-integrator", "--gamma", "0"], "outside (0, 1]"),
         (["solve", "double-integrator", "--gamma", "1.01"], "outside (0, 1]"),
         (["solve", "double-integrator", "--out", "/proc/forbidden/x.npz"], "choose another --out"),
+        (["solve", "double-integrator", "--devices", "64"], "JAX sees"),
+        (["solve", "double-integrator", "--gamma", "0.9", "--horizon", "5"], "needs gamma = 1"),
     ],
 )
 def test_bad_input_is_one_line_error(capsys, argv, needle):

@@ -120,11 +120,3 @@ def train(
     res.env_steps = steps
     env.close()
     return res
-
-
-def evaluate_episode_start(agent, obs, use_filter, threshold, rng):
-    """One filtered (or unfiltered) action of ``agent`` at ``obs``: ``(action, intervened)``."""
-    a = agent.act(obs, rng)
-    if use_filter:
-        return least_restrictive(agent.q_safe(obs), a, threshold)
-    return a, False
