@@ -65,6 +65,7 @@ def cmd_solve(args) -> int:
             kw["horizon"] = args.horizon
         kw["kernel"] = args.kernel
         kw["devices"] = args.devices
+        kw["ordering"] = args.ordering
         settings = SolverSettings(**kw)
         out = args.out or default_solution_path(system.name, args.gamma, grid.shape, horizon=args.horizon)
         out = check_writable(out)
@@ -361,6 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--kernel", choices=("auto", "gather", "weights", "separable"), default="auto",
                    help="sweep kernel (auto: the fastest for the system)")
     s.add_argument("--devices", type=int, default=1, help="shard the grid across this many JAX devices")
+    s.add_argument("--ordering", choices=("jacobi", "gauss-seidel"), default="jacobi",
+                   help="sweep ordering (gauss-seidel: in place, block by block along the first axis)")
     s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
     s.add_argument("--format", choices=("text", "json"), default="text", help="summary format on stdout")
     s.set_defaults(func=cmd_solve)

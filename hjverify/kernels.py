@@ -309,6 +309,60 @@ class GatherOperator(Operator):
         return jnp.stack(outs)
 
 
+    def make_gauss_seidel_step(self):
+        """One in-place (block Gauss–Seidel) sweep: the nodes are updated one first-axis slice at a time, each
+        slice reading the values already updated in this sweep; the order alternates forward / backward.
+
+        Each block update is T restricted to the block, so the sweep is a monotone γ-contraction with the same
+        fixed point, and the a-posteriori bound γ/(1−γ)·‖V_k − V_{k−1}‖∞ still bounds ‖V_k − V*‖∞.
+        """
+        import jax
+        import jax.numpy as jnp
+
+        n_blocks = self.grid.shape[0]
+        size = self.grid.size // n_blocks
+        gamma = self.gamma
+        d = self.grid.ndim
+        strides = _strides(self.grid.shape)
+        corners = list(itertools.product((0, 1), repeat=d))
+        offs = [int(np.dot(c, strides)) for c in corners]
+
+        def block_update(t, v, b):
+            start = b * size
+            sl = lambda a, axis=-1: jax.lax.dynamic_slice_in_dim(a, start, size, axis=axis)  # noqa: E731
+            base, frac = sl(t["base"]), sl(t["frac"])
+            interp, fixed, g = sl(t["interp"]), sl(t["fixed"]), sl(t["g"])
+            best = None
+            for a in range(base.shape[0]):
+                acc = jnp.zeros((size,), v.dtype)
+                for c, off in zip(corners, offs):
+                    w = None
+                    for k, bit in enumerate(c):
+                        wk = frac[a, k] if bit else 1.0 - frac[a, k]
+                        w = wk if w is None else w * wk
+                    acc = acc + w * jnp.take(v, base[a] + off, mode="clip")
+                val = jnp.where(interp[a], acc, fixed[a])
+                best = val if best is None else jnp.maximum(best, val)
+            return jax.lax.dynamic_update_slice_in_dim(v, safety_backup(g, best, gamma), start, axis=0)
+
+        @jax.jit
+        def sweep(t, v, forward):
+            def body(i, w):
+                b = jnp.where(forward, i, n_blocks - 1 - i)
+                return block_update(t, w, b)
+
+            vn = jax.lax.fori_loop(0, n_blocks, body, v)
+            return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
+
+        state = {"k": 0}
+
+        def step(v):
+            state["k"] += 1
+            return sweep(self._tables, v, state["k"] % 2 == 1)
+
+        return step
+
+
 class WeightsOperator(Operator):
     kind = "weights"
     DEVICE_KEYS = ("idx", "w")

@@ -56,6 +56,7 @@ class SolverSettings:
     kernel: str = "auto"  #: sweep kernel: "auto" (fastest for the system), "gather", "weights", "separable"
     memory_limit: int | None = None  #: bytes the solve may use (default: available memory of the device)
     devices: int = 1  #: shard the grid's tables across this many JAX devices (uses the gather kernel)
+    ordering: str = "jacobi"  #: "jacobi" (all nodes at once) or "gauss-seidel" (in place, gather kernel)
 
     _PRESETS = {"low": dict(tol=1e-3), "medium": dict(tol=1e-4), "high": dict(tol=1e-6, dtype="float64")}
 
@@ -76,6 +77,8 @@ class SolverSettings:
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.kernel not in ("auto", "gather", "weights", "separable"):
             raise ValueError(f"kernel must be auto, gather, weights or separable, got {self.kernel!r}")
+        if self.ordering not in ("jacobi", "gauss-seidel"):
+            raise ValueError(f"ordering must be 'jacobi' or 'gauss-seidel', got {self.ordering!r}")
         if int(self.devices) < 1:
             raise ValueError(f"devices must be >= 1, got {self.devices!r}")
         if int(self.sign_patience) < 1 or int(self.chunk) < 1:
@@ -264,7 +267,7 @@ def solve(
     from .kernels import default_kernel
 
     kind = settings.kernel if settings.kernel != "auto" else default_kernel(system)
-    if settings.devices > 1:
+    if settings.devices > 1 or settings.ordering == "gauss-seidel":
         kind = "gather"
     need = estimate_bytes(system, grid, settings.dtype, kind)
     avail = settings.memory_limit or available_memory() * max(1, settings.devices)
@@ -285,7 +288,7 @@ def solve(
             if initial.shape != grid.shape:
                 raise ValueError(f"initial values have shape {initial.shape}, grid has {grid.shape}")
             v = op.to_internal(jnp.asarray(initial.reshape(-1)))
-        step = op.make_step()
+        step = op.make_gauss_seidel_step() if settings.ordering == "gauss-seidel" else op.make_step()
         gamma = settings.gamma
         thr = settings.tol * (1.0 - gamma) / gamma if gamma < 1.0 else settings.tol
         max_it = int(settings.max_iterations)

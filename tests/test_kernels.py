@@ -93,3 +93,13 @@ def test_gpu_sweep_matches_cpu():
     with jax.default_device(jax.devices("cpu")[0]):
         cpu = solve(cp, grid, gamma=0.95)
     np.testing.assert_allclose(gpu.values, cpu.values, atol=1e-5)
+
+
+def test_gauss_seidel_same_fixed_point_fewer_sweeps():
+    di = get_system("double-integrator")
+    grid = Grid.for_system(di, 101)
+    a = solve(di, grid, gamma=0.99, dtype="float64", tol=1e-9)
+    b = solve(di, grid, gamma=0.99, dtype="float64", tol=1e-9, ordering="gauss-seidel")
+    assert a.success and b.success
+    np.testing.assert_allclose(a.values, b.values, atol=2e-9)  # both within their 1e-9 bounds of V*
+    assert b.iterations < a.iterations
