@@ -4,8 +4,8 @@ The operator (see :mod:`hjverify.bellman`)::
 
     (T_γ V)(s) = (1 − γ)·g(s) + γ·min{ g(s), max_a V(f(s, a)) }
 
-with ``V(f(s, a))`` the multilinear interpolant of the grid values at the successor, and the box-exit rule
-below for successors outside the grid. For γ < 1, T_γ is a monotone γ-contraction in the sup norm; iteration
+with ``V(f(s, a))`` the multilinear interpolant of the grid values at the successor, and
+:data:`SUCCESSOR_RULE` for successors outside the grid. For γ < 1, T_γ is a monotone γ-contraction in the sup norm; iteration
 starts from ``V_0 = g`` (so the iterates decrease monotonically to the fixed point) and stops when the
 a-posteriori bound ``γ/(1 − γ)·‖V_k − V_{k−1}‖∞`` (an upper bound on ‖V_k − V*‖∞) is at most ``tol``.
 
@@ -51,7 +51,7 @@ class SolverSettings:
     max_iterations: int = 20_000  #: hard cap on sweeps, honoured exactly
     dtype: str = "float32"  #: "float32" or "float64"
     sign_patience: int = 200  #: γ=1: stop after this many sweeps without a change of the safe set
-    chunk: int = 25  #: sweeps per compiled call (granularity of progress reports)
+    chunk: int = 25  #: sweeps between progress reports
     horizon: int | None = None  #: γ=1 only: the H-step value, exactly H sweeps from g (status "horizon")
     kernel: str = "auto"  #: sweep kernel: "auto" (fastest for the system), "gather", "weights", "separable"
     memory_limit: int | None = None  #: bytes the solve may use (default: available memory of the device)
@@ -339,6 +339,12 @@ def solve(
         )
     else:
         message = f"stopped at max_iterations={max_it}; last sup-norm change {last:.3g}"
+        rounding = float(np.finfo(np.float32).eps) * float(np.max(np.abs(values)))
+        if settings.dtype == "float32" and gamma < 1.0 and thr < 4 * rounding:
+            message += (
+                f" (the change needed, {thr:.2g}, is near float32 rounding of the values, {rounding:.2g}; "
+                "use --dtype float64 for this tolerance)"
+            )
 
     safe = values.reshape(-1) > 0
     n_safe = max(int(safe.sum()), 1)
