@@ -44,8 +44,6 @@ def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_to
     from .solver import solve
 
     fast = default_kernel(system)
-    if fast == "gather":
-        fast = "weights"  # the general precomputed-weights path, measured against the gather
     row = {"system": system.name, "grid": list(grid.shape), "nodes": grid.size, "actions": system.n_actions,
            "fast_kernel": fast}
     for kind in dict.fromkeys([fast, "gather"]):

@@ -359,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--horizon", type=int, default=None,
                    help="with --gamma 1: the H-step min-over-time value (exactly H sweeps)")
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    s.add_argument("--kernel", choices=("auto", "gather", "weights", "separable"), default="auto",
+    s.add_argument("--kernel", choices=("auto", "gather", "fused", "weights", "separable"), default="auto",
                    help="sweep kernel (auto: the fastest for the system)")
     s.add_argument("--devices", type=int, default=1, help="shard the grid across this many JAX devices")
     s.add_argument("--ordering", choices=("jacobi", "gauss-seidel"), default="jacobi",

@@ -2,8 +2,10 @@
 
 * ``gather`` — the straightforward reference: per node and action, the ``2^d`` cell corners are gathered and
   weighted by products of per-axis fractions recomputed every sweep.
-* ``weights`` — the general fast path for systems without special structure (the kart): the ``2^d`` corner
-  indices and weights are computed once, so a sweep is ``2^d`` gathers and multiply-adds per node and action.
+* ``fused`` — the general fast path for systems without special structure (the kart): the gather's tables, with
+  the successor rule and the max over actions folded into one pass per action.
+* ``weights`` — the ``2^d`` corner indices and weights computed once (a sweep is ``2^d`` gathers and
+  multiply-adds per node and action); correct, but slower than the gather on CPU (2^d times more table memory).
 * ``separable`` — CartPole's structure (REFERENCE §2): ``x' = x + τẋ`` is a uniform shift along x that depends
   on ẋ only; ``ẋ' = ẋ + τẍ(θ, θ̇, a)`` is a uniform shift along ẋ that depends on (θ, θ̇) only; (θ', θ̇')
   depend on (θ, θ̇) only. The tensor-product interpolation then factors into a 4-point stencil on the
@@ -48,7 +50,9 @@ def node_margin(system, grid: Grid) -> np.ndarray:
 
 
 def build_tables(system, grid: Grid, dtype: str, kind: str) -> dict:
-    """Per-action successor tables for ``kind`` ("gather", "weights" or "separable"), as numpy arrays."""
+    """Per-action successor tables for ``kind`` ("gather", "fused", "weights" or "separable"), as numpy arrays."""
+    if kind == "fused":
+        kind = "gather"
     A, N, d = system.n_actions, grid.size, grid.ndim
     g = node_margin(system, grid)
     exit_value = -float(np.max(np.abs(g)))
@@ -99,7 +103,7 @@ def estimate_bytes(system, grid: Grid, dtype: str, kind: str, transient: bool = 
     A, N, d = system.n_actions, grid.size, grid.ndim
     b = np.dtype(dtype).itemsize
     per_node = A * (1 + b) + b + 1 + 4 * b  # interp, fixed, g, box_exit, v / v_new / residual work
-    if kind == "gather":
+    if kind in ("gather", "fused"):
         per_node += A * (4 + d * b)
     elif kind == "weights":
         per_node += A * (2**d) * (4 + b)
@@ -363,6 +367,43 @@ class GatherOperator(Operator):
         return step
 
 
+class FusedGatherOperator(GatherOperator):
+    """The general fast path: the gather's tables, but one pass per action that folds the successor rule and
+    the max over actions into the interpolation (no ``[A, N]`` intermediate is materialised)."""
+
+    kind = "fused"
+
+    def make_step(self):
+        import jax
+        import jax.numpy as jnp
+
+        d = self.grid.ndim
+        strides = _strides(self.grid.shape)
+        corners = list(itertools.product((0, 1), repeat=d))
+        offs = [int(np.dot(c, strides)) for c in corners]
+        gamma = self.gamma
+
+        def step(t, v):
+            best = None
+            for a in range(t["base"].shape[0]):
+                base, frac = t["base"][a], t["frac"][a]
+                acc = None
+                for c, off in zip(corners, offs):
+                    w = None
+                    for k, bit in enumerate(c):
+                        wk = frac[k] if bit else 1.0 - frac[k]
+                        w = wk if w is None else w * wk
+                    term = w * jnp.take(v, base + off, mode="clip")
+                    acc = term if acc is None else acc + term
+                val = jnp.where(t["interp"][a], acc, t["fixed"][a])
+                best = val if best is None else jnp.maximum(best, val)
+            vn = safety_backup(t["g"], best, gamma)
+            return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
+
+        f = jax.jit(step)
+        return lambda v: f(self._tables, v)
+
+
 class WeightsOperator(Operator):
     kind = "weights"
     DEVICE_KEYS = ("idx", "w")
@@ -469,12 +510,17 @@ def _shifted(X, shifts, axis):
     return [jax.lax.slice_in_dim(Xp, lo + m, lo + m + n, axis=axis) for m in shifts]
 
 
-KERNELS = {"gather": GatherOperator, "weights": WeightsOperator, "separable": SeparableOperator}
+KERNELS = {
+    "gather": GatherOperator,
+    "fused": FusedGatherOperator,
+    "weights": WeightsOperator,
+    "separable": SeparableOperator,
+}
 
 
 def default_kernel(system) -> str:
     # "weights" is correct but measured slower than "gather" on CPU (its tables are 2^d times larger)
-    return "separable" if system.name == "cartpole" else "gather"
+    return "separable" if system.name == "cartpole" else "fused"
 
 
 def make_operator(system, grid: Grid, gamma: float, dtype: str = "float32", kernel: str = "auto") -> Operator:

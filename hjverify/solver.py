@@ -53,7 +53,7 @@ class SolverSettings:
     sign_patience: int = 200  #: γ=1: stop after this many sweeps without a change of the safe set
     chunk: int = 25  #: sweeps between progress reports
     horizon: int | None = None  #: γ=1 only: the H-step value, exactly H sweeps from g (status "horizon")
-    kernel: str = "auto"  #: sweep kernel: "auto" (fastest for the system), "gather", "weights", "separable"
+    kernel: str = "auto"  #: sweep kernel: "auto" (fastest for the system), "gather", "fused", "weights", "separable"
     memory_limit: int | None = None  #: bytes the solve may use (default: available memory of the device)
     devices: int = 1  #: shard the grid's tables across this many JAX devices (uses the gather kernel)
     ordering: str = "jacobi"  #: "jacobi" (all nodes at once) or "gauss-seidel" (in place, gather kernel)
@@ -75,8 +75,8 @@ class SolverSettings:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
-        if self.kernel not in ("auto", "gather", "weights", "separable"):
-            raise ValueError(f"kernel must be auto, gather, weights or separable, got {self.kernel!r}")
+        if self.kernel not in ("auto", "gather", "fused", "weights", "separable"):
+            raise ValueError(f"kernel must be auto, gather, fused, weights or separable, got {self.kernel!r}")
         if self.ordering not in ("jacobi", "gauss-seidel"):
             raise ValueError(f"ordering must be 'jacobi' or 'gauss-seidel', got {self.ordering!r}")
         if int(self.devices) < 1:

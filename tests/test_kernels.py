@@ -15,8 +15,8 @@ from hjverify import Grid, get_system, solve
 from hjverify.kernels import estimate_bytes, make_operator
 from hjverify.solver import reference_backup
 
-CASES = [("cartpole", ("gather", "weights", "separable")), ("kart", ("gather", "weights")),
-         ("double-integrator", ("gather", "weights"))]
+CASES = [("cartpole", ("gather", "fused", "weights", "separable")), ("kart", ("gather", "fused", "weights")),
+         ("double-integrator", ("gather", "fused", "weights"))]
 
 
 @given(st.sampled_from(CASES), st.integers(0, 2**31 - 1), st.floats(0.1, 0.999))
