@@ -289,6 +289,23 @@ class Operator:
         return safety_backup(t["g"], self.next_values(v, t).max(axis=0), self.gamma)
 
 
+def _interp_gather(v, base, frac, strides):
+    """Multilinear interpolation of flat ``v`` at cells ``base`` (flat lower corners) with fractions ``frac``
+    ``[d, M]``: the 2^d corners gathered one by one, weighted by products of per-axis fractions."""
+    import jax.numpy as jnp
+
+    acc = None
+    for c in itertools.product((0, 1), repeat=len(strides)):
+        off = int(np.dot(c, strides))
+        w = None
+        for k, bit in enumerate(c):
+            wk = frac[k] if bit else 1.0 - frac[k]
+            w = wk if w is None else w * wk
+        term = w * jnp.take(v, base + off, mode="clip")
+        acc = term if acc is None else acc + term
+    return acc
+
+
 class GatherOperator(Operator):
     kind = "gather"
     DEVICE_KEYS = ("base", "frac")
@@ -296,21 +313,8 @@ class GatherOperator(Operator):
     def _raw_next(self, v, t):
         import jax.numpy as jnp
 
-        d = self.grid.ndim
         strides = _strides(self.grid.shape)
-        outs = []
-        for a in range(t["base"].shape[0]):
-            base, frac = t["base"][a], t["frac"][a]
-            acc = jnp.zeros_like(v)
-            for c in itertools.product((0, 1), repeat=d):
-                off = int(np.dot(c, strides))
-                w = None
-                for k, bit in enumerate(c):
-                    wk = frac[k] if bit else 1.0 - frac[k]
-                    w = wk if w is None else w * wk
-                acc = acc + w * jnp.take(v, base + off, mode="clip")
-            outs.append(acc)
-        return jnp.stack(outs)
+        return jnp.stack([_interp_gather(v, t["base"][a], t["frac"][a], strides) for a in range(t["base"].shape[0])])
 
 
     def make_gauss_seidel_step(self):
@@ -326,10 +330,7 @@ class GatherOperator(Operator):
         n_blocks = self.grid.shape[0]
         size = self.grid.size // n_blocks
         gamma = self.gamma
-        d = self.grid.ndim
         strides = _strides(self.grid.shape)
-        corners = list(itertools.product((0, 1), repeat=d))
-        offs = [int(np.dot(c, strides)) for c in corners]
 
         def block_update(t, v, b):
             start = b * size
@@ -338,14 +339,7 @@ class GatherOperator(Operator):
             interp, fixed, g = sl(t["interp"]), sl(t["fixed"]), sl(t["g"])
             best = None
             for a in range(base.shape[0]):
-                acc = jnp.zeros((size,), v.dtype)
-                for c, off in zip(corners, offs):
-                    w = None
-                    for k, bit in enumerate(c):
-                        wk = frac[a, k] if bit else 1.0 - frac[a, k]
-                        w = wk if w is None else w * wk
-                    acc = acc + w * jnp.take(v, base[a] + off, mode="clip")
-                val = jnp.where(interp[a], acc, fixed[a])
+                val = jnp.where(interp[a], _interp_gather(v, base[a], frac[a], strides), fixed[a])
                 best = val if best is None else jnp.maximum(best, val)
             return jax.lax.dynamic_update_slice_in_dim(v, safety_backup(g, best, gamma), start, axis=0)
 
@@ -377,24 +371,13 @@ class FusedGatherOperator(GatherOperator):
         import jax
         import jax.numpy as jnp
 
-        d = self.grid.ndim
         strides = _strides(self.grid.shape)
-        corners = list(itertools.product((0, 1), repeat=d))
-        offs = [int(np.dot(c, strides)) for c in corners]
         gamma = self.gamma
 
         def step(t, v):
             best = None
             for a in range(t["base"].shape[0]):
-                base, frac = t["base"][a], t["frac"][a]
-                acc = None
-                for c, off in zip(corners, offs):
-                    w = None
-                    for k, bit in enumerate(c):
-                        wk = frac[k] if bit else 1.0 - frac[k]
-                        w = wk if w is None else w * wk
-                    term = w * jnp.take(v, base + off, mode="clip")
-                    acc = term if acc is None else acc + term
+                acc = _interp_gather(v, t["base"][a], t["frac"][a], strides)
                 val = jnp.where(t["interp"][a], acc, t["fixed"][a])
                 best = val if best is None else jnp.maximum(best, val)
             vn = safety_backup(t["g"], best, gamma)
