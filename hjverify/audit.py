@@ -248,6 +248,7 @@ class AuditReport:
     closed_loop: dict | None
     samples: dict | None = None
     info: dict = field(default_factory=dict)
+    critic_values: np.ndarray | None = None  #: max_a Q̂ on the grid nodes (grid-shaped), for figures
 
     def to_json(self) -> dict:
         return {
@@ -295,4 +296,5 @@ def audit(critic, sol_gamma, sol_inf, *, samples: int = 0, rollouts: int = 100, 
 
     loop = closed_loop(critic, sol_inf, rollouts, seed=seed) if rollouts and critic.system_name in ENV_IDS else None
     return AuditReport(critic.system_name, critic.gamma, len(nodes), res["discounted"], res["undiscounted"],
-                       contraction, loop, sample_res, info={"critic": critic.kind, "model_sha256": critic.sha256})
+                       contraction, loop, sample_res, info={"critic": critic.kind, "model_sha256": critic.sha256},
+                       critic_values=v_hat.reshape(grid.shape))

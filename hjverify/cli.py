@@ -134,15 +134,19 @@ def _bar(done: int, total: int, extra: str = "") -> None:
     print(f"\r[{'#' * k}{'.' * (w - k)}] {done}/{total} {extra}", end="", file=sys.stderr, flush=True)
 
 
+def _check_trainable(name: str) -> None:
+    from .learning.envs import ENV_IDS
+
+    if name not in ENV_IDS:
+        raise UsageError(f"cannot train on {name!r}; trainable systems: {', '.join(ENV_IDS)}")
+
+
 def cmd_train(args) -> int:
     import json as _json
 
     from .artifacts import atomic_path, check_writable
     from .learning import TrainConfig, save_checkpoint, train
-    from .learning.envs import ENV_IDS
-
-    if args.system not in ENV_IDS:
-        raise UsageError(f"cannot train on {args.system!r}; trainable systems: {', '.join(ENV_IDS)}")
+    _check_trainable(args.system)
     try:
         kw = {"seed": args.seed, "filter": args.filter, "gamma_safety": args.gamma_safety}
         if args.episodes is not None:
@@ -190,11 +194,9 @@ def _system(name):
 
 
 def cmd_experiment(args) -> int:
-    from .learning.envs import ENV_IDS
     from .learning.experiment import analyse, run_experiment, write_report
 
-    if args.system not in ENV_IDS:
-        raise UsageError(f"cannot train on {args.system!r}; trainable systems: {', '.join(ENV_IDS)}")
+    _check_trainable(args.system)
     if args.seeds < 2:
         raise UsageError(f"--seeds {args.seeds}: need at least 2 seeds for an interval")
     if args.episodes < 1:

@@ -25,8 +25,9 @@ def write_audit_report(rep, critic, sol_gamma, sol_inf, out_dir, command: str) -
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     grid = sol_gamma.grid
-    nodes = grid.states(np.float64).reshape(-1, grid.ndim)
-    v_hat = critic(nodes).max(axis=1).reshape(grid.shape)
+    v_hat = rep.critic_values
+    if v_hat is None:
+        v_hat = critic(grid.states(np.float64).reshape(-1, grid.ndim)).max(axis=1).reshape(grid.shape)
     slices = plot_solutions([sol_gamma, sol_inf], out_dir / "slices", extra=[("learned critic", v_hat)])
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
