@@ -3,6 +3,10 @@
 Public surface::
 
     from hjverify import get_system, Grid, solve, SolverSettings, save_solution, load_solution
+
+The path of one result: :func:`solve` (``solver``, sweeping with a kernel of ``kernels``) returns a
+:class:`Solution`; ``artifacts`` writes and reads it; ``audit`` compares a critic (``critics``) with two solutions
+and returns an ``AuditReport``, which ``report`` renders. Errors are in ``errors``.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 from .artifacts import load_solution, save_solution
+from .errors import ArtifactError, CheckpointError, CriticError, HjverifyError, InputError, ResourceError
 from .grid import Grid
 from .solver import Solution, SolverSettings, solve
 from .systems import available as available_systems
@@ -25,7 +30,13 @@ def _register() -> None:
 _register()
 
 __all__ = [
+    "ArtifactError",
+    "CheckpointError",
+    "CriticError",
     "Grid",
+    "HjverifyError",
+    "InputError",
+    "ResourceError",
     "Solution",
     "SolverSettings",
     "available_systems",

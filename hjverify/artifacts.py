@@ -1,15 +1,20 @@
 """Self-describing solution files: ``.npz`` with plain arrays and a JSON ``metadata`` string (no pickle).
 
-Layout (format ``hjverify.solution`` version 1):
+Layout of format ``hjverify.solution`` version 2 (one list, :data:`PERSISTED`, drives both writing and reading):
 
-| key        | content                                                                   |
-|------------|---------------------------------------------------------------------------|
-| values     | grid-shaped values (float32 or float64)                                   |
-| axis_k     | node coordinates of axis k, float64                                       |
-| residuals  | sup-norm change of each sweep                                             |
-| metadata   | JSON: format, version, system (name, params, states, actions), grid, γ,   |
-|            | settings, Bellman form, successor rule, convergence, library versions,    |
-|            | sha256 of ``values``                                                      |
+| key        | content                                                                              |
+|------------|--------------------------------------------------------------------------------------|
+| values     | grid-shaped values (float32 or float64)                                              |
+| residuals  | sup-norm change of each sweep, float64                                               |
+| axis_k     | node coordinates of axis k, float64 (for readers; checked against the grid on load)  |
+| metadata   | JSON: format, format_version, the persisted fields of the :class:`Solution` (system with |
+|            | its parameters, grid, γ, settings, kernel that ran, iterations, success, status,      |
+|            | message, seconds, box diagnostics), Bellman form, successor rule, library versions,   |
+|            | and ``sha256``                                                                       |
+
+``sha256`` covers the metadata (canonical JSON, without the hash itself) and the bytes of ``values`` and
+``residuals``: editing either is detected on load. Version 1 files (whose hash covered the values only) are
+still read.
 
 Writes are atomic: the file is written under a temporary name in the target folder, flushed to disk and then
 renamed, so an interrupted write never leaves a partial file under the final name.
@@ -23,18 +28,19 @@ import json
 import os
 import platform
 import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ._json import dumps
+from ._json import clean, dumps
+from .errors import ArtifactError, InputError
 
 FORMAT = "hjverify.solution"
-FORMAT_VERSION = 1
-
-
-class ArtifactError(ValueError):
-    """A file that is not a valid hjverify artifact (wrong format, version, or corrupted)."""
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 def library_versions() -> dict:
@@ -67,6 +73,17 @@ def file_hash(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def content_hash(metadata: dict, arrays: dict[str, np.ndarray]) -> str:
+    """sha256 of the canonical JSON of ``metadata`` (its own ``sha256`` key left out) and of ``arrays``."""
+    h = hashlib.sha256()
+    meta = {k: v for k, v in metadata.items() if k != "sha256"}
+    h.update(json.dumps(clean(meta), sort_keys=True, separators=(",", ":"), allow_nan=False).encode())
+    for name in sorted(arrays):
+        h.update(name.encode())
+        h.update(array_hash(arrays[name]).encode())
+    return h.hexdigest()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
     """Yield a temporary path next to ``path``; on success rename it to ``path``, on any error remove it."""
@@ -90,117 +107,224 @@ def check_writable(path: str | os.PathLike) -> Path:
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
-        raise ValueError(f"output path {str(path)!r} is a directory; give a file name ending in .npz")
+        raise InputError(f"output path {str(path)!r} is a directory; give a file name", param="out")
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise ValueError(f"cannot create output folder {str(folder)!r}: {exc.strerror}; choose another --out") from None
+        raise InputError(f"cannot create output folder {str(folder)!r}: {exc.strerror}; choose another output path",
+                         param="out") from None
     try:  # the only reliable test (root ignores permission bits; some file systems refuse anyway)
         fd, probe = tempfile.mkstemp(prefix=".hjverify-probe.", dir=folder)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise ValueError(f"output folder {str(folder)!r} is not writable ({exc.strerror}); choose another --out") from None
+        raise InputError(f"output folder {str(folder)!r} is not writable ({exc.strerror}); choose another output "
+                         "path", param="out") from None
     return path
 
 
-def solution_metadata(sol) -> dict:
-    from .bellman import BELLMAN_FORM
-    from .solver import SUCCESSOR_RULE
-
-    return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "system": sol.system.describe(),
-        "grid": sol.grid.describe(),
-        "gamma": sol.gamma,
-        "settings": sol.settings.describe(),
-        "bellman_form": BELLMAN_FORM,
-        "successor_rule": SUCCESSOR_RULE,
-        "convergence": {k: v for k, v in sol.summary().items() if k not in ("system", "gamma", "grid_shape")},
-        "libraries": library_versions(),
-        "values_sha256": array_hash(sol.values),
-    }
+# ---------------------------------------------------------------------------------------------------------
+# The persisted fields of a Solution
 
 
-def save_solution(sol, path: str | os.PathLike) -> Path:
-    """Write ``sol`` to ``path`` atomically; return the path."""
-    path = check_writable(path)
-    meta = solution_metadata(sol)
-    arrays = {"values": sol.values, "residuals": np.asarray(sol.residuals, dtype=np.float64)}
-    for k, ax in enumerate(sol.grid.axes):
-        arrays[f"axis_{k}"] = ax
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, metadata=np.array(dumps(meta)), **arrays)
-    return path
+@dataclass(frozen=True)
+class Persisted:
+    """One field of :class:`~hjverify.solver.Solution` in the metadata: how it is written and read back."""
+
+    key: str  #: metadata key, also the Solution field it fills
+    dump: Callable[[Any], Any]  #: Solution -> JSON-ready value
+    load: Callable[[Any], Any]  #: JSON value -> field value (raises ValueError / TypeError / KeyError if bad)
 
 
-def read_metadata(path: str | os.PathLike) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return json.loads(str(z["metadata"]))
-    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{path}: not an hjverify solution file ({exc})") from None
-
-
-def load_solution(path: str | os.PathLike):
-    """Read a solution written by :func:`save_solution`, checking format, version and the values hash."""
-    from .grid import Grid
-    from .solver import Solution, SolverSettings
+def _load_system(d):
     from .systems import get_system
 
-    path = Path(path)
-    if not path.exists():
-        raise ArtifactError(f"solution file {str(path)!r} does not exist; run `hjverify solve` first")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["metadata"]))
-            values = z["values"]
-            residuals = z["residuals"] if "residuals" in z else np.zeros(0)
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as exc:
-        raise ArtifactError(f"{path}: not a readable hjverify solution file ({exc})") from None
-    if meta.get("format") != FORMAT:
-        raise ArtifactError(f"{path}: format is {meta.get('format')!r}, expected {FORMAT!r}")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ArtifactError(
-            f"{path}: format version {meta.get('format_version')} is not supported (this hjverify reads "
-            f"{FORMAT_VERSION}); re-run `hjverify solve`"
-        )
-    if array_hash(values) != meta.get("values_sha256"):
-        raise ArtifactError(f"{path}: values do not match their recorded hash (file corrupted or edited)")
-    sysd = meta["system"]
-    system = get_system(sysd["name"], sysd["params"])
-    grid = Grid(**{k: tuple(v) for k, v in meta["grid"].items()})
-    if tuple(values.shape) != grid.shape:
-        raise ArtifactError(f"{path}: values shape {values.shape} does not match grid {grid.shape}")
-    conv = meta["convergence"]
-    sol = Solution(
-        system=system,
-        grid=grid,
-        settings=SolverSettings(**meta["settings"]),
-        values=values,
-        iterations=int(conv["iterations"]),
-        residuals=residuals,
-        seconds=float(conv["seconds"]),
-        success=bool(conv["converged"]),
-        status=conv["status"],
-        message=conv["message"],
-        box_exit_fraction=_num(conv.get("box_exit_fraction")),
-        box_face_fraction=_num(conv.get("box_face_fraction")),
-        extra={"metadata": meta, "path": str(path)},
-    )
-    return sol
+    return get_system(d["name"], d["params"])
 
 
-def _num(x) -> float:
+def _load_grid(d):
+    from .grid import Grid
+
+    return Grid(tuple(d["low"]), tuple(d["high"]), tuple(d["shape"]))
+
+
+def _load_settings(d):
+    from .solver import SolverSettings
+
+    return SolverSettings(**d)
+
+
+def _number(x) -> float:
     return float("nan") if x is None else float(x)
 
 
-def default_solution_path(
-    system_name: str, gamma: float, shape, root: str | os.PathLike | None = None, horizon: int | None = None
-) -> Path:
-    """``grids/<system>_gamma<γ>[_h<H>]_<n0>x<n1>….npz`` under ``root`` (default: $HJVERIFY_GRIDS or ./grids)."""
-    root = Path(root or os.environ.get("HJVERIFY_GRIDS", "grids"))
+def _typed(t):
+    def load(x):
+        if not isinstance(x, t) or isinstance(x, bool) and t is not bool:
+            raise TypeError(f"expected {t.__name__}, got {type(x).__name__}")
+        return x
+
+    return load
+
+
+#: Every persisted field, in file order. Arrays are listed in :data:`ARRAYS`.
+PERSISTED: tuple[Persisted, ...] = (
+    Persisted("system", lambda s: s.system.describe(), _load_system),
+    Persisted("grid", lambda s: s.grid.describe(), _load_grid),
+    Persisted("settings", lambda s: s.settings.describe(), _load_settings),
+    Persisted("kernel", lambda s: s.kernel, lambda x: x if x is None else _typed(str)(x)),
+    Persisted("iterations", lambda s: s.iterations, _typed(int)),
+    Persisted("success", lambda s: bool(s.success), _typed(bool)),
+    Persisted("status", lambda s: s.status, _typed(str)),
+    Persisted("message", lambda s: s.message, _typed(str)),
+    Persisted("seconds", lambda s: s.seconds, _number),
+    Persisted("box_exit_fraction", lambda s: s.box_exit_fraction, _number),
+    Persisted("box_face_fraction", lambda s: s.box_face_fraction, _number),
+)
+ARRAYS = ("values", "residuals")
+
+
+def solution_metadata(sol) -> dict:
+    """The metadata written for ``sol`` (without its hash)."""
+    from .bellman import BELLMAN_FORM
+    from .solver import SUCCESSOR_RULE
+
+    meta = {"format": FORMAT, "format_version": FORMAT_VERSION}
+    meta.update({p.key: p.dump(sol) for p in PERSISTED})
+    meta.update({"gamma": sol.gamma, "bellman_form": BELLMAN_FORM, "successor_rule": SUCCESSOR_RULE,
+                 "libraries": library_versions()})
+    return clean(meta)
+
+
+def save_solution(sol, path: str | os.PathLike) -> Path:
+    """Write ``sol`` to ``path`` atomically; record the path and the content hash on ``sol``; return the path."""
+    path = check_writable(path)
+    arrays = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals, dtype=np.float64)}
+    meta = solution_metadata(sol)
+    meta["sha256"] = content_hash(meta, arrays)
+    axes = {f"axis_{k}": ax for k, ax in enumerate(sol.grid.axes)}
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, metadata=np.array(dumps(meta)), **arrays, **axes)
+    sol.source, sol.sha256 = str(path), meta["sha256"]
+    return path
+
+
+def load_solution(path: str | os.PathLike):
+    """Read a solution written by :func:`save_solution` (format version 1 or 2), checking format, version, the
+    content hash and the consistency of what the file claims."""
+    from .solver import Solution
+
+    path = Path(path)
+    if not path.exists():
+        raise ArtifactError(f"solution file {str(path)!r} does not exist; solve it first", param="solution")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["metadata"]))
+            arrays = {k: z[k] for k in ARRAYS if k in z.files}
+            axes = [z[f"axis_{k}"] for k in range(len(z.files)) if f"axis_{k}" in z.files]
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as exc:
+        raise ArtifactError(f"{path}: not a readable hjverify solution file ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ArtifactError(f"{path}: format is {meta.get('format') if isinstance(meta, dict) else None!r}, "
+                            f"expected {FORMAT!r}")
+    version = meta.get("format_version")
+    if version not in READABLE_VERSIONS:
+        raise ArtifactError(f"{path}: format version {version!r} is not supported (this hjverify reads "
+                            f"{', '.join(map(str, READABLE_VERSIONS))}); solve it again")
+    if "values" not in arrays:
+        raise ArtifactError(f"{path}: no 'values' array")
+    arrays.setdefault("residuals", np.zeros(0))
+    fields = _read_v1(path, meta, arrays) if version == 1 else _read_v2(path, meta, arrays)
+    sol = Solution(**fields, values=arrays["values"], residuals=arrays["residuals"], source=str(path),
+                   sha256=meta["sha256"] if version == 2 else meta.get("values_sha256"))
+    if tuple(sol.values.shape) != sol.grid.shape:
+        raise ArtifactError(f"{path}: values shape {sol.values.shape} does not match grid {sol.grid.shape}")
+    if len(axes) == sol.grid.ndim and not all(np.array_equal(a, b) for a, b in zip(axes, sol.grid.axes)):
+        raise ArtifactError(f"{path}: axis arrays do not match the grid in the metadata")
+    return sol
+
+
+def _read_v2(path: Path, meta: dict, arrays: dict) -> dict:
+    if content_hash(meta, arrays) != meta.get("sha256"):
+        raise ArtifactError(f"{path}: content does not match its recorded sha256 (file corrupted or edited)")
+    out = {}
+    for p in PERSISTED:
+        try:
+            out[p.key] = p.load(meta[p.key])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArtifactError(f"{path}: metadata field {p.key!r} is missing or invalid ({exc})") from None
+    if meta.get("gamma") != out["settings"].gamma:
+        raise ArtifactError(f"{path}: gamma {meta.get('gamma')!r} disagrees with the settings' "
+                            f"{out['settings'].gamma!r}")
+    return out
+
+
+def _read_v1(path: Path, meta: dict, arrays: dict) -> dict:
+    """Format 1: the hash covers the values only; convergence facts sit in a 'convergence' block."""
+    if array_hash(arrays["values"]) != meta.get("values_sha256"):
+        raise ArtifactError(f"{path}: values do not match their recorded hash (file corrupted or edited)")
+    try:
+        conv = meta["convergence"]
+        return {
+            "system": _load_system(meta["system"]),
+            "grid": _load_grid(meta["grid"]),
+            "settings": _load_settings(meta["settings"]),
+            "kernel": None,  # not recorded in format 1
+            "iterations": int(conv["iterations"]),
+            "success": bool(conv["converged"]),
+            "status": str(conv["status"]),
+            "message": str(conv["message"]),
+            "seconds": _number(conv.get("seconds")),
+            "box_exit_fraction": _number(conv.get("box_exit_fraction")),
+            "box_face_fraction": _number(conv.get("box_face_fraction")),
+        }
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{path}: format-1 metadata is missing or invalid ({exc})") from None
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cached solutions
+
+
+def grids_folder() -> Path:
+    """Where cached solutions live: $HJVERIFY_GRIDS, or ./grids."""
+    return Path(os.environ.get("HJVERIFY_GRIDS", "grids"))
+
+
+def default_solution_path(system_name: str, gamma: float, shape, root: str | os.PathLike | None = None,
+                          horizon: int | None = None) -> Path:
+    """``grids/<system>_gamma<γ>[_h<H>]_<n0>x<n1>….npz`` under ``root`` (default: :func:`grids_folder`)."""
+    root = Path(root) if root is not None else grids_folder()
     g = f"{gamma:.6g}"
     h = f"_h{int(horizon)}" if horizon else ""
     return root / f"{system_name}_gamma{g}{h}_{'x'.join(str(n) for n in shape)}.npz"
+
+
+def solve_cached(system, grid, settings, *, root: str | os.PathLike | None = None, on_solve=None):
+    """The solution of (system, grid, settings) from the cache folder if a matching successful one is there,
+    else a fresh solve, saved to the cache (when the folder is writable).
+
+    A cached file is reused only if it is for the same system parameters, grid, γ, horizon and dtype, reports
+    success, and its tolerance is at most the one asked for. ``on_solve(path)`` is called before solving.
+    """
+    from .solver import solve
+
+    path = default_solution_path(system.name, settings.gamma, grid.shape, root, settings.horizon)
+    if path.exists():
+        with contextlib.suppress(ArtifactError):
+            sol = load_solution(path)
+            if _matches(sol, system, grid, settings):
+                return sol
+    if on_solve is not None:
+        on_solve(path)
+    sol = solve(system, grid, settings)
+    with contextlib.suppress(OSError, InputError):
+        save_solution(sol, path)
+    return sol
+
+
+def _matches(sol, system, grid, settings) -> bool:
+    s = sol.settings
+    return (sol.success and sol.system.describe() == system.describe() and sol.grid == grid
+            and s.gamma == settings.gamma and s.horizon == settings.horizon and s.dtype == settings.dtype
+            and s.tol <= settings.tol)

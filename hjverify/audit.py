@@ -1,7 +1,8 @@
 """Audit a learned safety critic against the grid ground truth.
 
-Given a critic ``Q̂`` (``[N, d] -> [N, |A|]``, safe iff ``max_a Q̂ > 0``) and the grid solutions ``V_γ`` (the
-critic's own discount) and ``V_∞`` (undiscounted, the real safety meaning), report:
+Given a critic ``Q̂`` (``[N, d] -> [N, |A|]``, safe iff ``max_a Q̂ > 0``) and two grid solutions, the
+*discounted* truth ``V_γ`` (the critic's own discount: its target) and the *undiscounted* truth ``V_∞`` (the
+min-over-time value, over the system's ``undiscounted_horizon`` where one is set), report:
 
 * set errors on all grid nodes (and optionally uniform samples with interpolated truth), with
   ``Ŝ = {max_a Q̂ > 0}`` and ``S = {V > 0}``: ``false_safe_rate = |Ŝ \\ S| / |S^c|``,
@@ -11,8 +12,9 @@ critic's own discount) and ``V_∞`` (undiscounted, the real safety meaning), re
 * the contraction check on the grid MDP (the known model, successors interpolated as in the solver):
   ``r = ‖T Q̂ − Q̂‖∞`` over nodes and actions, the bound ``‖Q̂ − Q*‖∞ ≤ r/(1 − γ)``, whether the measured error
   respects it, and the share of nodes whose sign the bound certifies (``|max_a Q̂| > r/(1 − γ)``);
-* the closed loop: the filtered policy in the Gymnasium environment from states drawn in the true safe set,
-  with a Clopper–Pearson upper bound on the failure rate and the scenario bound of Lin & Bansal (2023).
+* the closed loop: the filtered policy in the Gymnasium environment from states drawn in the undiscounted
+  truth's safe set, with a Clopper–Pearson upper bound on the failure rate and the scenario bound of Lin &
+  Bansal (2023).
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import InputError
 from .interpolation import interpolate
+from .kernels import x64_context
 
 
 def boundary_mask(values: np.ndarray) -> np.ndarray:
@@ -102,10 +106,8 @@ def bellman_check(critic_q_nodes: np.ndarray, solution) -> dict:
     """
     import jax.numpy as jnp
 
-    from .solver import _x64_context
-
     gamma = solution.gamma
-    with _x64_context("float64"):
+    with x64_context("float64"):
         op = solution.operator("float64")
         v_hat = critic_q_nodes.max(axis=1)
         tq = np.asarray(op.q_values(jnp.asarray(v_hat))).T  # [N, A]
@@ -142,62 +144,65 @@ def scenario_epsilon(n: int, beta: float) -> float:
     return 2.0 * (math.log(1.0 / beta) + 1.0) / n if n else float("inf")
 
 
-def sample_safe_states(solution_inf, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``n`` states drawn uniformly from the true safe set (rejection sampling in the box, V_∞ > 0)."""
-    grid = solution_inf.grid
+def sample_safe_states(solution, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` states drawn uniformly from a solution's safe set (rejection sampling in the box, V > 0)."""
+    grid = solution.grid
     lo, hi = np.array(grid.low), np.array(grid.high)
     out = []
     tries = 0
     while sum(len(o) for o in out) < n and tries < 200:
         cand = rng.uniform(lo, hi, size=(max(4 * n, 1024), grid.ndim))
-        v = interpolate(solution_inf.values, grid, cand)
+        v = interpolate(solution.values, grid, cand)
         out.append(cand[v > 0])
         tries += 1
     pts = np.concatenate(out) if out else np.zeros((0, grid.ndim))
     if len(pts) < n:
-        raise ValueError("the true safe set is empty or too small to sample; check the solution")
+        raise InputError("the solution's safe set is empty or too small to sample; check the solution",
+                         param="solution")
     return pts[:n]
 
 
-def closed_loop(critic, solution_inf, episodes: int, seed: int = 0, beta: float = 1e-6, max_steps=None) -> dict:
-    """Run the least-restrictive filtered policy from states in the true safe set, in the Gymnasium env."""
-    from .learning.envs import make_env, set_state, true_state
+def _start_envs(system_name: str, starts: np.ndarray, horizon: int, seed: int):
+    """One environment per start state, reset with its own seed and put into that state."""
+    from .envs import make_env, set_state
+
+    envs = []
+    for i, start in enumerate(starts):
+        env, _ = make_env(system_name, horizon)
+        env.reset(seed=seed + i)
+        set_state(env, start)
+        envs.append(env)
+    return envs
+
+
+def _nominal_actions(critic, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The nominal policy's actions: the checkpoint's own policy where there is one, else uniformly random."""
+    if critic.agent is not None:
+        return critic.agent.sample_actions(obs, rng)
+    return rng.integers(0, critic.n_actions, size=len(obs))
+
+
+def _run_filtered(critic, envs, system, rng, horizon: int):
+    """Step every environment under the least-restrictive filter until it terminates or is truncated.
+
+    Returns ``(failed [E] bool, steps [E] int, overrides, filtered_steps)``.
+    """
+    from .envs import true_state
     from .learning.filter import least_restrictive
 
-    rng = np.random.default_rng(seed)
-    starts = sample_safe_states(solution_inf, episodes, rng)
-    system_name = critic.system_name
-    horizon = max_steps or solution_inf.system.horizon or 500
-    envs = []
-    for i in range(episodes):
-        env, system = make_env(system_name, horizon)
-        env.reset(seed=seed + i)
-        set_state(env, starts[i])
-        envs.append(env)
+    n = len(envs)
     obs = np.array([np.asarray(e.unwrapped.state, np.float32) for e in envs])
-    alive = np.ones(episodes, bool)
-    failed = np.zeros(episodes, bool)
-    steps = np.zeros(episodes, int)
-    interventions = 0
-    total = 0
-    agent = critic.agent
-    nominal_kind = "checkpoint policy" if agent is not None else "uniform random"
-    for _t in range(horizon):
+    alive = np.ones(n, bool)
+    failed = np.zeros(n, bool)
+    steps = np.zeros(n, int)
+    overrides = total = 0
+    for _ in range(horizon):
         idx = np.where(alive)[0]
         if not len(idx):
             break
-        q = critic(obs[idx])
-        if agent is not None:
-            import torch
-
-            with torch.no_grad():
-                logits = agent.policy(torch.from_numpy(obs[idx]))
-                p = torch.softmax(logits, -1).numpy().astype(np.float64)
-            nominal = np.array([rng.choice(p.shape[1], p=pi / pi.sum()) for pi in p])
-        else:
-            nominal = rng.integers(0, critic.n_actions, size=len(idx))
-        act, hit = least_restrictive(q, nominal, critic.threshold)
-        interventions += int(hit.sum())
+        act, overridden = least_restrictive(critic(obs[idx]), _nominal_actions(critic, obs[idx], rng),
+                                            critic.threshold)
+        overrides += int(overridden.sum())
         total += len(idx)
         for j, a in zip(idx, act):
             o, _, term, trunc, _ = envs[j].step(int(a))
@@ -205,22 +210,22 @@ def closed_loop(critic, solution_inf, episodes: int, seed: int = 0, beta: float 
             steps[j] += 1
             if term:
                 failed[j] = float(system.margin(true_state(envs[j]))) < 0
-                alive[j] = False
-            elif trunc:
-                alive[j] = False
-    for e in envs:
-        e.close()
-    k = int(failed.sum())
+            alive[j] = not (term or trunc)
+    return failed, steps, overrides, total
+
+
+def _loop_summary(failed, steps, overrides, total, horizon, nominal, beta) -> dict:
+    k, episodes = int(failed.sum()), len(failed)
     lo, hi = clopper_pearson(k, episodes)
     return {
         "episodes": episodes,
         "horizon": horizon,
-        "nominal_policy": nominal_kind,
+        "nominal_policy": nominal,
         "failures": k,
         "failure_rate": k / episodes,
         "failure_rate_ci95": [lo, hi],
         "failure_rate_upper95": hi,
-        "shield_rate": interventions / max(total, 1),
+        "shield_rate": overrides / max(total, 1),
         "mean_steps": float(steps.mean()),
         "scenario": {
             "beta": beta,
@@ -237,8 +242,31 @@ def closed_loop(critic, solution_inf, episodes: int, seed: int = 0, beta: float 
     }
 
 
+def closed_loop(critic, undiscounted, episodes: int, seed: int = 0, beta: float = 1e-6, max_steps=None) -> dict:
+    """Run the least-restrictive filtered policy from states in the undiscounted truth's safe set, in the
+    system's Gymnasium environment, with a Clopper–Pearson interval and the scenario bound."""
+    rng = np.random.default_rng(seed)
+    starts = sample_safe_states(undiscounted, episodes, rng)
+    system = undiscounted.system
+    horizon = max_steps or system.episode_steps
+    envs = _start_envs(critic.system_name, starts, horizon, seed)
+    try:
+        failed, steps, overrides, total = _run_filtered(critic, envs, system, rng, horizon)
+    finally:
+        for e in envs:
+            e.close()
+    nominal = "checkpoint policy" if critic.agent is not None else "uniform random"
+    return _loop_summary(failed, steps, overrides, total, horizon, nominal, beta)
+
+
 @dataclass
 class AuditReport:
+    """Everything an audit measured, with the provenance of the critic and of both truths.
+
+    The report (:func:`hjverify.report.write_audit_report`) is rendered from this object alone; the fields
+    after ``info`` are in-memory data for its figures and are not part of the JSON.
+    """
+
     system: str
     gamma: float
     n_states: int
@@ -247,8 +275,11 @@ class AuditReport:
     contraction: dict
     closed_loop: dict | None
     samples: dict | None = None
+    critic: dict = field(default_factory=dict)  #: provenance of the critic (kind, path, sha256, threshold)
+    truths: dict = field(default_factory=dict)  #: provenance of each truth ("discounted", "undiscounted")
     info: dict = field(default_factory=dict)
-    critic_values: np.ndarray | None = None  #: max_a Q̂ on the grid nodes (grid-shaped), for figures
+    critic_values: np.ndarray | None = field(default=None, repr=False)  #: max_a Q̂ on the grid nodes
+    solutions: dict = field(default_factory=dict, repr=False)  #: the truths themselves, for the figures
 
     def to_json(self) -> dict:
         return {
@@ -263,38 +294,78 @@ class AuditReport:
             "contraction": self.contraction,
             "closed_loop": self.closed_loop,
             "samples": self.samples,
+            "critic": self.critic,
+            "truths": self.truths,
             "info": self.info,
         }
 
 
-def audit(critic, sol_gamma, sol_inf, *, samples: int = 0, rollouts: int = 100, seed: int = 0) -> AuditReport:
-    """Measure ``critic`` against the grid truths ``sol_gamma`` (its own γ) and ``sol_inf`` (γ = 1)."""
-    if sol_gamma.grid != sol_inf.grid:
-        raise ValueError("V_γ and V_∞ solutions must be on the same grid")
-    if abs(sol_gamma.gamma - critic.gamma) > 1e-12:
-        raise ValueError(f"solution has gamma {sol_gamma.gamma}, the critic {critic.gamma}")
-    grid = sol_gamma.grid
+def audit(critic, discounted, undiscounted, *, samples: int = 0, rollouts: int = 100, seed: int = 0) -> AuditReport:
+    """Measure ``critic`` against the grid truths ``discounted`` (V_γ at its own γ) and ``undiscounted`` (γ = 1)."""
+    if discounted.grid != undiscounted.grid:
+        raise InputError("the discounted and undiscounted solutions must be on the same grid", param="solution")
+    if abs(discounted.gamma - critic.gamma) > 1e-12:
+        raise InputError(f"solution has gamma {discounted.gamma}, the critic {critic.gamma}", param="solution")
+    grid = discounted.grid
     nodes = grid.states(np.float64).reshape(-1, grid.ndim)
     q_hat = critic(nodes)  # [N, A]
     v_hat = q_hat.max(axis=1)
+    truths = {"discounted": discounted, "undiscounted": undiscounted}
     res = {}
-    for key, sol in (("discounted", sol_gamma), ("undiscounted", sol_inf)):
+    for key, sol in truths.items():
         q_true = sol.q_values().reshape(sol.system.n_actions, -1).T
         res[key] = set_metrics(v_hat, sol.values.reshape(-1).astype(np.float64), q_hat, q_true,
                                boundary_mask(sol.values).reshape(-1))
-    contraction = bellman_check(q_hat, sol_gamma)
     sample_res = None
     if samples:
         rng = np.random.default_rng(seed + 1)
         pts = rng.uniform(np.array(grid.low), np.array(grid.high), size=(samples, grid.ndim))
         vs_hat = critic(pts).max(axis=1)
-        sample_res = {
-            key: set_metrics(vs_hat, interpolate(sol.values.astype(np.float64), grid, pts))
-            for key, sol in (("discounted", sol_gamma), ("undiscounted", sol_inf))
-        }
-    from .learning.envs import ENV_IDS
+        sample_res = {key: set_metrics(vs_hat, interpolate(sol.values.astype(np.float64), grid, pts))
+                      for key, sol in truths.items()}
+    loop = None
+    if rollouts and discounted.system.env_id is not None:
+        loop = closed_loop(critic, undiscounted, rollouts, seed=seed)
+    return AuditReport(
+        critic.system_name, critic.gamma, len(nodes), res["discounted"], res["undiscounted"],
+        bellman_check(q_hat, discounted), loop, sample_res,
+        critic=critic.provenance(), truths={k: s.provenance() for k, s in truths.items()},
+        critic_values=v_hat.reshape(grid.shape), solutions=truths,
+    )
 
-    loop = closed_loop(critic, sol_inf, rollouts, seed=seed) if rollouts and critic.system_name in ENV_IDS else None
-    return AuditReport(critic.system_name, critic.gamma, len(nodes), res["discounted"], res["undiscounted"],
-                       contraction, loop, sample_res, info={"critic": critic.kind, "model_sha256": critic.sha256},
-                       critic_values=v_hat.reshape(grid.shape))
+
+def load_truths(system, gamma: float, grid=None, discounted_path=None, undiscounted_path=None, *, on_solve=None):
+    """``(discounted, undiscounted)``: the truths an audit of a critic with discount ``gamma`` compares with.
+
+    Each is read from its path when one is given (and checked: same system, the critic's γ, one grid), and
+    otherwise taken from the cache folder or solved (:func:`hjverify.artifacts.solve_cached`) on ``grid``, or
+    on the grid of the given discounted solution. The undiscounted truth is the value over
+    ``system.undiscounted_horizon`` steps where the system sets one. ``on_solve(path)`` is called before a solve.
+    """
+    from .artifacts import load_solution, solve_cached
+    from .solver import SolverSettings
+
+    def read(path, what):
+        sol = load_solution(path)
+        if sol.system.name != system.name:
+            raise InputError(f"{what} {path} is for {sol.system.name!r}, the critic for {system.name!r}",
+                             param="solution")
+        return sol
+
+    if discounted_path:
+        discounted = read(discounted_path, "discounted solution")
+        if abs(discounted.gamma - gamma) > 1e-12:
+            raise InputError(f"solution {discounted_path} has gamma {discounted.gamma}, the critic {gamma}; give a "
+                             "matching one", param="solution")
+        grid = discounted.grid
+    else:
+        discounted = solve_cached(system, grid, SolverSettings(gamma=gamma), on_solve=on_solve)
+    if undiscounted_path:
+        undiscounted = read(undiscounted_path, "undiscounted solution")
+        if undiscounted.gamma != 1.0 or undiscounted.grid != grid:
+            raise InputError("the undiscounted solution must have gamma = 1 and the discounted one's grid",
+                             param="solution_inf")
+    else:
+        settings = SolverSettings(gamma=1.0, horizon=system.undiscounted_horizon)
+        undiscounted = solve_cached(system, grid, settings, on_solve=on_solve)
+    return discounted, undiscounted

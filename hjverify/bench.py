@@ -5,28 +5,11 @@ from __future__ import annotations
 import platform
 import time
 
-DEFAULT_CASES = {
-    "cartpole": [31, 41, 51],
-    "kart": [None, 2],  # None: default grid; 2: about twice the nodes per axis
-    "double-integrator": [201, 801],
-}
-
-
-def _grid(system, size):
-    from .grid import Grid
-
-    if size is None:
-        return Grid.for_system(system)
-    if system.name == "kart" and size == 2:
-        _, _, n = system.default_domain()
-        return Grid.for_system(system, tuple(2 * k - 1 for k in n))
-    return Grid.for_system(system, size)
-
 
 def time_sweeps(op, repeats: int = 3, sweeps: int = 5) -> float:
     """Best-of-``repeats`` mean seconds per sweep over ``sweeps`` consecutive sweeps (after a warm-up)."""
     step = op.make_step()
-    v = op.tables["g"]
+    v = op.initial()
     v = step(v)[0]
     v.block_until_ready()
     best = float("inf")
@@ -40,10 +23,11 @@ def time_sweeps(op, repeats: int = 3, sweeps: int = 5) -> float:
 
 
 def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_tol: bool = True) -> dict:
-    from .kernels import default_kernel, estimate_bytes, make_operator
+    """Time the system's preferred kernel and the reference gather on ``grid``, in the same run."""
+    from .kernels import get_kernel, make_operator
     from .solver import solve
 
-    fast = default_kernel(system)
+    fast = system.preferred_kernel
     row = {"system": system.name, "grid": list(grid.shape), "nodes": grid.size, "actions": system.n_actions,
            "fast_kernel": fast}
     for kind in dict.fromkeys([fast, "gather"]):
@@ -51,7 +35,7 @@ def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_to
         t = time_sweeps(op)
         row[f"{kind}_ms_per_sweep"] = 1e3 * t
         row[f"{kind}_updates_per_s"] = grid.size * system.n_actions / t
-        row[f"{kind}_bytes_per_node"] = estimate_bytes(system, grid, "float32", kind, transient=False) / grid.size
+        row[f"{kind}_bytes_per_node"] = get_kernel(kind).estimate_bytes(system, grid, "float32", transient=False) / grid.size
         del op
     row["speedup"] = row["gather_ms_per_sweep"] / row[f"{fast}_ms_per_sweep"]
     if solve_to_tol:
@@ -76,18 +60,25 @@ def machine() -> dict:
     }
 
 
+def bench_systems() -> list[str]:
+    """Systems that declare benchmark grids (``System.bench_grids``)."""
+    from .systems import available, get_system
+
+    return [name for name in available() if get_system(name).bench_grids]
+
+
 def run_bench(systems=None, quick: bool = False, progress=None) -> dict:
+    """One row per (system, grid of ``System.bench_grids``); ``quick``: the first grid of each only."""
+    from .grid import Grid
     from .systems import get_system
 
     rows = []
-    for name in systems or DEFAULT_CASES:
+    for name in systems or bench_systems():
         system = get_system(name)
-        sizes = DEFAULT_CASES.get(name, [None])
-        if quick:
-            sizes = sizes[:1]
-        for size in sizes:
-            grid = _grid(system, size)
-            rows.append(bench_case(system, grid, solve_to_tol=not quick or name != "cartpole"))
+        shapes = system.bench_grids[:1] if quick else system.bench_grids
+        for shape in shapes:
+            grid = Grid.for_system(system, shape)
+            rows.append(bench_case(system, grid, solve_to_tol=not quick))
             if progress:
                 progress(rows[-1])
     return {"machine": machine(), "gamma": 0.99, "tol": 1e-4, "dtype": "float32", "rows": rows}

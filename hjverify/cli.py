@@ -1,19 +1,28 @@
-"""Command line: thin commands over library calls. Data on stdout, progress and errors on stderr."""
+"""Command line: thin commands over library calls. Data on stdout, progress and errors on stderr.
+
+Options that configure a solve or a training run are generated from the fields of
+:class:`~hjverify.solver.SolverSettings` and :class:`~hjverify.learning.TrainConfig` (their defaults, help text
+and choices), and validated there; this module only translates. Library errors
+(:class:`~hjverify.errors.HjverifyError`) become one line on stderr and exit status 2, in :func:`main`.
+"""
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
+from dataclasses import MISSING, fields
 
 from ._json import dumps
+from .errors import HjverifyError
 
 
-class UsageError(Exception):
-    """Bad input: printed as one line on stderr, exit status 2."""
+class UsageError(HjverifyError):
+    """Bad command-line input found by the command line itself."""
 
 
-def _progress_enabled(args) -> bool:
-    return getattr(args, "progress", None) is not False and sys.stderr.isatty()
+def _progress_enabled() -> bool:
+    return sys.stderr.isatty()
 
 
 def parse_grid(text: str | None):
@@ -23,23 +32,59 @@ def parse_grid(text: str | None):
         sizes = [int(t) for t in text.split(",")]
     except ValueError:
         raise UsageError(f"--grid {text!r} is not a node count or a comma-separated list of counts") from None
-    bad = [n for n in sizes if n < 2]
-    if bad:
+    if any(n < 2 for n in sizes):
         raise UsageError(f"--grid {text!r}: every axis needs at least 2 nodes")
     return sizes[0] if len(sizes) == 1 else sizes
 
 
 def _table(rows: list[tuple[str, object]]) -> str:
     w = max(len(k) for k, _ in rows)
-    out = []
-    for k, v in rows:
-        if isinstance(v, float):
-            v = f"{v:.6g}"
-        out.append(f"{k:<{w}}  {v}")
-    return "\n".join(out)
+    return "\n".join(f"{k:<{w}}  {f'{v:.6g}' if isinstance(v, float) else v}" for k, v in rows)
 
 
 # ---------------------------------------------------------------------------------------------------------
+# Options from dataclass fields
+
+
+def _int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+
+
+_PARSERS = {"float": float, "int": int, "str": str, "int | None": int, "float | None": float,
+            "tuple[int, ...]": _int_tuple}
+
+
+def add_field_options(parser, cls, names) -> None:
+    """Add ``--field-name`` options for the given fields of dataclass ``cls``; unset options stay absent."""
+    for f in fields(cls):
+        if f.name not in names:
+            continue
+        choices = f.metadata.get("choices")
+        choices = choices() if callable(choices) else choices
+        default = f.default if f.default is not MISSING else None
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_PARSERS[str(f.type)],
+                            choices=choices, default=argparse.SUPPRESS,
+                            help=f"{f.metadata['help']} (default: {shown})")
+
+
+def field_values(args, cls, **fixed) -> dict:
+    """The options of :func:`add_field_options` that were given, as keyword arguments for ``cls``."""
+    out = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
+    return {**out, **fixed}
+
+
+SOLVE_FIELDS = ("gamma", "tol", "max_iterations", "horizon", "dtype", "kernel", "devices", "ordering")
+TRAIN_FIELDS = ("episodes", "seed", "filter", "gamma", "gamma_safety", "threshold", "hidden", "lr", "safety_lr",
+                "batch_size", "buffer_size", "learning_starts", "tau", "target_entropy_scale", "updates_per_step",
+                "safety_updates_per_step", "max_episode_steps")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Commands
 
 
 def cmd_solve(args) -> int:
@@ -48,79 +93,51 @@ def cmd_solve(args) -> int:
     from .solver import SolverSettings, print_progress, solve
     from .systems import get_system
 
-    try:
-        system = get_system(args.system)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    if not (0.0 < args.gamma <= 1.0):
-        raise UsageError(f"--gamma {args.gamma} is outside (0, 1]; use e.g. 0.99, or 1 for the undiscounted kernel")
-    if args.max_iterations is not None and args.max_iterations < 0:
-        raise UsageError(f"--max-iterations {args.max_iterations} is negative")
-    try:
-        grid = Grid.for_system(system, parse_grid(args.grid))
-        kw = dict(gamma=args.gamma, tol=args.tol, dtype=args.dtype)
-        if args.max_iterations is not None:
-            kw["max_iterations"] = args.max_iterations
-        if args.horizon is not None:
-            kw["horizon"] = args.horizon
-        kw["kernel"] = args.kernel
-        kw["devices"] = args.devices
-        kw["ordering"] = args.ordering
-        settings = SolverSettings(**kw)
-        out = args.out or default_solution_path(system.name, args.gamma, grid.shape, horizon=args.horizon)
-        out = check_writable(out)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    progress = print_progress if _progress_enabled(args) else None
-    try:
-        sol = solve(system, grid, settings, progress=progress)
-    except (MemoryError, ValueError) as exc:
-        raise UsageError(str(exc)) from None
+    system = get_system(args.system)
+    grid = Grid.for_system(system, parse_grid(args.grid))
+    settings = SolverSettings(**field_values(args, SolverSettings))
+    out = check_writable(args.out or default_solution_path(system.name, settings.gamma, grid.shape,
+                                                            horizon=settings.horizon))
+    progress = print_progress if _progress_enabled() else None
+    sol = solve(system, grid, settings, progress=progress)
     if progress:
         print(file=sys.stderr)
     save_solution(sol, out)
     summary = {**sol.summary(), "output": str(out)}
     if args.format == "json":
         print(dumps(summary))
-    else:
-        print(
-            _table(
-                [
-                    ("system", summary["system"]),
-                    ("gamma", summary["gamma"]),
-                    ("grid", "x".join(map(str, summary["grid_shape"]))),
-                    ("dtype", summary["dtype"]),
-                    ("iterations", summary["iterations"]),
-                    ("converged", f"{summary['converged']} ({summary['status']}: {summary['message']})"),
-                    ("error bound", summary["error_bound"]),
-                    ("last change", summary["last_change"]),
-                    ("safe fraction", summary["safe_fraction"]),
-                    ("constraint fraction", summary["constraint_fraction"]),
-                    ("safe nodes exiting box", summary["box_exit_fraction"]),
-                    ("safe nodes on box face", summary["box_face_fraction"]),
-                    ("seconds", summary["seconds"]),
-                    ("output", summary["output"]),
-                ]
-            )
-        )
+        return 0
+    print(_table([
+        ("system", summary["system"]),
+        ("gamma", summary["gamma"]),
+        ("grid", "x".join(map(str, summary["grid_shape"]))),
+        ("dtype", summary["dtype"]),
+        ("kernel", summary["kernel"]),
+        ("iterations", summary["iterations"]),
+        ("converged", f"{summary['converged']} ({summary['status']}: {summary['message']})"),
+        ("error bound", summary["error_bound"]),
+        ("last change", summary["last_change"]),
+        ("safe fraction", summary["safe_fraction"]),
+        ("constraint fraction", summary["constraint_fraction"]),
+        ("safe nodes exiting box", summary["box_exit_fraction"]),
+        ("safe nodes on box face", summary["box_face_fraction"]),
+        ("seconds", summary["seconds"]),
+        ("output", summary["output"]),
+    ]))
     return 0
 
 
 def cmd_plot(args) -> int:
-    from .artifacts import ArtifactError, load_solution
+    from .artifacts import load_solution
     from .plotting import plot_solutions
 
-    try:
-        sols = [load_solution(p) for p in args.solutions]
-    except ArtifactError as exc:
-        raise UsageError(str(exc)) from None
+    sols = [load_solution(p) for p in args.solutions]
     names = {s.system.name for s in sols}
     if len(names) > 1:
         raise UsageError(f"solutions are of different systems ({', '.join(sorted(names))}); plot them separately")
     if len({s.grid for s in sols}) > 1:
         raise UsageError("solutions are on different grids; plot them separately")
-    out = args.out or f"reports/{sols[0].system.name}"
-    paths = plot_solutions(sols, out)
+    paths = plot_solutions(sols, args.out or f"reports/{sols[0].system.name}")
     if args.format == "json":
         print(dumps({"figures": [str(p) for p in paths]}))
     else:
@@ -135,30 +152,26 @@ def _bar(done: int, total: int, extra: str = "") -> None:
 
 
 def _check_trainable(name: str) -> None:
-    from .learning.envs import ENV_IDS
+    from .systems import get_system, trainable
 
-    if name not in ENV_IDS:
-        raise UsageError(f"cannot train on {name!r}; trainable systems: {', '.join(ENV_IDS)}")
+    if get_system(name).env_id is None:
+        raise UsageError(f"cannot train on {name!r}; trainable systems: {', '.join(trainable())}")
 
 
 def cmd_train(args) -> int:
-    import json as _json
+    import json
+
+    import torch
 
     from .artifacts import atomic_path, check_writable
     from .learning import TrainConfig, save_checkpoint, train
+    from .systems import get_system
+
     _check_trainable(args.system)
-    try:
-        kw = {"seed": args.seed, "filter": args.filter, "gamma_safety": args.gamma_safety}
-        if args.episodes is not None:
-            kw["episodes"] = args.episodes
-        if args.threshold is not None:
-            kw["threshold"] = args.threshold
-        cfg = TrainConfig(**kw)
-        out = check_writable(args.out or f"reports/train/{args.system}_{cfg.filter}_seed{cfg.seed}.pt")
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    log_path = out.with_suffix(".jsonl")
-    show = _progress_enabled(args)
+    cfg = TrainConfig(**field_values(args, TrainConfig))
+    out = check_writable(args.out or f"reports/train/{args.system}_{cfg.filter}_seed{cfg.seed}.pt")
+    torch.set_num_threads(cfg.torch_threads)
+    show = _progress_enabled()
 
     def progress(rec):
         if show:
@@ -168,29 +181,25 @@ def cmd_train(args) -> int:
     if show:
         print(file=sys.stderr)
     summary = res.summary()
-    save_checkpoint(res.agent, _system(args.system), cfg, out, extra={"training_summary": {k: v for k, v in summary.items() if k != "returns"}})
+    save_checkpoint(res.agent, get_system(args.system), cfg, out,
+                    extra={"training_summary": {k: v for k, v in summary.items() if k != "returns"}})
+    log_path = out.with_suffix(".jsonl")
     with atomic_path(log_path) as tmp:
-        tmp.write_text("".join(_json.dumps(r) + "\n" for r in res.log))
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in res.log))
     summary.update({"checkpoint": str(out), "log": str(log_path)})
     if args.format == "json":
         print(dumps(summary))
-    else:
-        print(_table([
-            ("system", summary["system"]), ("filter", summary["filter"]), ("seed", summary["seed"]),
-            ("episodes", summary["episodes"]), ("env steps", summary["env_steps"]),
-            ("mean return", summary["mean_return"]), ("mean return, first 10", summary["mean_return_first10"]),
-            ("mean return, last 10", summary["mean_return_last10"]), ("failures", summary["failures"]),
-            ("shield rate", summary["shield_rate"]), ("seconds", summary["seconds"]),
-            ("env steps / s", summary["steps_per_second"]), ("checkpoint", summary["checkpoint"]),
-            ("log", summary["log"]),
-        ]))
+        return 0
+    print(_table([
+        ("system", summary["system"]), ("filter", summary["filter"]), ("seed", summary["seed"]),
+        ("episodes", summary["episodes"]), ("env steps", summary["env_steps"]),
+        ("mean return", summary["mean_return"]), ("mean return, first 10", summary["mean_return_first10"]),
+        ("mean return, last 10", summary["mean_return_last10"]), ("failures", summary["failures"]),
+        ("shield rate", summary["shield_rate"]), ("seconds", summary["seconds"]),
+        ("env steps / s", summary["steps_per_second"]), ("checkpoint", summary["checkpoint"]),
+        ("log", summary["log"]),
+    ]))
     return 0
-
-
-def _system(name):
-    from .systems import get_system
-
-    return get_system(name)
 
 
 def cmd_experiment(args) -> int:
@@ -201,7 +210,7 @@ def cmd_experiment(args) -> int:
         raise UsageError(f"--seeds {args.seeds}: need at least 2 seeds for an interval")
     if args.episodes < 1:
         raise UsageError(f"--episodes {args.episodes} must be >= 1")
-    show = _progress_enabled(args)
+    show = _progress_enabled()
     exp = run_experiment(args.system, args.seeds, args.episodes, workers=args.workers,
                          progress=(lambda d, t: _bar(d, t, "runs")) if show else None)
     if show:
@@ -221,115 +230,65 @@ def cmd_experiment(args) -> int:
     return 0
 
 
-def ground_truth(system, gamma: float, grid, solution_path=None, horizon=None, announce=True):
-    """The solution for (system, γ, grid): ``solution_path``, the cached file under grids/, or a fresh solve."""
-    from .artifacts import ArtifactError, default_solution_path, load_solution, save_solution
-    from .solver import SolverSettings, solve
-
-    if solution_path:
-        try:
-            sol = load_solution(solution_path)
-        except ArtifactError as exc:
-            raise UsageError(str(exc)) from None
-        if sol.system.name != system.name:
-            raise UsageError(f"--solution {solution_path} is for {sol.system.name!r}, the critic for {system.name!r}")
-        return sol
-    h = horizon if gamma == 1.0 else None
-    path = default_solution_path(system.name, gamma, grid.shape, horizon=h)
-    if path.exists():
-        try:
-            sol = load_solution(path)
-            if sol.grid == grid and abs(sol.gamma - gamma) < 1e-12:
-                return sol
-        except ArtifactError:
-            pass
-    if announce:
-        print(f"hjverify: no cached solution at {path}; solving {system.name} at gamma {gamma:g} now",
-              file=sys.stderr)
-    sol = solve(system, grid, SolverSettings(gamma=gamma, horizon=h))
-    try:
-        save_solution(sol, path)
-        sol.extra["path"] = str(path)
-    except (OSError, ValueError):
-        pass
-    return sol
-
-
 def cmd_audit(args) -> int:
-    from .audit import audit
-    from .critics import CriticError, load_critic
+    import torch
+
+    from .audit import audit, load_truths
+    from .critics import load_critic
     from .grid import Grid
     from .report import write_audit_report
     from .systems import get_system
 
-    try:
-        critic = load_critic(args.model, args.system, args.gamma)
-        system = get_system(critic.system_name)
-    except (CriticError, ValueError) as exc:
-        raise UsageError(str(exc)) from None
     if args.rollouts < 0 or args.samples < 0:
         raise UsageError("--rollouts and --samples must be >= 0")
-    if args.solution:
-        sol_g = ground_truth(system, critic.gamma, None, args.solution)
-        if abs(sol_g.gamma - critic.gamma) > 1e-12:
-            raise UsageError(f"--solution has gamma {sol_g.gamma}, the critic {critic.gamma}; give a matching one")
-        grid = sol_g.grid
-    else:
-        grid = Grid.for_system(system, parse_grid(args.grid))
-        sol_g = ground_truth(system, critic.gamma, grid)
-    if args.solution_inf:
-        sol_inf = ground_truth(system, 1.0, None, args.solution_inf)
-        if sol_inf.gamma != 1.0 or sol_inf.grid != grid:
-            raise UsageError("--solution-inf must be a gamma = 1 solution on the same grid as the V_gamma truth")
-    else:
-        sol_inf = ground_truth(system, 1.0, grid, horizon=system.horizon)
-    try:
-        rep = audit(critic, sol_g, sol_inf, samples=args.samples, rollouts=args.rollouts, seed=args.seed)
-    except (CriticError, ValueError) as exc:
-        raise UsageError(str(exc)) from None
-    command = "hjverify audit " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["audit"] else f"hjverify audit {args.model}"
-    report_dir = args.report or f"reports/audit_{system.name}"
-    report = write_audit_report(rep, critic, sol_g, sol_inf, report_dir, command)
-    data = {**rep.to_json(), "report": str(report)}
+    torch.set_num_threads(1)  # small networks: one thread is much faster
+    critic = load_critic(args.model, args.system, args.gamma)
+    system = get_system(critic.system_name)
+    grid = None if args.solution else Grid.for_system(system, parse_grid(args.grid))
+
+    def announce(path):
+        print(f"hjverify: no cached solution at {path}; solving {system.name} now", file=sys.stderr)
+
+    discounted, undiscounted = load_truths(system, critic.gamma, grid, args.solution, args.solution_inf,
+                                           on_solve=announce)
+    rep = audit(critic, discounted, undiscounted, samples=args.samples, rollouts=args.rollouts, seed=args.seed)
+    report = write_audit_report(rep, args.report or f"reports/audit_{system.name}", args.command_line)
     if args.format == "json":
-        print(dumps(data))
-    else:
-        rows = [("system", rep.system), ("gamma", rep.gamma), ("grid nodes", rep.n_states)]
-        for key, m in (("V_gamma", rep.discounted), ("V_inf", rep.undiscounted)):
-            rows += [
-                (f"false-safe rate vs {key}", m["false_safe_rate"]),
-                (f"false-unsafe rate vs {key}", m["false_unsafe_rate"]),
-                (f"tolerant false-safe rate vs {key}", m["tolerant"]["false_safe_rate"]),
-                (f"max |value error| vs {key}", m["value_error"]["max_abs"]),
-            ]
-        rows += [("Bellman residual", rep.contraction["bellman_residual"]),
-                 ("error bound r/(1-gamma)", rep.contraction["error_bound"]),
-                 ("bound respected", rep.contraction["bound_respected"]),
-                 ("certified fraction", rep.contraction["certified_fraction"])]
-        if rep.closed_loop:
-            cl = rep.closed_loop
-            rows += [("closed-loop failures", f"{cl['failures']}/{cl['episodes']}"),
-                     ("failure rate 95% upper", cl["failure_rate_upper95"]),
-                     ("shield rate", cl["shield_rate"])]
-        rows.append(("report", str(report)))
-        print(_table(rows))
+        print(dumps({**rep.to_json(), "report": str(report)}))
+        return 0
+    rows = [("system", rep.system), ("gamma", rep.gamma), ("grid nodes", rep.n_states)]
+    for key, m in (("V_gamma", rep.discounted), ("V_inf", rep.undiscounted)):
+        rows += [
+            (f"false-safe rate vs {key}", m["false_safe_rate"]),
+            (f"false-unsafe rate vs {key}", m["false_unsafe_rate"]),
+            (f"tolerant false-safe rate vs {key}", m["tolerant"]["false_safe_rate"]),
+            (f"max |value error| vs {key}", m["value_error"]["max_abs"]),
+        ]
+    c = rep.contraction
+    rows += [("Bellman residual", c["bellman_residual"]), ("error bound r/(1-gamma)", c["error_bound"]),
+             ("bound respected", c["bound_respected"]), ("certified fraction", c["certified_fraction"])]
+    if rep.closed_loop:
+        cl = rep.closed_loop
+        rows += [("closed-loop failures", f"{cl['failures']}/{cl['episodes']}"),
+                 ("failure rate 95% upper", cl["failure_rate_upper95"]), ("shield rate", cl["shield_rate"])]
+    rows.append(("report", str(report)))
+    print(_table(rows))
     return 0
 
 
 def cmd_bench(args) -> int:
-    from .bench import DEFAULT_CASES, format_table, run_bench
+    from .bench import bench_systems, format_table, run_bench
 
-    systems = args.systems or None
-    for name in systems or []:
-        if name not in DEFAULT_CASES:
-            raise UsageError(f"no benchmark cases for {name!r}; choose from {', '.join(DEFAULT_CASES)}")
-    show = _progress_enabled(args)
+    for name in args.systems:
+        if name not in bench_systems():
+            raise UsageError(f"no benchmark grids for {name!r}; choose from {', '.join(bench_systems())}")
+    show = _progress_enabled()
 
     def progress(row):
         if show:
             print(f"{row['system']} {row['grid']}: {row['speedup']:.2f}x", file=sys.stderr)
 
-    res = run_bench(systems, quick=args.quick, progress=progress)
+    res = run_bench(args.systems or None, quick=args.quick, progress=progress)
     if args.format == "json":
         print(dumps(res))
     else:
@@ -344,6 +303,8 @@ def cmd_bench(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .learning import TrainConfig
+    from .solver import SolverSettings
 
     p = argparse.ArgumentParser(
         prog="hjverify",
@@ -352,84 +313,84 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"hjverify {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    s = sub.add_parser("solve", help="grid value iteration for a system's safety value function")
-    s.add_argument("system", help="system name (cartpole, double-integrator, ...)")
-    s.add_argument("--gamma", type=float, default=0.99, help="discount in (0, 1]; 1 = undiscounted kernel")
-    s.add_argument("--grid", default=None, help="nodes per axis: N, or N1,N2,... (default: the system's)")
-    s.add_argument("--tol", type=float, default=1e-4, help="target error bound (γ<1) / accepted change (γ=1)")
-    s.add_argument("--max-iterations", type=int, default=None, help="hard cap on sweeps (honoured exactly)")
-    s.add_argument("--horizon", type=int, default=None,
-                   help="with --gamma 1: the H-step min-over-time value (exactly H sweeps)")
-    s.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    s.add_argument("--kernel", choices=("auto", "gather", "fused", "weights", "separable"), default="auto",
-                   help="sweep kernel (auto: the fastest for the system)")
-    s.add_argument("--devices", type=int, default=1, help="shard the grid across this many JAX devices")
-    s.add_argument("--ordering", choices=("jacobi", "gauss-seidel"), default="jacobi",
-                   help="sweep ordering (gauss-seidel: in place, block by block along the first axis)")
-    s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
-    s.add_argument("--format", choices=("text", "json"), default="text", help="summary format on stdout")
-    s.set_defaults(func=cmd_solve)
+    def command(name, func, help):
+        s = sub.add_parser(name, help=help)
+        s.set_defaults(func=func, subparser=s)
+        return s
 
-    s = sub.add_parser("plot", help="PNG slices of the safe set of one or more solutions")
+    def fmt(s):
+        s.add_argument("--format", choices=("text", "json"), default="text", help="output format on stdout")
+
+    s = command("solve", cmd_solve, "grid value iteration for a system's safety value function")
+    s.add_argument("system", help="system name (cartpole, double-integrator, kart)")
+    s.add_argument("--grid", default=None, help="nodes per axis: N, or N1,N2,... (default: the system's)")
+    add_field_options(s, SolverSettings, SOLVE_FIELDS)
+    s.add_argument("--out", default=None, help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
+    fmt(s)
+
+    s = command("plot", cmd_plot, "PNG slices of the safe set of one or more solutions")
     s.add_argument("solutions", nargs="+", help="solution .npz files of one system and grid (e.g. γ=0.99 and γ=1)")
     s.add_argument("--out", default=None, help="output folder (default: reports/<system>)")
-    s.add_argument("--format", choices=("text", "json"), default="text")
-    s.set_defaults(func=cmd_plot)
+    fmt(s)
 
-    s = sub.add_parser("train", help="discrete SAC with a safety critic and a least-restrictive filter")
+    s = command("train", cmd_train, "discrete SAC with a safety critic and a least-restrictive filter")
     s.add_argument("system", help="cartpole or kart")
-    s.add_argument("--episodes", type=int, default=None, help="training episodes (default 100)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--filter", choices=("lrsf", "none"), default="lrsf", help="lrsf (default) or none (baseline)")
-    s.add_argument("--gamma-safety", type=float, default=0.99, help="discount of the safety critic, in (0, 1)")
-    s.add_argument("--threshold", type=float, default=None, help="filter threshold on Q_safe (default 0)")
+    add_field_options(s, TrainConfig, TRAIN_FIELDS)
     s.add_argument("--out", default=None, help="checkpoint path (default reports/train/<system>_<filter>_seed<S>.pt)")
-    s.add_argument("--format", choices=("text", "json"), default="text")
-    s.set_defaults(func=cmd_train)
+    fmt(s)
 
-    s = sub.add_parser("experiment", help="baseline vs filtered SAC over seeds, with bootstrap intervals")
+    s = command("experiment", cmd_experiment, "baseline vs filtered SAC over seeds, with bootstrap intervals")
     s.add_argument("system", help="cartpole or kart")
-    s.add_argument("--seeds", type=int, default=5)
-    s.add_argument("--episodes", type=int, default=100)
-    s.add_argument("--workers", type=int, default=2, help="parallel training processes")
+    s.add_argument("--seeds", type=int, default=5, help="seeds per configuration (default: 5)")
+    s.add_argument("--episodes", type=int, default=100, help="training episodes per run (default: 100)")
+    s.add_argument("--workers", type=int, default=2, help="parallel training processes (default: 2)")
     s.add_argument("--out", default=None, help="output folder (default reports/experiment_<system>)")
-    s.add_argument("--format", choices=("text", "json"), default="text")
-    s.set_defaults(func=cmd_experiment)
+    fmt(s)
 
-    s = sub.add_parser("audit", help="measure a learned safety critic against the grid ground truth")
+    s = command("audit", cmd_audit, "measure a learned safety critic against the grid ground truth")
     s.add_argument("model", help="hjverify checkpoint (.pt), TorchScript (.pt) or torch.export program (.pt2)")
     s.add_argument("--system", default=None, help="system of a foreign critic (checkpoints know theirs)")
     s.add_argument("--gamma", type=float, default=None, help="discount of a foreign critic")
     s.add_argument("--solution", default=None, help="V_gamma solution .npz (default: cached under grids/ or solved)")
-    s.add_argument("--solution-inf", default=None, help="V_inf (gamma = 1) solution .npz on the same grid")
+    s.add_argument("--solution-inf", "--solution-undiscounted", dest="solution_inf", default=None,
+                   help="undiscounted (gamma = 1) solution .npz on the same grid")
     s.add_argument("--grid", default=None, help="grid for solutions computed on the fly")
     s.add_argument("--samples", type=int, default=0, help="also evaluate N uniform states (interpolated truth)")
-    s.add_argument("--rollouts", type=int, default=100, help="closed-loop rollouts from the true safe set")
+    s.add_argument("--rollouts", type=int, default=100, help="closed-loop rollouts from the undiscounted safe set")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--report", default=None, help="report folder (default reports/audit_<system>)")
-    s.add_argument("--format", choices=("text", "json"), default="text")
-    s.set_defaults(func=cmd_audit)
+    fmt(s)
 
-    s = sub.add_parser("bench", help="sweep speed of the fast kernels against the straightforward gather")
+    s = command("bench", cmd_bench, "sweep speed of the fast kernels against the straightforward gather")
     s.add_argument("systems", nargs="*", help="systems to benchmark (default: all)")
-    s.add_argument("--quick", action="store_true", help="smallest grid of each system only")
-    s.add_argument("--format", choices=("text", "json"), default="text")
-    s.set_defaults(func=cmd_bench)
+    s.add_argument("--quick", action="store_true", help="smallest grid of each system, timing only")
+    fmt(s)
     return p
 
 
+def _flag(subparser, param: str | None) -> str | None:
+    """The option of ``subparser`` that sets ``param`` (an API name), if it has one."""
+    for action in getattr(subparser, "_actions", []):
+        if param and action.dest == param and action.option_strings:
+            return action.option_strings[0]
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
+    args.command_line = "hjverify " + shlex.join(argv)
     try:
         return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"hjverify {args.command}: error: {exc}", file=sys.stderr)
+    except HjverifyError as exc:
+        flag = _flag(args.subparser, exc.param)
+        where = f" ({flag})" if flag and flag not in str(exc) else ""
+        message = " ".join(str(exc).split())  # one line, whatever the message held
+        print(f"hjverify {args.command}: error: {message}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"hjverify {args.command}: interrupted; no partial output was written", file=sys.stderr)

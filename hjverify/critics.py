@@ -16,9 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-class CriticError(ValueError):
-    pass
+from .errors import CheckpointError, CriticError
 
 
 @dataclass
@@ -33,6 +31,12 @@ class Critic:
     agent: object | None = None  #: the trained agent (checkpoints only): its policy is the nominal policy
     threshold: float = 0.0
     metadata: dict = field(default_factory=dict)
+
+    def provenance(self) -> dict:
+        """What a report cites about the critic."""
+        return {"kind": self.kind, "path": self.path, "sha256": self.sha256, "system": self.system_name,
+                "gamma": self.gamma, "threshold": self.threshold,
+                "training_summary": self.metadata.get("training_summary")}
 
     def __call__(self, states: np.ndarray, batch: int = 65536) -> np.ndarray:
         x = np.asarray(states, dtype=np.float32)
@@ -80,12 +84,12 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
     import torch
 
     from .artifacts import file_hash
-    from .learning.checkpoint import CheckpointError, load_checkpoint
+    from .learning.checkpoint import load_checkpoint
     from .systems import get_system
 
     path = Path(path)
     if not path.exists():
-        raise CriticError(f"model file {str(path)!r} does not exist")
+        raise CriticError(f"model file {str(path)!r} does not exist", param="model")
     digest = file_hash(path)
     if not _is_zip(path):
         raise CriticError(
@@ -93,7 +97,6 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
             "unpickling can run code); save the critic with torch.jit.save or torch.export.save"
         )
     kind = _archive_kind(_zip_names(path))
-    torch.set_num_threads(1)
     if kind == "torch-save":
         # a torch.save archive: only an hjverify checkpoint is accepted, and only through weights_only
         try:
@@ -102,18 +105,21 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
             raise CriticError(str(exc)) from None
         g = float(meta["gamma_safety"])
         if gamma is not None and abs(gamma - g) > 1e-12:
-            raise CriticError(f"{path}: the checkpoint's safety critic has gamma {g}, not {gamma}; drop --gamma")
+            raise CriticError(f"{path}: the checkpoint's safety critic has gamma {g}, not {gamma}; leave gamma out",
+                              param="gamma")
         name = meta["system"]["name"]
         return Critic(agent.safety, "hjverify-checkpoint", name, g, str(path), digest, int(meta["n_actions"]),
                       agent=agent, threshold=float(meta.get("threshold", 0.0)), metadata=meta)
     if system_name is None or gamma is None:
-        raise CriticError(f"{path}: a foreign critic needs --system NAME and --gamma G (what it was trained for)")
+        raise CriticError(f"{path}: a foreign critic needs its system and gamma (what it was trained for)",
+                          param="system")
     try:
         system = get_system(system_name)
     except ValueError as exc:
-        raise CriticError(str(exc)) from None
+        raise CriticError(str(exc), param="system") from None
     if not (0.0 < gamma < 1.0):
-        raise CriticError(f"--gamma {gamma} is outside (0, 1); a safety critic is trained with a discount")
+        raise CriticError(f"gamma {gamma} is outside (0, 1); a safety critic is trained with a discount",
+                          param="gamma")
     try:
         if kind == "torchscript":
             fn = torch.jit.load(str(path), map_location="cpu")

@@ -1,6 +1,8 @@
-"""Gymnasium environments of hjverify's systems.
+"""Gymnasium: hjverify's own environments, and the bridge between a system and its environment.
 
-``hjverify/Kart-v0`` is registered when :mod:`hjverify` is imported::
+* :func:`make_env`, :func:`true_state`, :func:`set_state` — the environment of a system (``System.env_id``),
+  its exact float64 state (observations are float32) and how to put it into a given state.
+* ``hjverify/Kart-v0`` (:class:`KartEnv`), registered when :mod:`hjverify` is imported::
 
     import gymnasium as gym, hjverify
     env = gym.make("hjverify/Kart-v0", render_mode="rgb_array")
@@ -26,7 +28,35 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .errors import InputError
 from .systems.kart import Kart, KartParams, kart_rk4
+
+
+def make_env(system_name: str, max_episode_steps: int | None = None, render_mode=None):
+    """``(env, system)``: ``gymnasium.make`` of the system's environment, with its default time limit or
+    ``max_episode_steps``."""
+    from .systems import get_system, trainable
+
+    system = get_system(system_name)
+    if system.env_id is None:
+        raise InputError(f"system {system_name!r} has no environment; systems with one: {', '.join(trainable())}",
+                         param="system")
+    kw = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+    return gym.make(system.env_id, render_mode=render_mode, **kw), system
+
+
+def true_state(env) -> np.ndarray:
+    """The environment's internal float64 state (observations are float32)."""
+    return np.asarray(env.unwrapped.state, dtype=np.float64)
+
+
+def set_state(env, state) -> np.ndarray:
+    """Put a freshly reset environment into ``state``; returns the observation."""
+    u = env.unwrapped
+    u.state = np.asarray(state, dtype=np.float64).copy()
+    if hasattr(u, "steps_beyond_terminated"):
+        u.steps_beyond_terminated = None
+    return np.asarray(u.state, dtype=np.float32)
 
 
 class KartEnv(gym.Env):
@@ -41,7 +71,7 @@ class KartEnv(gym.Env):
         lo = np.array([-2 * p.track_half_width, -np.pi, p.v_min], dtype=np.float32)
         self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' or None")
+            raise InputError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' or None")
         self.render_mode = render_mode
         self.state: np.ndarray | None = None
         self.s = 0.0  # arc length travelled, m (for rendering)
@@ -69,7 +99,7 @@ class KartEnv(gym.Env):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         if not self.action_space.contains(action):
-            raise ValueError(f"action {action!r} is not in {self.action_space}")
+            raise InputError(f"action {action!r} is not in {self.action_space}")
         nxt, ds = kart_rk4(self.state, int(action), self.params, np)
         self.state = np.asarray(nxt, dtype=np.float64)
         self.s += float(ds)
@@ -118,5 +148,5 @@ def render_kart(p: KartParams, state, s: float, size: int = 400) -> np.ndarray:
 
 
 def register_envs() -> None:
-    if "hjverify/Kart-v0" not in gym.registry:
-        gym.register(id="hjverify/Kart-v0", entry_point="hjverify.envs:KartEnv", max_episode_steps=300)
+    if Kart.env_id not in gym.registry:
+        gym.register(id=Kart.env_id, entry_point="hjverify.envs:KartEnv", max_episode_steps=Kart.episode_steps)

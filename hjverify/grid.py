@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import InputError
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -26,12 +28,12 @@ class Grid:
         object.__setattr__(self, "high", high)
         object.__setattr__(self, "shape", shape)
         if not (len(low) == len(high) == len(shape)) or not shape:
-            raise ValueError(f"grid bounds and shape disagree: low {low}, high {high}, shape {shape}")
+            raise InputError(f"grid bounds and shape disagree: low {low}, high {high}, shape {shape}", param="grid")
         for k, (lo, hi, n) in enumerate(zip(low, high, shape)):
             if n < 2:
-                raise ValueError(f"grid axis {k} has {n} nodes; every axis needs at least 2")
+                raise InputError(f"grid axis {k} has {n} nodes; every axis needs at least 2", param="nodes")
             if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-                raise ValueError(f"grid axis {k} has bounds [{lo}, {hi}]; need finite low < high")
+                raise InputError(f"grid axis {k} has bounds [{lo}, {hi}]; need finite low < high", param="grid")
 
     @classmethod
     def for_system(cls, system, nodes: int | Sequence[int] | None = None) -> Grid:
@@ -44,9 +46,10 @@ class Grid:
         else:
             shape = tuple(int(n) for n in nodes)
             if len(shape) != len(low):
-                raise ValueError(
-                    f"--grid has {len(shape)} sizes but {system.name} has {len(low)} state axes; "
-                    f"give one size or {len(low)} comma-separated sizes"
+                raise InputError(
+                    f"nodes has {len(shape)} sizes but {system.name} has {len(low)} state axes; "
+                    f"give one size or {len(low)} sizes",
+                    param="nodes",
                 )
         return cls(low, high, shape)
 

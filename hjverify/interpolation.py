@@ -15,6 +15,7 @@ import itertools
 
 import numpy as np
 
+from .errors import InputError
 from .grid import Grid
 
 
@@ -42,17 +43,28 @@ def corners(d: int) -> list[tuple[int, ...]]:
     return list(itertools.product((0, 1), repeat=d))
 
 
+def corner_weight(fracs, corner: tuple[int, ...]):
+    """Tensor-product weight of one cell corner: ``∏_k (frac_k if corner_k else 1 − frac_k)``.
+
+    ``fracs`` is a sequence of per-axis fractions (arrays of one shape, numpy or JAX), e.g. ``frac.T`` for a
+    ``[..., d]`` array or a ``[d, M]`` table.
+    """
+    w = None
+    for f, bit in zip(fracs, corner):
+        wk = f if bit else 1.0 - f
+        w = wk if w is None else w * wk
+    return w
+
+
 def interpolate(values: np.ndarray, grid: Grid, points: np.ndarray) -> np.ndarray:
     """Multilinear interpolant of ``values`` (shape ``grid.shape``) at ``points`` ``[..., d]``; NaN outside."""
     values = np.asarray(values)
     if values.shape != grid.shape:
-        raise ValueError(f"values have shape {values.shape}, grid has {grid.shape}")
+        raise InputError(f"values have shape {values.shape}, grid has {grid.shape}", param="values")
     lower, frac, inside = stencil(grid, points)
+    fracs = [frac[..., k] for k in range(grid.ndim)]
     out = np.zeros(lower.shape[:-1], dtype=np.result_type(values.dtype, np.float64))
     for c in corners(grid.ndim):
         idx = tuple(lower[..., k] + c[k] for k in range(grid.ndim))
-        w = np.ones(lower.shape[:-1])
-        for k in range(grid.ndim):
-            w = w * (frac[..., k] if c[k] else 1.0 - frac[..., k])
-        out = out + w * values[idx]
+        out = out + corner_weight(fracs, c) * values[idx]
     return np.where(inside, out, np.nan)

@@ -1,40 +1,57 @@
-"""Sweep kernels: the same grid operator T_γ, computed three ways.
+"""Sweep kernels: the grid operator T_γ, computed four ways. Each kernel is an :class:`Operator` subclass
+registered in :data:`KERNELS`; the settings, the solver, the CLI and the benchmark read the list from there.
 
 * ``gather`` — the straightforward reference: per node and action, the ``2^d`` cell corners are gathered and
-  weighted by products of per-axis fractions recomputed every sweep.
+  weighted by products of per-axis fractions recomputed every sweep; the per-action values are stacked and
+  maximised. It supports sharding and Gauss–Seidel ordering.
 * ``fused`` — the general fast path for systems without special structure (the kart): the gather's tables, with
-  the successor rule and the max over actions folded into one pass per action.
+  the successor rule and the max over actions folded into one pass per action (no ``[A, N]`` intermediate).
 * ``weights`` — the ``2^d`` corner indices and weights computed once (a sweep is ``2^d`` gathers and
-  multiply-adds per node and action); correct, but slower than the gather on CPU (2^d times more table memory).
-* ``separable`` — CartPole's structure (REFERENCE §2): ``x' = x + τẋ`` is a uniform shift along x that depends
-  on ẋ only; ``ẋ' = ẋ + τẍ(θ, θ̇, a)`` is a uniform shift along ẋ that depends on (θ, θ̇) only; (θ', θ̇')
-  depend on (θ, θ̇) only. The tensor-product interpolation then factors into a 4-point stencil on the
-  (θ, θ̇) plane (shared by every (x, ẋ)), and two 2-point shifts along ẋ and x: 8 reads per node instead of 16
-  gathers, on contiguous data. The structure is verified numerically against ``system.step`` when the kernel
-  is built; a system that does not have it is refused.
+  multiply-adds per node and action); correct, but slower than the gather on CPU (``2^d`` times more table
+  memory).
+* ``separable`` — CartPole's structure: ``x' = x + τẋ`` is a uniform shift along x that depends on ẋ only;
+  ``ẋ' = ẋ + τẍ(θ, θ̇, a)`` is a uniform shift along ẋ that depends on (θ, θ̇) only; (θ', θ̇') depend on (θ, θ̇)
+  only. The tensor-product interpolation then factors into a 4-point stencil on the (θ, θ̇) plane (shared by
+  every (x, ẋ)) and two 2-point shifts along ẋ and x: 8 reads per node instead of 16 gathers, on contiguous
+  data. The structure is verified numerically against ``system.step`` when the kernel is built; a system that
+  does not have it is refused.
 
-All kernels apply SUCCESSOR_RULE identically (fixed values where the successor leaves the box) and agree with
-the reference to float rounding (tests). Tables are built in chunks of nodes, in float64, so peak host memory
-stays near the size of the tables themselves; :func:`estimate_bytes` predicts it before anything is allocated.
+Every kernel applies :data:`hjverify.solver.SUCCESSOR_RULE` identically (a fixed value where the successor leaves
+the box) and agrees with the reference to float rounding (tests). Tables are built in chunks of nodes, in
+float64, so peak host memory stays near the size of the tables themselves; :meth:`Operator.estimate_bytes`
+predicts the memory before anything is allocated.
 """
 
 from __future__ import annotations
 
-import itertools
+import contextlib
+from collections.abc import Iterable
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from .bellman import safety_backup
+from .errors import InputError
 from .grid import Grid
-from .interpolation import stencil
+from .interpolation import corner_weight, corners, stencil
 
 CHUNK = 1 << 18  # nodes per chunk when building tables
 
 
+def x64_context(dtype: str):
+    """Context in which JAX computes in float64 when ``dtype`` is ``"float64"`` (a no-op otherwise)."""
+    if dtype != "float64":
+        return contextlib.nullcontext()
+    import jax
+
+    return jax.enable_x64(True)
+
+
 def _chunk_states(grid: Grid, start: int, stop: int) -> np.ndarray:
+    """Nodes ``start..stop`` (flat order), with exactly the coordinates of ``grid.axes``."""
     idx = np.unravel_index(np.arange(start, stop), grid.shape)
-    lo, h = np.asarray(grid.low), grid.spacing
-    return np.stack([lo[k] + idx[k] * h[k] for k in range(grid.ndim)], axis=-1)
+    axes = grid.axes
+    return np.stack([axes[k][idx[k]] for k in range(grid.ndim)], axis=-1)
 
 
 def _strides(shape) -> np.ndarray:
@@ -42,6 +59,7 @@ def _strides(shape) -> np.ndarray:
 
 
 def node_margin(system, grid: Grid) -> np.ndarray:
+    """The margin ``g`` at every node, flat ``[N]`` float64, computed chunk by chunk."""
     out = np.empty(grid.size)
     for s in range(0, grid.size, CHUNK):
         e = min(grid.size, s + CHUNK)
@@ -49,172 +67,121 @@ def node_margin(system, grid: Grid) -> np.ndarray:
     return out
 
 
-def build_tables(system, grid: Grid, dtype: str, kind: str) -> dict:
-    """Per-action successor tables for ``kind`` ("gather", "fused", "weights" or "separable"), as numpy arrays."""
-    if kind == "fused":
-        kind = "gather"
-    A, N, d = system.n_actions, grid.size, grid.ndim
+class Successors(NamedTuple):
+    """What every kernel knows about the successors of the nodes (host arrays, flat node order)."""
+
+    interp: np.ndarray  #: [A, N] bool: the successor lies in the closed grid box (it is interpolated)
+    fixed: np.ndarray  #: [A, N]: the value used where it does not (SUCCESSOR_RULE)
+    g: np.ndarray  #: [N] float64: margin of the nodes
+    exit_value: float  #: value of a successor that leaves the box without having failed
+    box_exit: np.ndarray  #: [N] bool: some successor leaves the box with g ≥ 0
+
+
+def scan_successors(system, grid: Grid, dtype: str, visit=None) -> Successors:
+    """One pass over the nodes and actions in chunks. ``visit(a, start, stop, lower, frac)`` (optional) sees the
+    interpolation stencil of every chunk, so a kernel can fill its own tables in the same pass."""
+    A, N = system.n_actions, grid.size
     g = node_margin(system, grid)
     exit_value = -float(np.max(np.abs(g)))
-    strides = _strides(grid.shape)
-    corners = list(itertools.product((0, 1), repeat=d))
-    offsets = np.array([int(np.dot(c, strides)) for c in corners])
-    t = {
-        "interp": np.empty((A, N), bool),
-        "fixed": np.empty((A, N), dtype),
-        "box_exit": np.zeros(N, bool),
-        "g": g.astype(dtype),
-    }
-    if kind == "gather":
-        t["base"] = np.empty((A, N), np.int32)
-        t["frac"] = np.empty((A, d, N), dtype)
-    elif kind == "weights":
-        t["idx"] = np.empty((A, len(corners), N), np.int32)
-        t["w"] = np.empty((A, len(corners), N), dtype)
+    interp = np.empty((A, N), bool)
+    fixed = np.empty((A, N), dtype)
+    box_exit = np.zeros(N, bool)
     for s in range(0, N, CHUNK):
         e = min(N, s + CHUNK)
-        st = _chunk_states(grid, s, e)
+        states = _chunk_states(grid, s, e)
         for a in range(A):
-            nxt = np.asarray(system.step(st, a, xp=np), dtype=np.float64)
+            nxt = np.asarray(system.step(states, a, xp=np), dtype=np.float64)
             lower, frac, inside = stencil(grid, nxt)
             gn = np.asarray(system.margin(nxt, xp=np))
-            t["interp"][a, s:e] = inside
-            t["fixed"][a, s:e] = np.where(gn < 0, gn, exit_value)
-            t["box_exit"][s:e] |= ~inside & (gn >= 0)
-            base = np.clip((lower * strides).sum(-1), 0, N - 1 - offsets.max())
-            if kind == "gather":
-                t["base"][a, s:e] = base
-                t["frac"][a, :, s:e] = frac.T
-            elif kind == "weights":
-                for ci, c in enumerate(corners):
-                    w = np.ones(e - s)
-                    for k, bit in enumerate(c):
-                        w = w * (frac[:, k] if bit else 1.0 - frac[:, k])
-                    t["idx"][a, ci, s:e] = base + offsets[ci]
-                    t["w"][a, ci, s:e] = w
-    t["exit_value"] = exit_value
-    if kind == "separable":
-        t.update(_separable_tables(system, grid, dtype))
-    return t
-
-
-def estimate_bytes(system, grid: Grid, dtype: str, kind: str, transient: bool = True) -> int:
-    """Bytes the tables and the iteration need (device arrays, plus the build's transient host memory)."""
-    A, N, d = system.n_actions, grid.size, grid.ndim
-    b = np.dtype(dtype).itemsize
-    per_node = A * (1 + b) + b + 1 + 4 * b  # interp, fixed, g, box_exit, v / v_new / residual work
-    if kind in ("gather", "fused"):
-        per_node += A * (4 + d * b)
-    elif kind == "weights":
-        per_node += A * (2**d) * (4 + b)
-    elif kind == "separable":
-        per_node += 3 * A * b  # intermediates of one action
-    extra = CHUNK * (d * 8 * 6 + 64) if transient else 0
-    return int(N * per_node + extra)
+            interp[a, s:e] = inside
+            fixed[a, s:e] = np.where(gn < 0, gn, exit_value)
+            box_exit[s:e] |= ~inside & (gn >= 0)
+            if visit is not None:
+                visit(a, s, e, lower, frac)
+    return Successors(interp, fixed, g, exit_value, box_exit)
 
 
 # ---------------------------------------------------------------------------------------------------------
-# CartPole's separable structure
+# Small pieces every kernel uses
 
 
-def _separable_tables(system, grid: Grid, dtype: str) -> dict:
-    if grid.ndim != 4:
-        raise ValueError("the separable kernel needs a 4-D CartPole-like system")
-    nx, nv, nt, nw = grid.shape
-    ax = grid.axes
-    h = grid.spacing
-    A = system.n_actions
-    # (θ, θ̇) plane successors and the ẋ increment, from the system's own step at x = ẋ = 0
-    T, W = np.meshgrid(ax[2], ax[3], indexing="ij")
-    plane = np.stack([np.zeros_like(T), np.zeros_like(T), T, W], axis=-1).reshape(-1, 4)
-    out = {"p_idx": [], "p_w": [], "v_lo": [], "v_f": []}
-    rng = np.random.default_rng(0)
-    probe = rng.uniform(np.array(grid.low), np.array(grid.high), size=(512, 4))
-    for a in range(A):
-        nxt = np.asarray(system.step(plane, a, xp=np))
-        # structure check: step(s) == (x + τẋ, ẋ + Δẋ(θ,θ̇), θ'(θ,θ̇), θ̇'(θ,θ̇))
-        full = np.asarray(system.step(probe, a, xp=np))
-        pz = probe.copy()
-        pz[:, :2] = 0.0
-        part = np.asarray(system.step(pz, a, xp=np))
-        tau_x = (np.asarray(system.step(np.array([[0.0, 1.0, 0.0, 0.0]]), a)) - np.asarray(
-            system.step(np.array([[0.0, 0.0, 0.0, 0.0]]), a)))[0, 0]
-        pred = np.stack([probe[:, 0] + tau_x * probe[:, 1], probe[:, 1] + part[:, 1], part[:, 2], part[:, 3]], -1)
-        if not np.allclose(full, pred, rtol=0, atol=1e-9):
-            raise ValueError(f"{system.name} does not have the separable CartPole structure; use kernel 'weights'")
-        # θ-θ̇ stencil (2-D), 4 corners
-        sub = Grid(grid.low[2:], grid.high[2:], grid.shape[2:])
-        lower, frac, _ = stencil(sub, nxt[:, 2:])
-        base = lower[:, 0] * nw + lower[:, 1]
-        idx, w = [], []
-        for c0, c1 in itertools.product((0, 1), repeat=2):
-            idx.append(base + c0 * nw + c1)
-            w.append((frac[:, 0] if c0 else 1 - frac[:, 0]) * (frac[:, 1] if c1 else 1 - frac[:, 1]))
-        out["p_idx"].append(np.stack(idx).astype(np.int32))
-        out["p_w"].append(np.stack(w).astype(dtype))
-        # ẋ shift by Δẋ(θ,θ̇)/dẋ cells, per plane point, for every ẋ node
-        dv = nxt[:, 1] / h[1]  # [P]
-        u = np.arange(nv)[:, None] + dv[None, :]  # [nv, P] continuous ẋ index of the successor
-        lo = np.clip(np.floor(u), 0, nv - 2)
-        out["v_lo"].append(lo.astype(np.int64))
-        out["v_f"].append(np.clip(u - lo, 0, 1))
-        out.setdefault("tau_x", tau_x)
-    # x shift by τẋ/dx cells, per ẋ node, for every x node (same for every action)
-    dx = out["tau_x"] * ax[1] / h[0]  # [nv]
-    u = np.arange(nx)[:, None] + dx[None, :]  # [nx, nv]
-    xlo = np.clip(np.floor(u), 0, nx - 2).astype(np.int64)
-    xf = np.clip(u - xlo, 0, 1)
-    # A 2-point interpolation at index lo(l) + {0, 1} with weights (1-f, f) is written as a sum of static
-    # shifts: out[l] = sum_m c_m[l] * in[l + m], with c_m = (1-f)[lo-l == m] + f[lo+1-l == m]. Static shifts
-    # are dense, fusable streaming operations; general gathers are not (on CPU they cost ~6x a copy).
-    v_lo, v_f = np.stack(out["v_lo"]), np.stack(out["v_f"])  # [A, nv, P]
-    v_sh, v_c = _shift_coefficients(v_lo - np.arange(nv)[None, :, None], v_f)
-    x_sh, x_c = _shift_coefficients(xlo - np.arange(nx)[:, None], xf)
-    return {
-        "p_idx": np.stack(out["p_idx"]),  # [A, 4, P]
-        "p_w": np.stack(out["p_w"]),  # [A, 4, P]
-        "v_shifts": v_sh,  # static ints
-        "v_c": np.ascontiguousarray(v_c.transpose(0, 1, 3, 2)[:, :, :, None, :]).astype(dtype),  # [K, A, P, 1, nv]
-        "x_shifts": x_sh,
-        "x_c": x_c[:, None, :, :].astype(dtype),  # [Kx, 1, nx, nv]
-    }
+def _sweep_result(v, vn):
+    """What one sweep reports: the new values, the sup-norm change and whether the safe set is unchanged."""
+    import jax.numpy as jnp
+
+    return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
 
 
-def _shift_coefficients(m_lo: np.ndarray, f: np.ndarray):
-    shifts = list(range(int(m_lo.min()), int(m_lo.max()) + 2))
-    coef = np.stack([(1 - f) * (m_lo == m) + f * (m_lo + 1 == m) for m in shifts])
-    keep = [i for i in range(len(shifts)) if np.any(coef[i] != 0)]
-    return tuple(shifts[i] for i in keep), coef[keep]
+def _best(values: Iterable):
+    """Running maximum over the actions' values (no ``[A, N]`` stack is materialised)."""
+    import jax.numpy as jnp
+
+    best = None
+    for val in values:
+        best = val if best is None else jnp.maximum(best, val)
+    return best
+
+
+def _interp_gather(v, base, frac, strides):
+    """Multilinear interpolation of flat ``v`` at cells ``base`` (flat lower corners) with fractions ``frac``
+    ``[d, M]``: the ``2^d`` corners gathered one by one, weighted by products of per-axis fractions."""
+    import jax.numpy as jnp
+
+    acc = None
+    for c in corners(len(strides)):
+        term = corner_weight(frac, c) * jnp.take(v, base + int(np.dot(c, strides)), mode="clip")
+        acc = term if acc is None else acc + term
+    return acc
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Operators (JAX)
+# The operators
 
 
 class Operator:
-    """T_γ on one grid as pure JAX functions of ``(tables, v)``; ``v`` is the flat value vector [N]."""
+    """T_γ on one grid as JAX functions of ``(tables, v)``; ``v`` is the flat value vector in the kernel's
+    internal layout. Subclasses set :attr:`name`, build their :attr:`tables` (a NamedTuple of arrays whose last
+    axis is the node axis) and implement :meth:`raw_next`."""
 
-    kind = "?"
-    DEVICE_KEYS: tuple[str, ...] = ()
+    name: ClassVar[str] = "?"
+    shardable: ClassVar[bool] = False  #: supports ``devices > 1``
+    gauss_seidel: ClassVar[bool] = False  #: supports ``ordering="gauss-seidel"``
+    #: bytes of kernel-specific tables per node and action, as a function of (state dim, dtype itemsize)
+    _table_bytes: ClassVar = staticmethod(lambda d, b: 0)
+    #: bytes of intermediates per node and action while a sweep runs
+    _work_bytes: ClassVar = staticmethod(lambda d, b: 0)
 
-    def __init__(self, system, grid: Grid, gamma: float, dtype: str = "float32", host_tables=None):
-        import jax.numpy as jnp
-
-        self.system, self.grid, self.gamma, self.dtype = system, grid, float(gamma), dtype
-        t = host_tables if host_tables is not None else build_tables(system, grid, dtype, self.kind)
-        self.host = t
-        self.exit_value = t["exit_value"]
-        self.box_exit = t["box_exit"]
-        self.g_np = t["g"].astype(np.float64)
-        self._tables = {k: jnp.asarray(t[k]) for k in ("interp", "fixed", "g", *self.DEVICE_KEYS)}
-
-    @property
-    def tables(self) -> dict:
-        return self._tables
-
-    # Layout: kernels may keep the values in a permuted ("internal") order while iterating.
     pad = 0  #: nodes appended so that the node axis divides evenly across devices
 
+    def __init__(self, system, grid: Grid, gamma: float, dtype: str = "float32"):
+        import jax
+        import jax.numpy as jnp
+
+        self.check_applicable(system, grid)
+        self.system, self.grid, self.gamma = system, grid, float(gamma)
+        succ, tables = self._build(system, grid, dtype)
+        self.box_exit = succ.box_exit  #: [N] bool, for the solver's box diagnostics
+        self.tables = jax.tree.map(jnp.asarray, tables)
+
+    # -- construction ---------------------------------------------------------------------------------------
+    @classmethod
+    def check_applicable(cls, system, grid: Grid) -> None:
+        """Raise :class:`InputError` if this kernel cannot run ``system`` on ``grid``."""
+
+    def _build(self, system, grid: Grid, dtype: str):
+        raise NotImplementedError
+
+    @classmethod
+    def estimate_bytes(cls, system, grid: Grid, dtype: str, transient: bool = True) -> int:
+        """Bytes the tables and the iteration need (device arrays, plus the build's transient host memory)."""
+        A, N, d = system.n_actions, grid.size, grid.ndim
+        b = np.dtype(dtype).itemsize
+        per_node = A * (1 + b) + b + 1 + 4 * b  # interp, fixed, g, box_exit, v / v_new / residual work
+        per_node += A * (cls._table_bytes(d, b) + cls._work_bytes(d, b))
+        extra = CHUNK * (d * 8 * 6 + 64) if transient else 0
+        return int(N * per_node + extra)
+
+    # -- layout ---------------------------------------------------------------------------------------------
     def to_internal(self, v):
         import jax.numpy as jnp
 
@@ -225,6 +192,10 @@ class Operator:
 
     def to_natural(self, v):
         return v[: self.grid.size] if self.pad else v
+
+    def initial(self):
+        """``V_0 = g`` in the internal layout."""
+        return self.tables.g
 
     def shard(self, n_devices: int):
         """Spread the per-node tables (the bulk of the memory) over ``n_devices`` JAX devices.
@@ -237,85 +208,97 @@ class Operator:
         from jax.sharding import Mesh, NamedSharding
         from jax.sharding import PartitionSpec as P
 
+        if not self.shardable:
+            raise InputError(f"kernel {self.name!r} cannot be sharded; use kernel 'gather'", param="kernel")
         devs = jax.devices()[:n_devices]
         if len(devs) < n_devices:
-            raise ValueError(f"asked to shard over {n_devices} devices but JAX sees {len(jax.devices())}")
+            raise InputError(f"asked to shard over {n_devices} devices but JAX sees {len(jax.devices())}",
+                             param="devices")
         mesh = Mesh(np.array(devs), ("nodes",))
-        N = self.grid.size
-        self.pad = (-N) % n_devices
+        self.pad = (-self.grid.size) % n_devices
         self._vec_sharding = NamedSharding(mesh, P("nodes"))
         self._put = jax.device_put
-        out = {}
-        for k, a in self._tables.items():
+
+        def place(a):
             axis = a.ndim - 1  # the node axis is last in every table
             if self.pad:
-                fill = 0
                 widths = [(0, 0)] * a.ndim
                 widths[axis] = (0, self.pad)
-                a = jnp.pad(a, widths, constant_values=fill)
-            spec = P(*([None] * axis), "nodes")
-            out[k] = jax.device_put(a, NamedSharding(mesh, spec))
-        self._tables = out
-        self.devices = devs
+                a = jnp.pad(a, widths, constant_values=0)
+            return jax.device_put(a, NamedSharding(mesh, P(*([None] * axis), "nodes")))
+
+        self.tables = jax.tree.map(place, self.tables)
         return self
 
-    def make_step(self):
-        """A function ``v -> (T v, ‖T v − v‖∞, sign pattern unchanged)`` in the internal layout (jitted)."""
-        import jax
-        import jax.numpy as jnp
-
-        def step(t, v):
-            vn = self.apply(v, t)
-            return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
-
-        f = jax.jit(step)
-        return lambda v: f(self._tables, v)
-
-    def _raw_next(self, v, t):
+    # -- the operator ---------------------------------------------------------------------------------------
+    def raw_next(self, v, t, a: int):
+        """Interpolated ``V(f(s, a))`` at every node (ignoring the successor rule), internal layout."""
         raise NotImplementedError
 
-    def next_values(self, v, tables=None):
+    def next_value(self, v, t, a: int):
+        """``V(f(s, a))`` with the successor rule applied."""
         import jax.numpy as jnp
 
-        t = tables if tables is not None else self._tables
-        return jnp.where(t["interp"], self._raw_next(v, t), t["fixed"])
+        return jnp.where(t.interp[a], self.raw_next(v, t, a), t.fixed[a])
 
-    def q_values(self, v, tables=None):
-        t = tables if tables is not None else self._tables
-        return safety_backup(t["g"][None, :], self.next_values(v, t), self.gamma)
+    def next_values(self, v, t=None):
+        """``V(f(s, a))`` for every action, ``[A, N]``."""
+        import jax.numpy as jnp
 
-    def apply(self, v, tables=None):
-        t = tables if tables is not None else self._tables
-        return safety_backup(t["g"], self.next_values(v, t).max(axis=0), self.gamma)
+        t = self.tables if t is None else t
+        return jnp.stack([self.next_value(v, t, a) for a in range(self.system.n_actions)])
+
+    def q_values(self, v, t=None):
+        """``Q(s, a) = (1 − γ)·g + γ·min{g, V(f(s, a))}``, ``[A, N]``."""
+        t = self.tables if t is None else t
+        return safety_backup(t.g[None, :], self.next_values(v, t), self.gamma)
+
+    def apply(self, v, t=None):
+        """``T v``: the per-action values stacked, then maximised (the straightforward form)."""
+        t = self.tables if t is None else t
+        return safety_backup(t.g, self.next_values(v, t).max(axis=0), self.gamma)
+
+    def make_step(self):
+        """A function ``v -> (T v, ‖T v − v‖∞, safe set unchanged)`` in the internal layout (jitted)."""
+        import jax
+
+        f = jax.jit(lambda t, v: _sweep_result(v, self.apply(v, t)))
+        return lambda v: f(self.tables, v)
+
+    def make_gauss_seidel_step(self):
+        raise InputError(f"kernel {self.name!r} has no Gauss–Seidel sweep; use kernel 'gather'", param="kernel")
 
 
-def _interp_gather(v, base, frac, strides):
-    """Multilinear interpolation of flat ``v`` at cells ``base`` (flat lower corners) with fractions ``frac``
-    ``[d, M]``: the 2^d corners gathered one by one, weighted by products of per-axis fractions."""
-    import jax.numpy as jnp
-
-    acc = None
-    for c in itertools.product((0, 1), repeat=len(strides)):
-        off = int(np.dot(c, strides))
-        w = None
-        for k, bit in enumerate(c):
-            wk = frac[k] if bit else 1.0 - frac[k]
-            w = wk if w is None else w * wk
-        term = w * jnp.take(v, base + off, mode="clip")
-        acc = term if acc is None else acc + term
-    return acc
+class GatherTables(NamedTuple):
+    interp: object  #: [A, N] bool
+    fixed: object  #: [A, N]
+    g: object  #: [N]
+    base: object  #: [A, N] int32, flat index of the successor cell's lower corner
+    frac: object  #: [A, d, N], position of the successor inside its cell
 
 
 class GatherOperator(Operator):
-    kind = "gather"
-    DEVICE_KEYS = ("base", "frac")
+    name = "gather"
+    shardable = True
+    gauss_seidel = True
+    _table_bytes = staticmethod(lambda d, b: 4 + d * b)
 
-    def _raw_next(self, v, t):
-        import jax.numpy as jnp
+    def _build(self, system, grid, dtype):
+        A, N, d = system.n_actions, grid.size, grid.ndim
+        strides = _strides(grid.shape)
+        top = N - 1 - int(strides.sum())  # largest lower-corner index whose cell lies inside
+        base = np.empty((A, N), np.int32)
+        frac_t = np.empty((A, d, N), dtype)
 
-        strides = _strides(self.grid.shape)
-        return jnp.stack([_interp_gather(v, t["base"][a], t["frac"][a], strides) for a in range(t["base"].shape[0])])
+        def visit(a, s, e, lower, frac):
+            base[a, s:e] = np.clip((lower * strides).sum(-1), 0, top)
+            frac_t[a, :, s:e] = frac.T
 
+        succ = scan_successors(system, grid, dtype, visit)
+        return succ, GatherTables(succ.interp, succ.fixed, succ.g.astype(dtype), base, frac_t)
+
+    def raw_next(self, v, t, a):
+        return _interp_gather(v, t.base[a], t.frac[a], _strides(self.grid.shape))
 
     def make_gauss_seidel_step(self):
         """One in-place (block Gauss–Seidel) sweep: the nodes are updated one first-axis slice at a time, each
@@ -329,74 +312,89 @@ class GatherOperator(Operator):
 
         n_blocks = self.grid.shape[0]
         size = self.grid.size // n_blocks
-        gamma = self.gamma
         strides = _strides(self.grid.shape)
 
         def block_update(t, v, b):
-            start = b * size
-            sl = lambda a, axis=-1: jax.lax.dynamic_slice_in_dim(a, start, size, axis=axis)  # noqa: E731
-            base, frac = sl(t["base"]), sl(t["frac"])
-            interp, fixed, g = sl(t["interp"]), sl(t["fixed"]), sl(t["g"])
-            best = None
-            for a in range(base.shape[0]):
-                val = jnp.where(interp[a], _interp_gather(v, base[a], frac[a], strides), fixed[a])
-                best = val if best is None else jnp.maximum(best, val)
-            return jax.lax.dynamic_update_slice_in_dim(v, safety_backup(g, best, gamma), start, axis=0)
+            block = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, b * size, size, axis=-1), t)
+            best = _best(
+                jnp.where(block.interp[a], _interp_gather(v, block.base[a], block.frac[a], strides), block.fixed[a])
+                for a in range(self.system.n_actions)
+            )
+            return jax.lax.dynamic_update_slice_in_dim(v, safety_backup(block.g, best, self.gamma), b * size, axis=0)
 
         @jax.jit
         def sweep(t, v, forward):
             def body(i, w):
-                b = jnp.where(forward, i, n_blocks - 1 - i)
-                return block_update(t, w, b)
+                return block_update(t, w, jnp.where(forward, i, n_blocks - 1 - i))
 
-            vn = jax.lax.fori_loop(0, n_blocks, body, v)
-            return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
+            return _sweep_result(v, jax.lax.fori_loop(0, n_blocks, body, v))
 
-        state = {"k": 0}
+        count = {"k": 0}
 
         def step(v):
-            state["k"] += 1
-            return sweep(self._tables, v, state["k"] % 2 == 1)
+            count["k"] += 1
+            return sweep(self.tables, v, count["k"] % 2 == 1)
 
         return step
 
 
 class FusedGatherOperator(GatherOperator):
-    """The general fast path: the gather's tables, but one pass per action that folds the successor rule and
-    the max over actions into the interpolation (no ``[A, N]`` intermediate is materialised)."""
+    """The general fast path: the gather's tables, with the successor rule and the max over actions folded into
+    one pass per action (no ``[A, N]`` intermediate is materialised)."""
 
-    kind = "fused"
+    name = "fused"
+    gauss_seidel = False
 
-    def make_step(self):
-        import jax
-        import jax.numpy as jnp
+    def apply(self, v, t=None):
+        t = self.tables if t is None else t
+        return safety_backup(t.g, _best(self.next_value(v, t, a) for a in range(self.system.n_actions)), self.gamma)
 
-        strides = _strides(self.grid.shape)
-        gamma = self.gamma
 
-        def step(t, v):
-            best = None
-            for a in range(t["base"].shape[0]):
-                acc = _interp_gather(v, t["base"][a], t["frac"][a], strides)
-                val = jnp.where(t["interp"][a], acc, t["fixed"][a])
-                best = val if best is None else jnp.maximum(best, val)
-            vn = safety_backup(t["g"], best, gamma)
-            return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
-
-        f = jax.jit(step)
-        return lambda v: f(self._tables, v)
+class WeightsTables(NamedTuple):
+    interp: object  #: [A, N] bool
+    fixed: object  #: [A, N]
+    g: object  #: [N]
+    idx: object  #: [A, 2^d, N] int32, flat index of every corner
+    w: object  #: [A, 2^d, N], tensor-product weight of every corner
 
 
 class WeightsOperator(Operator):
-    kind = "weights"
-    DEVICE_KEYS = ("idx", "w")
+    name = "weights"
+    _table_bytes = staticmethod(lambda d, b: (2**d) * (4 + b))
 
-    def _raw_next(self, v, t):
+    def _build(self, system, grid, dtype):
+        A, N, d = system.n_actions, grid.size, grid.ndim
+        strides = _strides(grid.shape)
+        cs = corners(d)
+        offsets = np.array([int(np.dot(c, strides)) for c in cs])
+        top = N - 1 - int(offsets.max())
+        idx = np.empty((A, len(cs), N), np.int32)
+        w = np.empty((A, len(cs), N), dtype)
+
+        def visit(a, s, e, lower, frac):
+            base = np.clip((lower * strides).sum(-1), 0, top)
+            for ci, c in enumerate(cs):
+                idx[a, ci, s:e] = base + offsets[ci]
+                w[a, ci, s:e] = corner_weight(frac.T, c)
+
+        succ = scan_successors(system, grid, dtype, visit)
+        return succ, WeightsTables(succ.interp, succ.fixed, succ.g.astype(dtype), idx, w)
+
+    def raw_next(self, v, t, a):
         import jax.numpy as jnp
 
-        A, C, N = t["idx"].shape
-        vals = jnp.take(v, t["idx"].reshape(-1), mode="clip").reshape(A, C, N)
-        return jnp.sum(t["w"] * vals, axis=1)
+        C, N = t.idx.shape[1:]
+        return jnp.sum(t.w[a] * jnp.take(v, t.idx[a].reshape(-1), mode="clip").reshape(C, N), axis=0)
+
+
+class SeparableTables(NamedTuple):
+    interp: object  #: [A, N] bool, internal layout
+    fixed: object  #: [A, N], internal layout
+    g: object  #: [N], internal layout
+    p_idx: object  #: [A, 4, P] int32: (θ, θ̇)-plane stencil, flat plane indices of the 4 corners
+    p_w: object  #: [A, 4, P]: their weights
+    v_c: object  #: [K, A, P, 1, nv]: coefficient of each static ẋ shift
+    x_c: object  #: [Kx, 1, nx, nv]: coefficient of each static x shift
 
 
 class SeparableOperator(Operator):
@@ -405,20 +403,39 @@ class SeparableOperator(Operator):
     fused into one computation XLA re-computes the plane gathers inside every shifted read (measured 20x
     slower)."""
 
-    kind = "separable"
-    DEVICE_KEYS = ("p_idx", "p_w", "v_c", "x_c")
+    name = "separable"
+    _work_bytes = staticmethod(lambda d, b: 3 * b)  # intermediates of one action
 
-    def __init__(self, system, grid, gamma, dtype="float32", host_tables=None):
-        t = host_tables if host_tables is not None else build_tables(system, grid, dtype, self.kind)
+    @classmethod
+    def check_applicable(cls, system, grid):
+        if grid.ndim != 4:
+            raise InputError(f"kernel 'separable' needs a 4-D CartPole-like system, {system.name} has {grid.ndim} "
+                             "axes; use kernel 'fused'", param="kernel")
+        probe = np.random.default_rng(0).uniform(np.array(grid.low), np.array(grid.high), size=(512, 4))
+        for a in range(system.n_actions):
+            full = np.asarray(system.step(probe, a, xp=np))
+            pz = probe.copy()
+            pz[:, :2] = 0.0
+            part = np.asarray(system.step(pz, a, xp=np))
+            tau_x = _tau_x(system, a)
+            pred = np.stack([probe[:, 0] + tau_x * probe[:, 1], probe[:, 1] + part[:, 1], part[:, 2], part[:, 3]], -1)
+            if not np.allclose(full, pred, rtol=0, atol=1e-9):
+                raise InputError(f"{system.name} does not have the separable CartPole structure; use kernel 'fused'",
+                                 param="kernel")
+
+    def _build(self, system, grid, dtype):
+        succ = scan_successors(system, grid, dtype)
         nx, nv, nt, nw = grid.shape
-        for k in ("interp", "fixed"):
-            t[k] = t[k].reshape(-1, nx, nv, nt, nw).transpose(0, 3, 4, 1, 2).reshape(t[k].shape[0], -1)
-        t["g_natural"] = t["g"]
-        t["g"] = t["g"].reshape(nx, nv, nt, nw).transpose(2, 3, 0, 1).reshape(-1)
-        super().__init__(system, grid, gamma, dtype, t)
-        self.g_np = t["g_natural"].astype(np.float64)
-        self.v_shifts = t["v_shifts"]
-        self.x_shifts = t["x_shifts"]
+
+        def internal(a):  # [..., N] in the natural (x, ẋ, θ, θ̇) order -> [..., N] in the (θ, θ̇, x, ẋ) order
+            lead = a.shape[:-1]
+            k = len(lead)
+            perm = (*range(k), k + 2, k + 3, k, k + 1)
+            return a.reshape(*lead, nx, nv, nt, nw).transpose(perm).reshape(*lead, -1)
+
+        planes, self.v_shifts, self.x_shifts = _separable_tables(system, grid, dtype)
+        tables = SeparableTables(internal(succ.interp), internal(succ.fixed), internal(succ.g.astype(dtype)), *planes)
+        return succ, tables
 
     def to_internal(self, v):
         nx, nv, nt, nw = self.grid.shape
@@ -428,24 +445,20 @@ class SeparableOperator(Operator):
         nx, nv, nt, nw = self.grid.shape
         return v.reshape(nt, nw, nx, nv).transpose(2, 3, 0, 1).reshape(-1)
 
-    # -- stages ----------------------------------------------------------------------------------------
+    # -- stages ---------------------------------------------------------------------------------------------
     def _plane(self, t, v, a):
         nx, nv, nt, nw = self.grid.shape
         V = v.reshape(nt * nw, nx, nv)
-        return sum(t["p_w"][a, c][:, None, None] * V[t["p_idx"][a, c]] for c in range(4))
+        return sum(t.p_w[a, c][:, None, None] * V[t.p_idx[a, c]] for c in range(4))
 
     def _vshift(self, t, A, a):
-        return sum(t["v_c"][i, a] * S for i, S in enumerate(_shifted(A, self.v_shifts, 2)))
+        return sum(t.v_c[i, a] * S for i, S in enumerate(_shifted(A, self.v_shifts, 2)))
 
     def _xshift(self, t, B):
-        return sum(t["x_c"][i] * S for i, S in enumerate(_shifted(B, self.x_shifts, 1)))
+        return sum(t.x_c[i] * S for i, S in enumerate(_shifted(B, self.x_shifts, 1)))
 
-    def _raw_next(self, v, t):
-        import jax.numpy as jnp
-
-        return jnp.stack(
-            [self._xshift(t, self._vshift(t, self._plane(t, v, a), a)).reshape(-1) for a in range(t["p_idx"].shape[0])]
-        )
+    def raw_next(self, v, t, a):
+        return self._xshift(t, self._vshift(t, self._plane(t, v, a), a)).reshape(-1)
 
     def make_step(self):
         import jax
@@ -453,27 +466,76 @@ class SeparableOperator(Operator):
 
         plane = jax.jit(self._plane, static_argnums=2)
         vshift = jax.jit(self._vshift, static_argnums=2)
-        gamma = self.gamma
 
         def _x_combine(t, B, best, a):
-            val = jnp.where(t["interp"][a], self._xshift(t, B).reshape(-1), t["fixed"][a])
+            val = jnp.where(t.interp[a], self._xshift(t, B).reshape(-1), t.fixed[a])
             return val if best is None else jnp.maximum(best, val)
 
         x_combine = jax.jit(_x_combine, static_argnums=3)
-
-        @jax.jit
-        def finish(t, v, best):
-            vn = safety_backup(t["g"], best, gamma)
-            return vn, jnp.max(jnp.abs(vn - v)), jnp.all((vn > 0) == (v > 0))
+        finish = jax.jit(lambda t, v, best: _sweep_result(v, safety_backup(t.g, best, self.gamma)))
 
         def step(v):
-            t = self._tables
+            t = self.tables
             best = None
-            for a in range(t["p_idx"].shape[0]):
+            for a in range(self.system.n_actions):
                 best = x_combine(t, vshift(t, plane(t, v, a), a), best, a)
             return finish(t, v, best)
 
         return step
+
+
+def _tau_x(system, a: int) -> float:
+    """The coefficient of ẋ in x' (τ for CartPole), read off the system's own step."""
+    one = np.asarray(system.step(np.array([[0.0, 1.0, 0.0, 0.0]]), a, xp=np))
+    zero = np.asarray(system.step(np.array([[0.0, 0.0, 0.0, 0.0]]), a, xp=np))
+    return float((one - zero)[0, 0])
+
+
+def _separable_tables(system, grid: Grid, dtype: str):
+    """``((p_idx, p_w, v_c, x_c), v_shifts, x_shifts)`` of the factorised stencil."""
+    nx, nv, nt, nw = grid.shape
+    ax = grid.axes
+    h = grid.spacing
+    # (θ, θ̇) plane successors and the ẋ increment, from the system's own step at x = ẋ = 0
+    T, W = np.meshgrid(ax[2], ax[3], indexing="ij")
+    plane = np.stack([np.zeros_like(T), np.zeros_like(T), T, W], axis=-1).reshape(-1, 4)
+    sub = Grid(grid.low[2:], grid.high[2:], grid.shape[2:])
+    p_idx, p_w, v_lo, v_f = [], [], [], []
+    for a in range(system.n_actions):
+        nxt = np.asarray(system.step(plane, a, xp=np))
+        lower, frac, _ = stencil(sub, nxt[:, 2:])  # θ-θ̇ stencil (2-D), 4 corners
+        base = lower[:, 0] * nw + lower[:, 1]
+        cs = corners(2)
+        p_idx.append(np.stack([base + c0 * nw + c1 for c0, c1 in cs]).astype(np.int32))
+        p_w.append(np.stack([corner_weight(frac.T, c) for c in cs]).astype(dtype))
+        # ẋ shift by Δẋ(θ,θ̇)/dẋ cells, per plane point, for every ẋ node
+        u = np.arange(nv)[:, None] + (nxt[:, 1] / h[1])[None, :]  # [nv, P] continuous ẋ index of the successor
+        lo = np.clip(np.floor(u), 0, nv - 2)
+        v_lo.append(lo.astype(np.int64))
+        v_f.append(np.clip(u - lo, 0, 1))
+    # x shift by τẋ/dx cells, per ẋ node, for every x node (the same for every action)
+    u = np.arange(nx)[:, None] + (_tau_x(system, 0) * ax[1] / h[0])[None, :]  # [nx, nv]
+    xlo = np.clip(np.floor(u), 0, nx - 2).astype(np.int64)
+    xf = np.clip(u - xlo, 0, 1)
+    # A 2-point interpolation at index lo(l) + {0, 1} with weights (1-f, f) is written as a sum of static
+    # shifts: out[l] = sum_m c_m[l] * in[l + m], with c_m = (1-f)[lo-l == m] + f[lo+1-l == m]. Static shifts
+    # are dense, fusable streaming operations; general gathers are not (on CPU they cost ~6x a copy).
+    v_sh, v_c = _shift_coefficients(np.stack(v_lo) - np.arange(nv)[None, :, None], np.stack(v_f))
+    x_sh, x_c = _shift_coefficients(xlo - np.arange(nx)[:, None], xf)
+    tables = (
+        np.stack(p_idx),
+        np.stack(p_w),
+        np.ascontiguousarray(v_c.transpose(0, 1, 3, 2)[:, :, :, None, :]).astype(dtype),
+        x_c[:, None, :, :].astype(dtype),
+    )
+    return tables, v_sh, x_sh
+
+
+def _shift_coefficients(m_lo: np.ndarray, f: np.ndarray):
+    shifts = list(range(int(m_lo.min()), int(m_lo.max()) + 2))
+    coef = np.stack([(1 - f) * (m_lo == m) + f * (m_lo + 1 == m) for m in shifts])
+    keep = [i for i in range(len(shifts)) if np.any(coef[i] != 0)]
+    return tuple(shifts[i] for i in keep), coef[keep]
 
 
 def _shifted(X, shifts, axis):
@@ -493,21 +555,44 @@ def _shifted(X, shifts, axis):
     return [jax.lax.slice_in_dim(Xp, lo + m, lo + m + n, axis=axis) for m in shifts]
 
 
-KERNELS = {
-    "gather": GatherOperator,
-    "fused": FusedGatherOperator,
-    "weights": WeightsOperator,
-    "separable": SeparableOperator,
+# ---------------------------------------------------------------------------------------------------------
+# Registry
+
+#: Every sweep kernel by name. The reference is "gather"; ``System.preferred_kernel`` names the fast one.
+KERNELS: dict[str, type[Operator]] = {
+    k.name: k for k in (GatherOperator, FusedGatherOperator, WeightsOperator, SeparableOperator)
 }
 
 
-def default_kernel(system) -> str:
-    # "weights" is correct but measured slower than "gather" on CPU (its tables are 2^d times larger)
-    return "separable" if system.name == "cartpole" else "fused"
+def kernel_names() -> list[str]:
+    """Names accepted by ``SolverSettings.kernel`` besides ``"auto"``."""
+    return list(KERNELS)
 
 
-def make_operator(system, grid: Grid, gamma: float, dtype: str = "float32", kernel: str = "auto") -> Operator:
-    kind = default_kernel(system) if kernel == "auto" else kernel
-    if kind not in KERNELS:
-        raise ValueError(f"unknown kernel {kernel!r}; choose auto, {', '.join(KERNELS)}")
-    return KERNELS[kind](system, grid, gamma, dtype)
+def get_kernel(name: str) -> type[Operator]:
+    if name not in KERNELS:
+        raise InputError(f"unknown kernel {name!r}; choose auto or one of: {', '.join(KERNELS)}", param="kernel")
+    return KERNELS[name]
+
+
+def make_operator(system, grid: Grid, gamma: float, dtype: str = "float32", kernel: str = "gather") -> Operator:
+    """Build the operator of ``kernel`` (a registered name, or "auto" for the system's preferred one)."""
+    name = system.preferred_kernel if kernel == "auto" else kernel
+    return get_kernel(name)(system, grid, gamma, dtype)
+
+
+__all__ = [
+    "KERNELS",
+    "FusedGatherOperator",
+    "GatherOperator",
+    "Operator",
+    "SeparableOperator",
+    "Successors",
+    "WeightsOperator",
+    "get_kernel",
+    "kernel_names",
+    "make_operator",
+    "node_margin",
+    "scan_successors",
+    "x64_context",
+]

@@ -5,9 +5,9 @@ The operator (see :mod:`hjverify.bellman`)::
     (T_γ V)(s) = (1 − γ)·g(s) + γ·min{ g(s), max_a V(f(s, a)) }
 
 with ``V(f(s, a))`` the multilinear interpolant of the grid values at the successor, and
-:data:`SUCCESSOR_RULE` for successors outside the grid. For γ < 1, T_γ is a monotone γ-contraction in the sup norm; iteration
-starts from ``V_0 = g`` (so the iterates decrease monotonically to the fixed point) and stops when the
-a-posteriori bound ``γ/(1 − γ)·‖V_k − V_{k−1}‖∞`` (an upper bound on ‖V_k − V*‖∞) is at most ``tol``.
+:data:`SUCCESSOR_RULE` for successors outside the grid. For γ < 1, T_γ is a monotone γ-contraction in the sup
+norm; iteration starts from ``V_0 = g`` (so the iterates decrease monotonically to the fixed point) and stops
+when the a-posteriori bound ``γ/(1 − γ)·‖V_k − V_{k−1}‖∞`` (an upper bound on ‖V_k − V*‖∞) is at most ``tol``.
 
 For γ = 1 (``V = min{g, max_a V∘f}``, the undiscounted kernel) there is no contraction, and a small change
 per sweep says nothing about the distance to the fixed point (a doomed state's value can fall slowly for many
@@ -15,23 +15,28 @@ sweeps). Iteration from ``g`` is monotone decreasing; it stops at an exact float
 (``V_k == V_{k−1}``, status ``"converged"``) or when the safe set ``{V > 0}`` has not changed for
 ``sign_patience`` consecutive sweeps *and* the change is at most ``tol`` (status ``"sign_stable"``, the practical
 rule; the last change is reported). Both count as success.
+
+The path of one solve: :func:`solve` checks the problem, :func:`choose_kernel` picks the kernel (refusing an
+explicit choice the settings cannot use), :func:`check_memory` refuses a grid that cannot fit, ``_iterate`` runs
+the sweeps, :func:`_outcome` decides status and message, :func:`box_diagnostics` measures how much the grid box
+matters, and the result is a :class:`Solution`.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
 from .bellman import safety_backup
+from .errors import InputError, ResourceError
 from .grid import Grid
 from .interpolation import interpolate
-from .kernels import GatherOperator, estimate_bytes, make_operator
+from .kernels import KERNELS, GatherOperator, get_kernel, kernel_names, make_operator, x64_context
 from .systems import System
 
 #: The rule for successors the grid cannot interpolate, stored in every artifact.
@@ -42,60 +47,64 @@ SUCCESSOR_RULE = (
     "Fixed values do not depend on V, so monotonicity and contraction are kept"
 )
 
+
+def _setting(default, help: str, **meta):
+    """A settings field whose default, help text and (optional) choices live in one place."""
+    return field(default=default, metadata={"help": help, **meta})
+
+
 @dataclass(frozen=True)
 class SolverSettings:
-    """How to iterate. ``SolverSettings.with_accuracy("high")`` gives a preset."""
+    """How to iterate. The fields' metadata carries the help text the command line shows."""
 
-    gamma: float = 0.99  #: discount in (0, 1]; 1 is the undiscounted kernel
-    tol: float = 1e-4  #: γ<1: target a-posteriori error bound; γ=1: largest change accepted with a stable set
-    max_iterations: int = 20_000  #: hard cap on sweeps, honoured exactly
-    dtype: str = "float32"  #: "float32" or "float64"
-    sign_patience: int = 200  #: γ=1: stop after this many sweeps without a change of the safe set
-    chunk: int = 25  #: sweeps between progress reports
-    horizon: int | None = None  #: γ=1 only: the H-step value, exactly H sweeps from g (status "horizon")
-    kernel: str = "auto"  #: sweep kernel: "auto" (fastest for the system), "gather", "fused", "weights", "separable"
-    memory_limit: int | None = None  #: bytes the solve may use (default: available memory of the device)
-    devices: int = 1  #: shard the grid's tables across this many JAX devices (uses the gather kernel)
-    ordering: str = "jacobi"  #: "jacobi" (all nodes at once) or "gauss-seidel" (in place, gather kernel)
-
-    _PRESETS = {"low": dict(tol=1e-3), "medium": dict(tol=1e-4), "high": dict(tol=1e-6, dtype="float64")}
-
-    @classmethod
-    def with_accuracy(cls, level: str, **overrides) -> SolverSettings:
-        if level not in cls._PRESETS:
-            raise ValueError(f"unknown accuracy {level!r}; choose one of {sorted(cls._PRESETS)}")
-        return cls(**{**cls._PRESETS[level], **overrides})
+    gamma: float = _setting(0.99, "discount in (0, 1]; 1 = the undiscounted kernel")
+    tol: float = _setting(1e-4, "target error bound (gamma < 1) / largest accepted change with a stable set (gamma = 1)")
+    max_iterations: int = _setting(20_000, "hard cap on sweeps (honoured exactly)")
+    dtype: str = _setting("float32", "floating-point type of the sweeps", choices=("float32", "float64"))
+    sign_patience: int = _setting(200, "gamma = 1: stop after this many sweeps without a change of the safe set")
+    chunk: int = _setting(25, "sweeps between progress reports")
+    horizon: int | None = _setting(None, "gamma = 1 only: the H-step min-over-time value (exactly H sweeps from g)")
+    kernel: str = _setting("auto", "sweep kernel (auto: the system's preferred one)",
+                           choices=lambda: ("auto", *kernel_names()))
+    memory_limit: int | None = _setting(None, "bytes the solve may use (default: the device's available memory)")
+    devices: int = _setting(1, "shard the grid's tables across this many JAX devices")
+    ordering: str = _setting("jacobi", "sweep ordering (gauss-seidel: in place, block by block along the first "
+                             "axis)", choices=("jacobi", "gauss-seidel"))
 
     def __post_init__(self):
+        def bad(name, why):
+            raise InputError(f"{name} {why}, got {getattr(self, name)!r}", param=name)
+
         if not (isinstance(self.gamma, (int, float)) and 0.0 < self.gamma <= 1.0):
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma!r}")
-        if not (self.tol > 0 and math.isfinite(self.tol)):
-            raise ValueError(f"tol must be a positive number, got {self.tol!r}")
+            bad("gamma", "must be in (0, 1]")
+        if not (isinstance(self.tol, (int, float)) and np.isfinite(self.tol) and self.tol > 0):
+            bad("tol", "must be a positive number")
         if int(self.max_iterations) < 0:
-            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations!r}")
-        if self.dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
-        if self.kernel not in ("auto", "gather", "fused", "weights", "separable"):
-            raise ValueError(f"kernel must be auto, gather, fused, weights or separable, got {self.kernel!r}")
-        if self.ordering not in ("jacobi", "gauss-seidel"):
-            raise ValueError(f"ordering must be 'jacobi' or 'gauss-seidel', got {self.ordering!r}")
+            bad("max_iterations", "must be >= 0")
+        for name in ("dtype", "kernel", "ordering"):
+            if getattr(self, name) not in _choices(name):
+                bad(name, f"must be one of {', '.join(_choices(name))}")
         if int(self.devices) < 1:
-            raise ValueError(f"devices must be >= 1, got {self.devices!r}")
-        if int(self.sign_patience) < 1 or int(self.chunk) < 1:
-            raise ValueError("sign_patience and chunk must be >= 1")
+            bad("devices", "must be >= 1")
+        if int(self.sign_patience) < 1:
+            bad("sign_patience", "must be >= 1")
+        if int(self.chunk) < 1:
+            bad("chunk", "must be >= 1")
         if self.horizon is not None and (int(self.horizon) < 1 or self.gamma != 1.0):
-            raise ValueError(f"horizon {self.horizon!r}: needs gamma = 1 and a horizon >= 1")
+            raise InputError(f"horizon {self.horizon!r}: needs gamma = 1 and a horizon >= 1", param="horizon")
 
     def describe(self) -> dict:
         return asdict(self)
 
 
-# ---------------------------------------------------------------------------------------------------------
-# Successor tables (computed once per solve, in float64)
+def _choices(name: str) -> tuple:
+    (f,) = [f for f in fields(SolverSettings) if f.name == name]
+    c = f.metadata["choices"]
+    return tuple(c() if callable(c) else c)
 
 
 # ---------------------------------------------------------------------------------------------------------
-# The operator
+# The reference operator (numpy, float64, from scratch)
 
 
 def reference_next_values(values: np.ndarray, system: System, grid: Grid) -> np.ndarray:
@@ -112,20 +121,14 @@ def reference_next_values(values: np.ndarray, system: System, grid: Grid) -> np.
         nxt = np.asarray(system.step(states, a, xp=np), dtype=np.float64)
         v = interpolate(values.astype(np.float64), grid, nxt)
         gn = np.asarray(system.margin(nxt, xp=np))
-        fixed = np.where(gn < 0, gn, exit_value)
-        out.append(np.where(np.isnan(v), fixed, v))
+        out.append(np.where(np.isnan(v), np.where(gn < 0, gn, exit_value), v))
     return np.stack(out)
 
 
 def reference_backup(values: np.ndarray, system: System, grid: Grid, gamma: float) -> np.ndarray:
     """One application of T_γ in float64 numpy (the reference operator)."""
     g = np.asarray(system.margin(grid.states(np.float64), xp=np))
-    nxt = reference_next_values(values, system, grid)
-    return safety_backup(g, nxt.max(axis=0), gamma)
-
-
-#: The straightforward reference kernel (see :mod:`hjverify.kernels`).
-GridOperator = GatherOperator
+    return safety_backup(g, reference_next_values(values, system, grid).max(axis=0), gamma)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -144,19 +147,21 @@ class Solution:
     residuals: np.ndarray  #: ‖V_k − V_{k−1}‖∞ for each sweep k = 1..iterations
     seconds: float
     success: bool
-    status: str  #: "converged", "sign_stable" or "max_iterations"
+    status: str  #: "converged", "sign_stable", "horizon" or "max_iterations"
     message: str
+    kernel: str | None  #: the sweep kernel that ran (None: not recorded, an old file)
     box_exit_fraction: float = float("nan")  #: share of safe nodes with a successor leaving the box (g ≥ 0)
     box_face_fraction: float = float("nan")  #: share of safe nodes lying on a face of the box where g ≥ 0
-    extra: dict = field(default_factory=dict)
+    source: str | None = None  #: the file this solution was read from or written to
+    sha256: str | None = None  #: content hash recorded in that file (see :mod:`hjverify.artifacts`)
 
     @property
     def gamma(self) -> float:
         return self.settings.gamma
 
     @property
-    def converged(self) -> bool:
-        return self.success
+    def horizon(self) -> int | None:
+        return self.settings.horizon
 
     @property
     def last_change(self) -> float:
@@ -171,8 +176,7 @@ class Solution:
 
     @property
     def margin(self) -> np.ndarray:
-        states = self.grid.states(np.float64)
-        return np.asarray(self.system.margin(states, xp=np))
+        return np.asarray(self.system.margin(self.grid.states(np.float64), xp=np))
 
     @property
     def safe(self) -> np.ndarray:
@@ -182,17 +186,16 @@ class Solution:
     def safe_fraction(self) -> float:
         return float(np.mean(self.values > 0))
 
-    def operator(self, dtype: str | None = None) -> GridOperator:
+    def operator(self, dtype: str | None = None) -> GatherOperator:
         """The reference (gather) operator of this solution's problem."""
-        return GridOperator(self.system, self.grid, self.gamma, dtype or str(self.values.dtype))
+        return GatherOperator(self.system, self.grid, self.gamma, dtype or str(self.values.dtype))
 
     def q_values(self) -> np.ndarray:
         """Per-action Q_γ(s, a) = backup of the stored values, shape [n_actions, *grid.shape]."""
         import jax.numpy as jnp
 
-        with _x64_context(str(self.values.dtype)):
-            op = self.operator()
-            q = op.q_values(jnp.asarray(self.values.reshape(-1)))
+        with x64_context(str(self.values.dtype)):
+            q = self.operator().q_values(jnp.asarray(self.values.reshape(-1)))
             return np.asarray(q).reshape((-1, *self.grid.shape))
 
     def greedy_policy(self) -> np.ndarray:
@@ -204,6 +207,7 @@ class Solution:
         return interpolate(self.values, self.grid, states)
 
     def summary(self) -> dict:
+        """What ``hjverify solve`` prints (a display, not the file format)."""
         return {
             "system": self.system.name,
             "gamma": self.gamma,
@@ -219,27 +223,31 @@ class Solution:
             "box_exit_fraction": self.box_exit_fraction,
             "box_face_fraction": self.box_face_fraction,
             "dtype": self.settings.dtype,
+            "kernel": self.kernel,
             "seconds": self.seconds,
+        }
+
+    def provenance(self) -> dict:
+        """Where this solution comes from and how good it is: what a report cites."""
+        return {
+            "path": self.source,
+            "sha256": self.sha256,
+            "system": self.system.name,
+            "gamma": self.gamma,
+            "horizon": self.horizon,
+            "grid_shape": list(self.grid.shape),
+            "status": self.status,
+            "success": bool(self.success),
+            "message": self.message,
+            "iterations": self.iterations,
+            "error_bound": self.error_bound,
+            "kernel": self.kernel,
+            "dtype": self.settings.dtype,
         }
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Iteration
-
-
-def _x64_context(dtype: str):
-    import contextlib
-
-    if dtype != "float64":
-        return contextlib.nullcontext()
-    import jax
-
-    try:
-        return jax.enable_x64(True)
-    except AttributeError:  # older JAX
-        from jax.experimental import enable_x64
-
-        return enable_x64()
+# Solving
 
 
 def solve(
@@ -255,116 +263,152 @@ def solve(
 
     Keyword ``overrides`` replace fields of ``settings`` (``solve(sys, gamma=1.0)``). ``progress(k, change)``
     is called after each chunk of sweeps. Not converging within ``max_iterations`` is reported
-    (``success=False``), not raised; only bad input raises ``ValueError``.
+    (``success=False``), not raised; only bad input raises (:class:`InputError`, or :class:`ResourceError` for a
+    grid that cannot fit).
     """
-    import jax.numpy as jnp
-
     settings = replace(settings or SolverSettings(), **overrides)
     grid = grid or Grid.for_system(system)
     if grid.ndim != system.state_dim:
-        raise ValueError(f"grid has {grid.ndim} axes, {system.name} has {system.state_dim} states")
+        raise InputError(f"grid has {grid.ndim} axes, {system.name} has {system.state_dim} states", param="grid")
+    if initial is not None and np.shape(initial) != grid.shape:
+        raise InputError(f"initial values have shape {np.shape(initial)}, grid has {grid.shape}", param="initial")
+    kernel = choose_kernel(system, settings)
+    check_memory(system, grid, settings, kernel)
     t0 = time.perf_counter()
-    from .kernels import default_kernel
-
-    kind = settings.kernel if settings.kernel != "auto" else default_kernel(system)
-    if settings.devices > 1 or settings.ordering == "gauss-seidel":
-        kind = "gather"
-    need = estimate_bytes(system, grid, settings.dtype, kind)
-    avail = settings.memory_limit or available_memory() * max(1, settings.devices)
-    if need > avail:
-        raise MemoryError(
-            f"grid {'x'.join(map(str, grid.shape))} needs about {need / 2**30:.1f} GiB with kernel {kind!r} but "
-            f"{avail / 2**30:.1f} GiB is available; use fewer nodes, float32, or shard across devices"
-        )
-    with _x64_context(settings.dtype):
-        dtype = np.dtype(settings.dtype)
-        op = make_operator(system, grid, settings.gamma, settings.dtype, kind)
+    with x64_context(settings.dtype):
+        op = make_operator(system, grid, settings.gamma, settings.dtype, kernel)
         if settings.devices > 1:
             op.shard(settings.devices)
-        if initial is None:
-            v = op.tables["g"]  # V_0 = g, already in the kernel's internal (padded, sharded) layout
-        else:
-            initial = np.asarray(initial, dtype=dtype)
-            if initial.shape != grid.shape:
-                raise ValueError(f"initial values have shape {initial.shape}, grid has {grid.shape}")
-            v = op.to_internal(jnp.asarray(initial.reshape(-1)))
-        step = op.make_gauss_seidel_step() if settings.ordering == "gauss-seidel" else op.make_step()
-        gamma = settings.gamma
-        thr = settings.tol * (1.0 - gamma) / gamma if gamma < 1.0 else settings.tol
-        max_it = int(settings.max_iterations)
-        if settings.horizon is not None:
-            max_it = min(max_it, int(settings.horizon))
-        hist: list[float] = []
-        stable, done, total = 0, False, 0
-        while total < max_it and not done:
-            v, res, same = step(v)
-            res = float(res)
-            hist.append(res)
-            total += 1
-            stable = stable + 1 if bool(same) else 0
-            if gamma < 1.0:
-                done = res <= thr
-            else:
-                done = res == 0.0 or (stable >= settings.sign_patience and res <= thr)
-            if progress is not None and (total % settings.chunk == 0 or done):
-                progress(total, res)
-        values = np.asarray(op.to_natural(v)).reshape(grid.shape)
-    residuals = np.asarray(hist, dtype=np.float64)
+        values, residuals, done = _iterate(op, settings, initial, progress)
     seconds = time.perf_counter() - t0
-
-    status, success = "max_iterations", False
-    last = float(residuals[-1]) if len(residuals) else float("inf")
-    if not done and settings.horizon is not None and total == int(settings.horizon):
-        status, success = "horizon", True
-    if done:
-        success = True
-        discounted = settings.gamma < 1.0
-        if discounted or last == 0.0:
-            status = "converged"
-        else:
-            status = "sign_stable"
-    if status == "converged" and settings.gamma < 1.0:
-        message = f"error bound {settings.gamma / (1 - settings.gamma) * last:.3g} <= tol {settings.tol:g}"
-    elif status == "converged":
-        message = "exact fixed point (no value changed in the last sweep)"
-    elif status == "sign_stable":
-        message = (
-            f"safe set unchanged for {settings.sign_patience} sweeps; last sup-norm change {last:.3g} "
-            "(no error bound without discount)"
-        )
-    elif status == "horizon":
-        message = (
-            f"{total}-step value (finite horizon; the undiscounted iteration is cut there); "
-            f"last sup-norm change {last:.3g}"
-        )
-    else:
-        message = f"stopped at max_iterations={max_it}; last sup-norm change {last:.3g}"
-        rounding = float(np.finfo(np.float32).eps) * float(np.max(np.abs(values)))
-        if settings.dtype == "float32" and gamma < 1.0 and thr < 4 * rounding:
-            message += (
-                f" (the change needed, {thr:.2g}, is near float32 rounding of the values, {rounding:.2g}; "
-                "use --dtype float64 for this tolerance)"
-            )
-
-    safe = values.reshape(-1) > 0
-    n_safe = max(int(safe.sum()), 1)
-    box_exit = op.box_exit
-    on_face = _box_face_mask(system, grid)
-    sol = Solution(
+    status, success, message = _outcome(settings, residuals, done, values)
+    exit_fraction, face_fraction = box_diagnostics(system, grid, op.box_exit, values)
+    return Solution(
         system=system,
         grid=grid,
         settings=settings,
         values=values,
-        iterations=total,
+        iterations=len(residuals),
         residuals=residuals,
         seconds=seconds,
         success=success,
         status=status,
         message=message,
-        box_exit_fraction=float((safe & box_exit).sum() / n_safe),
-        box_face_fraction=float((safe & on_face).sum() / n_safe),
+        kernel=kernel,
+        box_exit_fraction=exit_fraction,
+        box_face_fraction=face_fraction,
     )
-    return sol
+
+
+def choose_kernel(system: System, settings: SolverSettings) -> str:
+    """The kernel that will run: the explicit choice, or for "auto" the system's preferred kernel if it can
+    honour the settings (sharding, ordering) and the gather otherwise. An explicit kernel that cannot honour
+    them is refused, never silently replaced."""
+    needs = []
+    if settings.devices > 1:
+        needs.append(("shardable", f"devices = {settings.devices}"))
+    if settings.ordering == "gauss-seidel":
+        needs.append(("gauss_seidel", "ordering = 'gauss-seidel'"))
+    if settings.kernel == "auto":
+        name = system.preferred_kernel
+        return name if all(getattr(KERNELS[name], cap) for cap, _ in needs) else "gather"
+    cls = get_kernel(settings.kernel)
+    for cap, what in needs:
+        if not getattr(cls, cap):
+            raise InputError(f"kernel {settings.kernel!r} does not support {what}; use kernel 'gather' or 'auto'",
+                             param="kernel")
+    return settings.kernel
+
+
+def check_memory(system: System, grid: Grid, settings: SolverSettings, kernel: str) -> None:
+    """Refuse (:class:`ResourceError`) a grid whose tables cannot fit, before anything is allocated."""
+    need = get_kernel(kernel).estimate_bytes(system, grid, settings.dtype)
+    avail = settings.memory_limit or available_memory() * max(1, settings.devices)
+    if need > avail:
+        raise ResourceError(
+            f"grid {'x'.join(map(str, grid.shape))} needs about {need / 2**30:.1f} GiB with kernel {kernel!r} but "
+            f"{avail / 2**30:.1f} GiB is available; use fewer nodes, float32, or shard across devices",
+            param="grid",
+        )
+
+
+def _iterate(op, settings: SolverSettings, initial, progress):
+    """Run sweeps until the stop rule or the cap; return ``(values, residuals, stopped_by_rule)``."""
+    import jax.numpy as jnp
+
+    if initial is None:
+        v = op.initial()
+    else:
+        v = op.to_internal(jnp.asarray(np.asarray(initial, dtype=settings.dtype).reshape(-1)))
+    step = op.make_gauss_seidel_step() if settings.ordering == "gauss-seidel" else op.make_step()
+    cap = int(settings.max_iterations)
+    if settings.horizon is not None:
+        cap = min(cap, int(settings.horizon))
+    residuals: list[float] = []
+    stable, done = 0, False
+    while len(residuals) < cap and not done:
+        v, change, same = step(v)
+        residuals.append(float(change))
+        stable = stable + 1 if bool(same) else 0
+        done = _should_stop(settings, residuals[-1], stable)
+        if progress is not None and (len(residuals) % settings.chunk == 0 or done):
+            progress(len(residuals), residuals[-1])
+    values = np.asarray(op.to_natural(v)).reshape(op.grid.shape)
+    return values, np.asarray(residuals, dtype=np.float64), done
+
+
+def _should_stop(settings: SolverSettings, change: float, stable: int) -> bool:
+    """The stop rule: the a-posteriori bound for γ < 1; an exact fixed point or a stable safe set for γ = 1."""
+    gamma = settings.gamma
+    if gamma < 1.0:
+        return change <= settings.tol * (1.0 - gamma) / gamma
+    return change == 0.0 or (stable >= settings.sign_patience and change <= settings.tol)
+
+
+def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values: np.ndarray):
+    """``(status, success, message)`` of a finished iteration."""
+    gamma = settings.gamma
+    total = len(residuals)
+    last = float(residuals[-1]) if total else float("inf")
+    if done and gamma < 1.0:
+        return "converged", True, f"error bound {gamma / (1 - gamma) * last:.3g} <= tol {settings.tol:g}"
+    if done and last == 0.0:
+        return "converged", True, "exact fixed point (no value changed in the last sweep)"
+    if done:
+        return "sign_stable", True, (
+            f"safe set unchanged for {settings.sign_patience} sweeps; last sup-norm change {last:.3g} "
+            "(no error bound without discount)"
+        )
+    if settings.horizon is not None and total == int(settings.horizon):
+        return "horizon", True, (
+            f"{total}-step value (finite horizon; the undiscounted iteration is cut there); "
+            f"last sup-norm change {last:.3g}"
+        )
+    message = f"stopped at max_iterations={total}; last sup-norm change {last:.3g}"
+    rounding = float(np.finfo(np.float32).eps) * float(np.max(np.abs(values)))
+    needed = settings.tol * (1.0 - gamma) / gamma if gamma < 1.0 else settings.tol
+    if settings.dtype == "float32" and gamma < 1.0 and needed < 4 * rounding:
+        message += (
+            f" (the change needed, {needed:.2g}, is near float32 rounding of the values, {rounding:.2g}; "
+            "use dtype float64 for this tolerance)"
+        )
+    return "max_iterations", False, message
+
+
+def box_diagnostics(system: System, grid: Grid, box_exit: np.ndarray, values: np.ndarray) -> tuple[float, float]:
+    """``(exit, face)``: shares of the safe nodes with a successor that leaves the box, and on a face of the box
+    where g ≥ 0 (faces that bound the constraint set itself are not artefacts of the box)."""
+    safe = values.reshape(-1) > 0
+    n_safe = max(int(safe.sum()), 1)
+    face = np.zeros(grid.shape, dtype=bool)
+    for k in range(grid.ndim):
+        idx = [slice(None)] * grid.ndim
+        for end in (0, grid.shape[k] - 1):
+            idx[k] = end
+            face[tuple(idx)] = True
+    g = np.asarray(system.margin(grid.states(np.float64), xp=np))
+    on_face = (face & (g > 0)).reshape(-1)
+    return float((safe & box_exit).sum() / n_safe), float((safe & on_face).sum() / n_safe)
 
 
 def available_memory() -> int:
@@ -387,20 +431,6 @@ def available_memory() -> int:
     except OSError:
         pass
     return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-
-
-def _box_face_mask(system: System, grid: Grid) -> np.ndarray:
-    """Nodes on a face of the grid box, excluding faces where the margin is already negative or zero."""
-    states = grid.states(np.float64)
-    face = np.zeros(grid.shape, dtype=bool)
-    for k in range(grid.ndim):
-        idx = [slice(None)] * grid.ndim
-        for end in (0, grid.shape[k] - 1):
-            idx[k] = end
-            face[tuple(idx)] = True
-    g = np.asarray(system.margin(states, xp=np))
-    # Faces that bound the constraint set itself (g <= 0 there) are not artefacts of the box.
-    return (face & (g > 0)).reshape(-1)
 
 
 def print_progress(k: int, change: float) -> None:

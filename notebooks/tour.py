@@ -43,19 +43,19 @@ print("hjverify", hjverify.__version__, "| size:", SIZE)
 # %%
 cartpole = get_system("cartpole")
 grid = Grid.for_system(cartpole, grid_nodes)
-v_gamma = solve(cartpole, grid, gamma=0.99)
-v_inf = solve(cartpole, grid, gamma=1.0, horizon=horizon)
-for sol in (v_gamma, v_inf):
+discounted = solve(cartpole, grid, gamma=0.99)
+undiscounted = solve(cartpole, grid, gamma=1.0, horizon=horizon)
+for sol in (discounted, undiscounted):
     s = sol.summary()
     print(f"gamma={s['gamma']:<5} {s['status']:<10} sweeps={s['iterations']:<4} safe={s['safe_fraction']:.3f} "
           f"bound={s['error_bound']}")
 print("optimism of discounting: safe under V_γ but not V_∞ =",
-      f"{np.mean(v_gamma.safe & ~v_inf.safe):.3%} of the grid")
+      f"{np.mean(discounted.safe & ~undiscounted.safe):.3%} of the grid")
 
 # %%
 from hjverify.plotting import plot_solutions
 
-figs = plot_solutions([v_gamma, v_inf], "tour_figures")
+figs = plot_solutions([discounted, undiscounted], "tour_figures")
 print([str(p) for p in figs][:3])
 
 # %% [markdown]
@@ -77,7 +77,7 @@ from hjverify.audit import audit
 from hjverify.critics import Critic
 
 critic = Critic(run.agent.safety, "in-memory", "cartpole", 0.99, "<tour>", "", 2, agent=run.agent)
-report = audit(critic, v_gamma, v_inf, rollouts=rollouts, samples=1000)
+report = audit(critic, discounted, undiscounted, rollouts=rollouts, samples=1000)
 for key, m in (("V_γ", report.discounted), ("V_∞", report.undiscounted)):
     print(f"against {key}: false-safe rate {m['false_safe_rate']:.3f}, false-unsafe rate "
           f"{m['false_unsafe_rate']:.3f}, max |error| {m['value_error']['max_abs']:.3g}")
@@ -90,5 +90,5 @@ print(f"closed loop: {cl['failures']}/{cl['episodes']} failures, 95% upper bound
 # %%
 from hjverify.report import write_audit_report
 
-path = write_audit_report(report, critic, v_gamma, v_inf, "tour_audit", "notebooks/tour.py")
+path = write_audit_report(report, "tour_audit", "notebooks/tour.py")
 print(open(path).read()[:1500])

@@ -20,15 +20,61 @@ def test_round_trip_and_metadata(sol, tmp_path):
         assert set(z.files) >= {"values", "axis_0", "axis_1", "metadata"}
         meta = json.loads(str(z["metadata"]))
         np.testing.assert_array_equal(z["axis_1"], sol.grid.axes[1])
-    assert meta["format"] == "hjverify.solution" and meta["format_version"] == 1
+    assert meta["format"] == "hjverify.solution" and meta["format_version"] == 2
     assert meta["system"]["name"] == "double-integrator"
     assert meta["system"]["params"]["tau"] == 0.05
     assert meta["system"]["state_names"] == ["p", "v"]
-    assert meta["gamma"] == 0.95 and meta["convergence"]["converged"] is True
-    assert "numpy" in meta["libraries"] and "jax" in meta["libraries"]
+    assert meta["gamma"] == 0.95 and meta["success"] is True and meta["kernel"] == "fused"
+    assert "numpy" in meta["libraries"] and "jax" in meta["libraries"] and len(meta["sha256"]) == 64
     back = load_solution(path)
     np.testing.assert_array_equal(back.values, sol.values)
-    assert back.grid == sol.grid and back.gamma == sol.gamma and back.iterations == sol.iterations
+    np.testing.assert_array_equal(back.residuals, sol.residuals)
+    for key in ("grid", "gamma", "iterations", "status", "message", "kernel", "success", "box_exit_fraction"):
+        assert getattr(back, key) == getattr(sol, key), key
+    assert back.source == str(path) and back.sha256 == meta["sha256"] == sol.sha256
+    assert back.provenance()["sha256"] == meta["sha256"]
+
+
+def _rewrite(path, out, edit):
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["metadata"]))
+    edit(meta, arrays)
+    arrays["metadata"] = np.array(json.dumps(meta))
+    np.savez(out, **arrays)
+    return out
+
+
+@pytest.mark.parametrize("edit", [
+    lambda m, a: m.update(gamma=0.9) or m["settings"].update(gamma=0.9),  # relabel gamma consistently
+    lambda m, a: m["system"]["params"].update(tau=0.04),  # change a system parameter
+    lambda m, a: m.update(status="converged", success=True, iterations=3),
+    lambda m, a: a.update(residuals=a["residuals"][:-1]),
+])
+def test_edited_metadata_or_arrays_are_refused(sol, tmp_path, edit):
+    path = save_solution(sol, tmp_path / "s.npz")
+    bad = _rewrite(path, tmp_path / "bad.npz", edit)
+    with pytest.raises(ArtifactError, match="sha256"):
+        load_solution(bad)
+
+
+def test_format_1_files_still_load(sol, tmp_path):
+    """A file in the layout of format 1 (hash over the values only, a 'convergence' block)."""
+    from hjverify.artifacts import array_hash
+
+    path = save_solution(sol, tmp_path / "s.npz")
+
+    def to_v1(meta, arrays):
+        conv = {k: meta.pop(k) for k in ("iterations", "status", "message", "seconds", "box_exit_fraction",
+                                          "box_face_fraction")}
+        conv["converged"] = meta.pop("success")
+        for k in ("kernel", "sha256"):
+            meta.pop(k)
+        meta.update(format_version=1, convergence=conv, values_sha256=array_hash(arrays["values"]))
+
+    old = load_solution(_rewrite(path, tmp_path / "v1.npz", to_v1))
+    np.testing.assert_array_equal(old.values, sol.values)
+    assert old.iterations == sol.iterations and old.success and old.kernel is None and old.gamma == sol.gamma
 
 
 def test_tampered_values_are_refused(sol, tmp_path):
@@ -37,7 +83,7 @@ def test_tampered_values_are_refused(sol, tmp_path):
         arrays = {k: z[k] for k in z.files}
     arrays["values"] = arrays["values"] + 1e-3
     np.savez(tmp_path / "bad.npz", **arrays)
-    with pytest.raises(ArtifactError, match="hash"):
+    with pytest.raises(ArtifactError, match="sha256"):
         load_solution(tmp_path / "bad.npz")
 
 

@@ -80,10 +80,15 @@ def test_bounds():
 
 
 class _Evil:
+    """Unpickling this runs a shell command that creates the file named by ``flag``."""
+
+    def __init__(self, flag):
+        self.flag = str(flag)
+
     def __reduce__(self):
         import os
 
-        return (os.system, ("touch /tmp/hjverify-audit-pwned",))
+        return (os.system, (f"touch {self.flag}",))
 
 
 def _mlp():
@@ -92,20 +97,16 @@ def _mlp():
 
 
 def test_malicious_pickle_refused_runs_nothing(tmp_path):
-    import os
-
-    flag = "/tmp/hjverify-audit-pwned"
-    if os.path.exists(flag):
-        os.unlink(flag)
+    flag = tmp_path / "pwned"
     bare = tmp_path / "evil.pt"
-    bare.write_bytes(pickle.dumps(_Evil()))
+    bare.write_bytes(pickle.dumps(_Evil(flag)))
     with pytest.raises(CriticError, match="never loaded"):
         load_critic(bare, "cartpole", 0.9)
     zipped = tmp_path / "evil_zip.pt"
-    torch.save({"format": "hjverify.checkpoint", "payload": _Evil()}, zipped)  # torch.save pickles it
+    torch.save({"format": "hjverify.checkpoint", "payload": _Evil(flag)}, zipped)  # torch.save pickles it
     with pytest.raises(CriticError, match="refused"):
         load_critic(zipped)
-    assert not os.path.exists(flag)
+    assert not flag.exists()
 
 
 def test_foreign_torchscript_and_export(tmp_path, truths):
@@ -124,7 +125,7 @@ def test_foreign_torchscript_and_export(tmp_path, truths):
         np.testing.assert_allclose(c(x), expect, atol=1e-6)
         rep = audit(c, sol_g, sol_inf, rollouts=3)
         assert rep.closed_loop["episodes"] == 3 and rep.closed_loop["nominal_policy"] == "uniform random"
-    with pytest.raises(CriticError, match="--system"):
+    with pytest.raises(CriticError, match="system and gamma"):
         load_critic(ts)
 
 

@@ -4,14 +4,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from hypothesis import given
 
 import hjverify  # noqa: F401  (registers hjverify/Kart-v0)
 from hjverify import Grid, get_system, solve
 from hjverify.plotting import plot_solutions
 from hjverify.systems.kart import ACCELERATION, STEERING, KartParams, kart_rk4
-
-from .test_operator_properties import _f64, _op64, problems
 
 
 def test_env_passes_gymnasium_checker():
@@ -86,23 +83,6 @@ def test_parameters_are_frozen_and_derived():
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.radius = 3.0
     assert len(STEERING) * len(ACCELERATION) == get_system("kart").n_actions == 15
-
-
-@given(problems(systems=("kart",)))
-def test_contraction_kart(problem):
-    system, grid, gamma, rng = problem
-    op = _op64(system, grid, gamma)
-    v, w = rng.normal(size=grid.size), rng.normal(size=grid.size)
-    assert np.max(np.abs(_f64(op, v) - _f64(op, w))) <= gamma * np.max(np.abs(v - w)) + 1e-12
-
-
-@given(problems(systems=("kart",)))
-def test_monotone_kart(problem):
-    system, grid, gamma, rng = problem
-    op = _op64(system, grid, gamma)
-    v = rng.normal(size=grid.size)
-    w = v + np.abs(rng.normal(size=grid.size))
-    assert np.all(_f64(op, v) <= _f64(op, w) + 1e-12)
 
 
 @pytest.fixture(scope="module")

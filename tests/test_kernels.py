@@ -12,17 +12,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hjverify import Grid, get_system, solve
-from hjverify.kernels import estimate_bytes, make_operator
+from hjverify.kernels import get_kernel, make_operator
 from hjverify.solver import reference_backup
 
-CASES = [("cartpole", ("gather", "fused", "weights", "separable")), ("kart", ("gather", "fused", "weights")),
-         ("double-integrator", ("gather", "fused", "weights"))]
+from .helpers import SYSTEMS, kernels_for
 
 
-@given(st.sampled_from(CASES), st.integers(0, 2**31 - 1), st.floats(0.1, 0.999))
-def test_fast_kernels_agree_with_reference(case, seed, gamma):
-    name, kinds = case
+@given(st.sampled_from(SYSTEMS), st.integers(0, 2**31 - 1), st.floats(0.1, 0.999))
+def test_fast_kernels_agree_with_reference(name, seed, gamma):
     system = get_system(name)
+    kinds = kernels_for(system)
     rng = np.random.default_rng(seed)
     d = system.state_dim
     shape = tuple(int(n) for n in rng.integers(3, 8 if d <= 3 else 6, size=d))
@@ -56,7 +55,7 @@ def test_separable_refuses_a_system_without_the_structure():
 def test_memory_estimate_refuses_what_cannot_fit():
     cp = get_system("cartpole")
     grid = Grid.for_system(cp, 201)  # 1.6e9 nodes
-    need = estimate_bytes(cp, grid, "float32", "separable")
+    need = get_kernel("separable").estimate_bytes(cp, grid, "float32")
     assert need > 24 * 2**30
     with pytest.raises(MemoryError, match="GiB"):
         solve(cp, grid)

@@ -74,7 +74,7 @@ def test_training_logs_and_seeding(tiny_run):
     log = tiny_run.log
     assert len(log) == 4
     for rec in log:
-        for key in ("return", "length", "failed", "truncated", "interventions", "shield_rate", "alpha",
+        for key in ("return", "length", "failed", "truncated", "overrides", "shield_rate", "alpha",
                     "q_loss", "safety_loss", "policy_loss"):
             assert key in rec
         assert rec["failed"] != rec["truncated"] or not rec["failed"]
@@ -98,23 +98,23 @@ def test_checkpoint_round_trip_and_system_check(tiny_run, tmp_path):
 
 
 class _Evil:
+    def __init__(self, flag):
+        self.flag = str(flag)
+
     def __reduce__(self):
         import os
 
-        return (os.system, ("touch /tmp/hjverify-pwned",))
+        return (os.system, (f"touch {self.flag}",))
 
 
 def test_malicious_checkpoint_is_refused_and_runs_nothing(tmp_path):
-    import os
-
-    if os.path.exists("/tmp/hjverify-pwned"):
-        os.unlink("/tmp/hjverify-pwned")
+    flag = tmp_path / "pwned"
     path = tmp_path / "evil.pt"
     with open(path, "wb") as f:
-        pickle.dump({"format": "hjverify.checkpoint", "x": _Evil()}, f)
+        pickle.dump({"format": "hjverify.checkpoint", "x": _Evil(flag)}, f)
     with pytest.raises(CheckpointError, match="refused"):
         load_checkpoint(path)
-    assert not os.path.exists("/tmp/hjverify-pwned")
+    assert not flag.exists()
 
 
 def test_train_cli_tiny(tmp_path, capsys):

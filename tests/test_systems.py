@@ -85,3 +85,13 @@ def test_double_integrator_discount_is_optimistic(di_solutions):
         # the discounted safe set contains the undiscounted one (V_γ >= V_∞ up to float rounding)
         assert np.all(sol.values >= sol1.values - 1e-5)
     assert fs[1.0] < fs[0.999] < fs[0.99]
+
+
+@pytest.mark.slow
+def test_double_integrator_fine_grid_matches_the_exact_kernel():
+    """README's figure: at 401² nodes the undiscounted grid kernel matches the exact one (IoU 0.9999)."""
+    di = get_system("double-integrator")
+    grid = Grid.for_system(di, 401)
+    sol = solve(di, grid, gamma=1.0)
+    assert sol.success
+    assert _iou(sol.safe, di.exact_kernel(grid.states())) >= 0.9998

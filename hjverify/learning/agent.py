@@ -50,12 +50,21 @@ class Agent(torch.nn.Module):
         return float(self.log_alpha.detach().exp())
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> int:
-        logits = self.policy(torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+    def sample_actions(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> np.ndarray:
+        """Actions of the policy for a batch of observations ``[B, d]``: sampled from π(·|s), or its argmax."""
+        logits = self.policy(torch.as_tensor(np.asarray(obs), dtype=torch.float32))
         if greedy:
-            return int(torch.argmax(logits))
+            return torch.argmax(logits, dim=-1).numpy()
         p = torch.softmax(logits, -1).numpy().astype(np.float64)
-        return int(rng.choice(self.n_actions, p=p / p.sum()))
+        # inverse CDF, computed as Generator.choice(n, p=...) does, one uniform draw per row
+        cdf = np.cumsum(p / p.sum(axis=1, keepdims=True), axis=1)
+        cdf /= cdf[:, -1:]
+        u = rng.random(len(p))[:, None]
+        return (u >= cdf).sum(axis=1)
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator, greedy: bool = False) -> int:
+        """The action for one observation (see :meth:`sample_actions`)."""
+        return int(self.sample_actions(np.asarray(obs)[None], rng, greedy)[0])
 
     @torch.no_grad()
     def q_safe(self, obs: np.ndarray) -> np.ndarray:

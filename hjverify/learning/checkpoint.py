@@ -13,13 +13,10 @@ from pathlib import Path
 import torch
 
 from .._json import dumps
+from ..errors import CheckpointError
 
 FORMAT = "hjverify.checkpoint"
 FORMAT_VERSION = 1
-
-
-class CheckpointError(ValueError):
-    pass
 
 
 def save_checkpoint(agent, system, cfg, path, extra: dict | None = None) -> Path:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from multiprocessing import get_context
@@ -14,11 +13,15 @@ from .config import TrainConfig
 
 
 def _run_one(args):
-    system_name, cfg_dict = args
+    """One training run in a worker process (its entry point: it sets the process's torch threads)."""
+    import torch
+
     from .train import train
 
+    system_name, cfg_dict = args
     cfg_dict = dict(cfg_dict)
     cfg_dict["hidden"] = tuple(cfg_dict["hidden"])
+    torch.set_num_threads(int(cfg_dict["torch_threads"]))
     res = train(system_name, TrainConfig(**cfg_dict))
     return {"config": res.config.describe(), "log": res.log, "summary": res.summary()}
 
@@ -86,16 +89,17 @@ def analyse(exp: dict, first: int = 10, seed: int = 0) -> dict:
 
 
 def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path]:
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from .._json import dumps
     from ..artifacts import atomic_path
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    fig = Figure(figsize=(14, 3.8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
     labels = {"none": "SAC (no filter)", "lrsf": "SAC + least-restrictive filter"}
     colors = {"none": "tab:gray", "lrsf": "tab:blue"}
     for f, a in analysis["agents"].items():
@@ -105,7 +109,7 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
         axes[1].plot(ep, a["shield_mean"], color=colors[f], label=labels[f])
         axes[1].fill_between(ep, a["shield_lo"], a["shield_hi"], color=colors[f], alpha=0.25)
     axes[0].set(xlabel="episode", ylabel="return", title="Return (mean over seeds, 95% bootstrap band)")
-    axes[1].set(xlabel="episode", ylabel="interventions / step", title="Shield rate")
+    axes[1].set(xlabel="episode", ylabel="overrides / step", title="Shield rate")
     names = list(analysis["agents"])
     vals = [analysis["agents"][f]["failures"] for f in names]
     axes[2].bar(range(len(names)), [v["mean"] for v in vals], color=[colors[f] for f in names],
@@ -118,7 +122,6 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
     fig_path = out_dir / "experiment.png"
     with atomic_path(fig_path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
 
     rows = ["| metric (mean over seeds, 95% bootstrap CI) | " + " | ".join(labels[f] for f in names) + " |",
             "|---|" + "---|" * len(names)]
@@ -137,10 +140,8 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
         tmp.write_text(md)
     js_path = out_dir / "experiment.json"
     with atomic_path(js_path) as tmp:
-        from .._json import dumps
-
         tmp.write_text(dumps(analysis))
     return [fig_path, md_path, js_path]
 
 
-__all__ = ["analyse", "bootstrap_ci", "run_experiment", "write_report", "json"]
+__all__ = ["analyse", "bootstrap_ci", "run_experiment", "write_report"]

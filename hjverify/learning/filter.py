@@ -1,4 +1,8 @@
-"""The least-restrictive safety filter (seed paper §3.2; Borquez et al.)."""
+"""The least-restrictive safety filter (seed paper §3.2; Borquez et al.).
+
+Vocabulary used everywhere in hjverify: the filter *overrides* the nominal action; the *shield rate* is the share
+of steps on which it did.
+"""
 
 from __future__ import annotations
 
@@ -14,15 +18,15 @@ def least_restrictive(q_safe: np.ndarray, nominal: np.ndarray, threshold: float 
         threshold: the level above which an action is trusted.
 
     Returns:
-        ``(executed, intervened)``: action indices and booleans (True where the filter overrode).
+        ``(executed, overridden)``: action indices and booleans (True where the filter overrode).
     """
     q = np.asarray(q_safe)
     single = q.ndim == 1
     q = np.atleast_2d(q)
     nom = np.atleast_1d(np.asarray(nominal, dtype=np.int64))
     q_nom = q[np.arange(len(nom)), nom]
-    intervene = ~(q_nom > threshold)
-    executed = np.where(intervene, np.argmax(q, axis=1), nom)
+    overridden = ~(q_nom > threshold)
+    executed = np.where(overridden, np.argmax(q, axis=1), nom)
     if single:
-        return int(executed[0]), bool(intervene[0])
-    return executed, intervene
+        return int(executed[0]), bool(overridden[0])
+    return executed, overridden

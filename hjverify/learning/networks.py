@@ -1,9 +1,23 @@
-"""Small MLPs for policies and critics."""
+"""Small MLPs for policies and critics, and the scales that normalise their inputs and outputs."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
+
+
+def obs_scale(system) -> np.ndarray:
+    """Per-coordinate input scale: the largest magnitude of the system's default grid box."""
+    low, high, _ = system.default_domain()
+    return np.maximum(np.abs(low), np.abs(high))
+
+
+def margin_scale(system) -> float:
+    """Output scale of the safety critic: the largest |g| on a coarse grid of the default box."""
+    from ..grid import Grid
+
+    return float(np.max(np.abs(system.margin(Grid.for_system(system, 9).states()))))
 
 
 class MLP(nn.Module):

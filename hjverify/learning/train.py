@@ -9,10 +9,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..envs import make_env, true_state
 from .agent import Agent
 from .config import TrainConfig
-from .envs import make_env, margin_scale, obs_scale, true_state
 from .filter import least_restrictive
+from .networks import margin_scale, obs_scale
 from .replay import ReplayBuffer
 
 
@@ -45,7 +46,7 @@ class TrainingResult:
             "mean_return_first10": float(ret[:k].mean()),
             "mean_return_last10": float(ret[-k:].mean()),
             "failures": int(fails.sum()),
-            "shield_rate": float(np.sum([r["interventions"] for r in self.log]) / max(self.env_steps, 1)),
+            "shield_rate": float(np.sum([r["overrides"] for r in self.log]) / max(self.env_steps, 1)),
             "shield_rate_last10": float(shield[-k:].mean()),
             "seconds": self.seconds,
             "steps_per_second": self.steps_per_second,
@@ -55,8 +56,9 @@ class TrainingResult:
 def train(
     system_name: str, config: TrainConfig | None = None, *, progress: Callable[[dict], None] | None = None
 ) -> TrainingResult:
+    """Train SAC (with the least-restrictive filter unless ``config.filter == "none"``) on the system's
+    environment. ``progress(record)`` is called after each episode with its log record."""
     cfg = config or TrainConfig()
-    torch.set_num_threads(int(cfg.torch_threads))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     env, system = make_env(system_name, cfg.max_episode_steps)
@@ -71,7 +73,7 @@ def train(
     for ep in range(cfg.episodes):
         obs, _ = env.reset(seed=cfg.seed if ep == 0 else None)
         g = float(system.margin(true_state(env)))
-        ep_ret, ep_len, interventions = 0.0, 0, 0
+        ep_ret, ep_len, overrides = 0.0, 0, 0
         losses: dict[str, list[float]] = {"q_loss": [], "policy_loss": [], "safety_loss": [], "entropy": []}
         failed = truncated = False
         while True:
@@ -81,8 +83,8 @@ def train(
                 a_nom = agent.act(obs, rng)
             a = a_nom
             if cfg.filter == "lrsf":
-                a, hit = least_restrictive(agent.q_safe(obs), a_nom, cfg.threshold)
-                interventions += int(hit)
+                a, overridden = least_restrictive(agent.q_safe(obs), a_nom, cfg.threshold)
+                overrides += int(overridden)
             obs2, r, term, trunc, _ = env.step(a)
             g2 = float(system.margin(true_state(env)))
             failed = bool(term) and g2 < 0
@@ -106,8 +108,8 @@ def train(
             "length": ep_len,
             "failed": failed,
             "truncated": truncated,
-            "interventions": interventions,
-            "shield_rate": interventions / ep_len,
+            "overrides": overrides,
+            "shield_rate": overrides / ep_len,
             "alpha": agent.alpha,
             "env_steps": steps,
             "seconds": time.perf_counter() - t0,

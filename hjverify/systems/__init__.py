@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from .base import StateVar, System
+from ..errors import InputError
+from .base import PlotSpec, StateVar, System
 from .cartpole import CartPole, CartPoleParams
 from .double_integrator import DoubleIntegrator, DoubleIntegratorParams
 from .kart import Kart, KartParams, kart_rk4
@@ -21,19 +22,23 @@ def available() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def trainable() -> list[str]:
+    """Systems with a Gymnasium environment (``System.env_id``): the ones ``train`` and the closed loop accept."""
+    return [name for name in available() if _REGISTRY[name]().env_id is not None]
+
+
 def get_system(name: str, params: dict | None = None) -> System:
     """Instantiate a registered system; ``params`` (a dict of parameter overrides) is optional."""
     if name not in _REGISTRY:
-        raise ValueError(f"unknown system {name!r}; choose one of: {', '.join(available())}")
+        raise InputError(f"unknown system {name!r}; choose one of: {', '.join(available())}", param="system")
     factory = _REGISTRY[name]
     if not params:
         return factory()
-    proto = factory()
-    cls = type(proto.params)
+    cls = type(factory().params)
     try:
         return factory(cls(**params))
     except TypeError as exc:
-        raise ValueError(f"bad parameters for system {name!r}: {exc}") from None
+        raise InputError(f"bad parameters for system {name!r}: {exc}", param="params") from None
 
 
 register("cartpole", CartPole)
@@ -47,10 +52,12 @@ __all__ = [
     "DoubleIntegratorParams",
     "Kart",
     "KartParams",
+    "PlotSpec",
     "StateVar",
     "System",
     "available",
     "get_system",
     "kart_rk4",
     "register",
+    "trainable",
 ]

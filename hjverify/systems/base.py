@@ -1,9 +1,15 @@
-"""What a system provides to the solver, the environments and the audit."""
+"""What a system provides to the solver, the environments, the plots, the benchmark and the audit.
+
+A new system is one module with a :class:`System` subclass and one ``register`` call in
+:mod:`hjverify.systems`; everything else (solver, kernels, artifacts, plots, bench, learning, audit) reads what it
+needs from the class.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -20,22 +26,38 @@ class StateVar:
     nodes: int  #: default node count along this axis
 
 
-class System:
+@dataclass(frozen=True)
+class PlotSpec:
+    """How to picture a value on this system: the two plotted axes and the values at which the others are cut."""
+
+    axes: tuple[int, int]  #: state indices on the horizontal and vertical axes
+    cuts: dict[int, tuple[float, ...]] = field(default_factory=dict)  #: other axis -> values to cut at
+
+
+class System(ABC):
     """A discrete-time, discrete-action system with a safety margin.
 
-    Subclasses set the class attributes and implement :meth:`step` and :meth:`margin`. Both are written once
-    against an array namespace ``xp`` (``numpy`` or ``jax.numpy``), take states of shape ``[..., d]`` in the
-    order of :attr:`state_vars`, and are elementwise in the leading dimensions, so they can be vectorised,
-    jitted and vmapped.
+    Subclasses set the class attributes and implement :attr:`actions`, :meth:`step` and :meth:`margin`.
+    ``step`` and ``margin`` are written once against an array namespace ``xp`` (``numpy`` or ``jax.numpy``),
+    take states of shape ``[..., d]`` in the order of :attr:`state_vars`, and are elementwise in the leading
+    dimensions, so they can be vectorised, jitted and vmapped.
     """
 
-    name: ClassVar[str]
-    state_vars: ClassVar[tuple[StateVar, ...]]
-    action_labels: ClassVar[tuple[str, ...]]
-    params: Any  # frozen dataclass of physical parameters
-    #: steps of the environment's episode (its time limit); the audit's undiscounted truth is the value over
-    #: this horizon where the undiscounted iteration does not converge. None: iterate to convergence.
-    horizon: ClassVar[int | None] = None
+    name: ClassVar[str]  #: registry name, also used in file names
+    action_labels: ClassVar[tuple[str, ...]]  #: one human-readable label per action index
+    #: Gymnasium environment id of this system, or None if it has no environment (cannot be trained on).
+    env_id: ClassVar[str | None] = None
+    #: steps in an episode of the environment (its time limit); None without an environment.
+    episode_steps: ClassVar[int | None] = None
+    #: horizon of the undiscounted truth the audit compares with: the H-step value where the undiscounted
+    #: interpolating iteration does not converge; None to iterate to convergence.
+    undiscounted_horizon: ClassVar[int | None] = None
+    preferred_kernel: ClassVar[str] = "fused"  #: the sweep kernel ``kernel="auto"`` picks for this system
+    plot: ClassVar[PlotSpec]  #: how solutions of this system are pictured
+    bench_grids: ClassVar[tuple[tuple[int, ...], ...]] = ()  #: grid shapes timed by ``hjverify bench``
+
+    params: Any  #: frozen dataclass of physical parameters
+    state_vars: tuple[StateVar, ...]  #: the state coordinates (set by ``__init__``, may depend on params)
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -54,9 +76,17 @@ class System:
         return len(self.action_labels)
 
     @property
+    @abstractmethod
     def actions(self) -> np.ndarray:
         """Action values, shape ``[n_actions, action_dim]``; row ``i`` is what action index ``i`` applies."""
-        raise NotImplementedError
+
+    @abstractmethod
+    def step(self, state, action: int, xp=np):
+        """Successor of ``state`` (shape ``[..., d]``) under action index ``action``."""
+
+    @abstractmethod
+    def margin(self, state, xp=np):
+        """Safety margin ``g`` (``< 0`` is failure), shape ``state.shape[:-1]``."""
 
     def default_domain(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[int, ...]]:
         """``(low, high, nodes)`` of the default grid."""
@@ -65,14 +95,6 @@ class System:
             tuple(v.high for v in self.state_vars),
             tuple(v.nodes for v in self.state_vars),
         )
-
-    def step(self, state, action: int, xp=np):
-        """Successor of ``state`` (shape ``[..., d]``) under action index ``action``."""
-        raise NotImplementedError
-
-    def margin(self, state, xp=np):
-        """Safety margin ``g`` (``< 0`` is failure), shape ``state.shape[:-1]``."""
-        raise NotImplementedError
 
     def describe(self) -> dict:
         """JSON-ready description stored in artifacts."""

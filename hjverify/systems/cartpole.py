@@ -35,9 +35,9 @@ moves several θ-cells per step while the cart moves a fraction of an x-cell.
 
 ## Margin and episode end
 
-``g = min(2.4 − |x|, (deg2rad(12) − |θ|)/5)`` (metres; the angle term scaled by 1/5 as in the seed paper).
-Gymnasium terminates when |x| > 2.4 or |θ| > 12°, i.e. exactly when ``g < 0``; truncation at 500 steps is not a
-failure.
+``g = min(2.4 − |x|, (θ_max − |θ|)/5)`` (metres; the angle term scaled by 1/5 as in the seed paper), with
+``θ_max = 12·2π/360`` computed as Gymnasium computes it (``np.deg2rad(12)`` is one ulp larger). Gymnasium
+terminates when |x| > 2.4 or |θ| > θ_max, i.e. exactly when ``g < 0``; truncation at 500 steps is not a failure.
 
 ## Parameters
 
@@ -56,7 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import StateVar, System
+from .base import PlotSpec, StateVar, System
 
 
 @dataclass(frozen=True)
@@ -82,14 +82,19 @@ class CartPoleParams:
         return self.masspole * self.length
 
     @property
-    def theta_threshold(self) -> float:  # rad
-        return float(np.deg2rad(self.theta_threshold_deg))
+    def theta_threshold(self) -> float:  # rad, computed as Gymnasium does (12·2π/360, not deg2rad(12))
+        return self.theta_threshold_deg * 2 * math.pi / 360
 
 
 class CartPole(System):
     name = "cartpole"
-    horizon = 500  # steps in an episode (Gymnasium time limit)
     action_labels = ("push left", "push right")
+    env_id = "CartPole-v1"
+    episode_steps = 500  # Gymnasium's time limit
+    undiscounted_horizon = 500  # the interpolating undiscounted iteration leaks value without end (README)
+    preferred_kernel = "separable"
+    plot = PlotSpec(axes=(0, 2), cuts={1: (-1.0, 0.0, 1.0), 3: (-1.0, 0.0, 1.0)})
+    bench_grids = ((31, 31, 31, 31), (41, 41, 41, 41), (51, 51, 51, 51))
 
     def __init__(self, params: CartPoleParams | None = None):
         self.params = params or CartPoleParams()
@@ -132,6 +137,3 @@ class CartPole(System):
         x, theta = state[..., 0], state[..., 2]
         return xp.minimum(p.x_threshold - xp.abs(x), (p.theta_threshold - xp.abs(theta)) / p.angle_weight)
 
-
-# Gymnasium's own threshold (12·2π/360) may differ from deg2rad(12) in the last bit; both are ≈ 0.20944 rad.
-GYMNASIUM_THETA_THRESHOLD = 12 * 2 * math.pi / 360

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import StateVar, System
+from .base import PlotSpec, StateVar, System
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,8 @@ class DoubleIntegratorParams:
 class DoubleIntegrator(System):
     name = "double-integrator"
     action_labels = ("accelerate −", "coast", "accelerate +")
+    plot = PlotSpec(axes=(0, 1))
+    bench_grids = ((201, 201), (801, 801))
 
     def __init__(self, params: DoubleIntegratorParams | None = None):
         self.params = params or DoubleIntegratorParams()

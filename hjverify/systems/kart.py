@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import StateVar, System
+from .base import PlotSpec, StateVar, System
 
 STEERING = (-0.45, -0.225, 0.0, 0.225, 0.45)  # rad
 ACCELERATION = (-6.0, 0.0, 2.5)  # m/s²
@@ -119,6 +119,10 @@ def kart_rk4(state, action: int, p: KartParams, xp=np):
 
 class Kart(System):
     name = "kart"
+    env_id = "hjverify/Kart-v0"
+    episode_steps = 300  # Kart-v0's time limit (30 s)
+    plot = PlotSpec(axes=(0, 1), cuts={2: (4.0, 8.0, 12.0, 16.0)})
+    bench_grids = ((77, 49, 29), (153, 97, 57))  # the default grid and about twice the nodes per axis
     action_labels = tuple(
         f"steer {d:+.3f} rad, {'brake' if a < 0 else 'coast' if a == 0 else 'throttle'} {a:+.1f} m/s²"
         for d in STEERING
