@@ -178,6 +178,7 @@ PERSISTED: tuple[Persisted, ...] = (
     Persisted("status", lambda s: s.status, _typed(str)),
     Persisted("message", lambda s: s.message, _typed(str)),
     Persisted("seconds", lambda s: s.seconds, _number),
+    Persisted("verified_bound", lambda s: s.verified_bound, _number),
     Persisted("box_exit_fraction", lambda s: s.box_exit_fraction, _number),
     Persisted("box_face_fraction", lambda s: s.box_face_fraction, _number),
 )
@@ -196,16 +197,53 @@ def solution_metadata(sol) -> dict:
     return clean(meta)
 
 
+def write_artifact(path: str | os.PathLike, metadata: dict, arrays: dict[str, np.ndarray],
+                   derived: dict[str, np.ndarray] | None = None) -> tuple[Path, str]:
+    """Write an ``.npz`` artifact atomically: ``arrays`` and ``derived`` arrays (for readers, not hashed) and a
+    JSON ``metadata`` string whose ``sha256`` covers the metadata and ``arrays``. Returns ``(path, sha256)``."""
+    path = check_writable(path)
+    meta = clean(metadata)
+    meta["sha256"] = content_hash(meta, arrays)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, metadata=np.array(dumps(meta)), **arrays, **(derived or {}))
+    return path, meta["sha256"]
+
+
+def read_artifact(path: str | os.PathLike, fmt: str, versions, what: str, param: str | None = None):
+    """``(metadata, arrays)`` of an ``.npz`` artifact of format ``fmt`` in one of ``versions``; nothing is
+    unpickled. The content hash is checked by the caller (it depends on the version)."""
+    path = Path(path)
+    if not path.exists():
+        raise ArtifactError(f"{what} file {str(path)!r} does not exist", param=param)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["metadata"]))
+            arrays = {k: z[k] for k in z.files if k != "metadata"}
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as exc:
+        raise ArtifactError(f"{path}: not a readable hjverify {what} file ({exc})", param=param) from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        found = meta.get("format") if isinstance(meta, dict) else None
+        raise ArtifactError(f"{path}: format is {found!r}, expected {fmt!r}", param=param)
+    if meta.get("format_version") not in versions:
+        raise ArtifactError(f"{path}: format version {meta.get('format_version')!r} is not supported (this "
+                            f"hjverify reads {', '.join(map(str, versions))})", param=param)
+    return meta, arrays
+
+
+def check_hash(path, meta: dict, arrays: dict[str, np.ndarray], param: str | None = None) -> str:
+    """Verify the ``sha256`` written by :func:`write_artifact`; return it."""
+    if content_hash(meta, arrays) != meta.get("sha256"):
+        raise ArtifactError(f"{path}: content does not match its recorded sha256 (file corrupted or edited)",
+                            param=param)
+    return meta["sha256"]
+
+
 def save_solution(sol, path: str | os.PathLike) -> Path:
     """Write ``sol`` to ``path`` atomically; record the path and the content hash on ``sol``; return the path."""
-    path = check_writable(path)
     arrays = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals, dtype=np.float64)}
-    meta = solution_metadata(sol)
-    meta["sha256"] = content_hash(meta, arrays)
     axes = {f"axis_{k}": ax for k, ax in enumerate(sol.grid.axes)}
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, metadata=np.array(dumps(meta)), **arrays, **axes)
-    sol.source, sol.sha256 = str(path), meta["sha256"]
+    path, digest = write_artifact(path, solution_metadata(sol), arrays, axes)
+    sol.source, sol.sha256 = str(path), digest
     return path
 
 
@@ -214,26 +252,13 @@ def load_solution(path: str | os.PathLike):
     content hash and the consistency of what the file claims."""
     from .solver import Solution
 
+    meta, raw = read_artifact(path, FORMAT, READABLE_VERSIONS, "solution", param="solution")
     path = Path(path)
-    if not path.exists():
-        raise ArtifactError(f"solution file {str(path)!r} does not exist; solve it first", param="solution")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["metadata"]))
-            arrays = {k: z[k] for k in ARRAYS if k in z.files}
-            axes = [z[f"axis_{k}"] for k in range(len(z.files)) if f"axis_{k}" in z.files]
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as exc:
-        raise ArtifactError(f"{path}: not a readable hjverify solution file ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ArtifactError(f"{path}: format is {meta.get('format') if isinstance(meta, dict) else None!r}, "
-                            f"expected {FORMAT!r}")
-    version = meta.get("format_version")
-    if version not in READABLE_VERSIONS:
-        raise ArtifactError(f"{path}: format version {version!r} is not supported (this hjverify reads "
-                            f"{', '.join(map(str, READABLE_VERSIONS))}); solve it again")
-    if "values" not in arrays:
-        raise ArtifactError(f"{path}: no 'values' array")
-    arrays.setdefault("residuals", np.zeros(0))
+    if "values" not in raw:
+        raise ArtifactError(f"{path}: no 'values' array", param="solution")
+    arrays = {"values": raw["values"], "residuals": raw.get("residuals", np.zeros(0))}
+    axes = [raw[f"axis_{k}"] for k in range(len(raw)) if f"axis_{k}" in raw]
+    version = meta["format_version"]
     fields = _read_v1(path, meta, arrays) if version == 1 else _read_v2(path, meta, arrays)
     sol = Solution(**fields, values=arrays["values"], residuals=arrays["residuals"], source=str(path),
                    sha256=meta["sha256"] if version == 2 else meta.get("values_sha256"))
@@ -245,8 +270,7 @@ def load_solution(path: str | os.PathLike):
 
 
 def _read_v2(path: Path, meta: dict, arrays: dict) -> dict:
-    if content_hash(meta, arrays) != meta.get("sha256"):
-        raise ArtifactError(f"{path}: content does not match its recorded sha256 (file corrupted or edited)")
+    check_hash(path, meta, arrays, param="solution")
     out = {}
     for p in PERSISTED:
         try:
@@ -275,6 +299,7 @@ def _read_v1(path: Path, meta: dict, arrays: dict) -> dict:
             "status": str(conv["status"]),
             "message": str(conv["message"]),
             "seconds": _number(conv.get("seconds")),
+            "verified_bound": float("nan"),  # not computed by format 1
             "box_exit_fraction": _number(conv.get("box_exit_fraction")),
             "box_face_fraction": _number(conv.get("box_face_fraction")),
         }
@@ -328,3 +353,152 @@ def _matches(sol, system, grid, settings) -> bool:
     return (sol.success and sol.system.describe() == system.describe() and sol.grid == grid
             and s.gamma == settings.gamma and s.horizon == settings.horizon and s.dtype == settings.dtype
             and s.tol <= settings.tol)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cell kernels and certificates
+
+CELLS_FORMAT, CELLS_VERSION = "hjverify.cells", 1
+CERT_FORMAT, CERT_VERSION = "hjverify.certificate", 1
+
+
+def save_cell_kernel(kernel, path: str | os.PathLike) -> Path:
+    """Write a :class:`~hjverify.viability.CellKernel` (inner levels and actions, outer removal steps)."""
+    from .intervals import TRANSCENDENTAL_RELATIVE
+
+    meta = {
+        "format": CELLS_FORMAT, "format_version": CELLS_VERSION, "system": kernel.system.describe(),
+        "cells": kernel.cells.describe(), "horizon": kernel.horizon, "summary": kernel.summary(),
+        "inner_iterations": kernel.inner_iterations, "outer_iterations": kernel.outer_iterations,
+        "inner_converged": kernel.inner_converged, "outer_converged": kernel.outer_converged,
+        "seconds": kernel.seconds, "rounding": {"transcendental_relative": TRANSCENDENTAL_RELATIVE,
+                                                "arithmetic": "one ulp outward (np.nextafter)"},
+        "libraries": library_versions(),
+    }
+    arrays = {"inner_level": kernel.inner_level, "inner_action": kernel.inner_action,
+              "outer_removed": kernel.outer_removed}
+    path, _ = write_artifact(path, meta, arrays)
+    return path
+
+
+def load_cell_kernel(path: str | os.PathLike):
+    from .viability import CellKernel, Cells
+
+    meta, arrays = read_artifact(path, CELLS_FORMAT, (CELLS_VERSION,), "cell kernel", param="kernel")
+    check_hash(path, meta, arrays, param="kernel")
+    try:
+        cells = Cells(tuple(meta["cells"]["low"]), tuple(meta["cells"]["high"]), tuple(meta["cells"]["shape"]))
+        kernel = CellKernel(
+            _load_system(meta["system"]), cells, meta["horizon"], arrays["inner_level"], arrays["inner_action"],
+            arrays["outer_removed"], int(meta["inner_iterations"]), int(meta["outer_iterations"]),
+            bool(meta["inner_converged"]), bool(meta["outer_converged"]), float(meta["seconds"]),
+            info={"source": str(path), "sha256": meta["sha256"]},
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{path}: cell kernel metadata is missing or invalid ({exc})", param="kernel") from None
+    for name in ("inner_level", "inner_action", "outer_removed"):
+        if getattr(kernel, name).shape != cells.shape:
+            raise ArtifactError(f"{path}: {name} has shape {getattr(kernel, name).shape}, cells {cells.shape}",
+                                param="kernel")
+    return kernel
+
+
+def kernel_cached(system, cells, *, root: str | os.PathLike | None = None):
+    """The invariant cell kernel of ``system`` on ``cells`` (to its fixed point), from the cache folder or computed
+    and cached."""
+    from .viability import cell_kernel
+
+    root = Path(root) if root is not None else grids_folder()
+    path = root / f"{system.name}_cells_{'x'.join(map(str, cells.shape))}.npz"
+    if path.exists():
+        with contextlib.suppress(ArtifactError):
+            k = load_cell_kernel(path)
+            if k.system.describe() == system.describe() and k.cells == cells and k.horizon is None:
+                return k
+    k = cell_kernel(system, cells)
+    with contextlib.suppress(OSError, InputError):
+        save_cell_kernel(k, path)
+    return k
+
+
+def save_certificate(cert, path: str | os.PathLike) -> Path:
+    """Write a :class:`~hjverify.certify.Certificate`: ``states``, ``verdict``, ``witness_actions`` (finite H),
+    ``refuted_by``, ``method`` and the metadata (system, horizon, methods, settings, versions, hash)."""
+    from .intervals import TRANSCENDENTAL_RELATIVE
+
+    arrays = {"states": cert.states, "verdict": cert.verdict.astype(np.int8),
+              "refuted_by": cert.refuted_by.astype(np.int32), "method": cert.method.astype(np.int8)}
+    if cert.witness_actions is not None:
+        arrays["witness_actions"] = cert.witness_actions.astype(np.int16)
+    meta = {
+        "format": CERT_FORMAT, "format_version": CERT_VERSION, "system": cert.system.describe(),
+        "horizon": cert.horizon, "verdicts": {"1": "safe (witness)", "-1": "unsafe (every action sequence fails "
+                                              "by refuted_by)", "0": "undecided"},
+        "methods": list(cert.methods), "settings": cert.settings.describe(), "summary": cert.summary(),
+        "info": cert.info, "rounding": {"transcendental_relative": TRANSCENDENTAL_RELATIVE,
+                                        "arithmetic": "one ulp outward (np.nextafter)"},
+        "libraries": library_versions(),
+    }
+    path, digest = write_artifact(path, meta, arrays)
+    cert.source, cert.sha256 = str(path), digest
+    return path
+
+
+def load_certificate(path: str | os.PathLike):
+    from .certify.core import Certificate, CertifySettings
+
+    meta, arrays = read_artifact(path, CERT_FORMAT, (CERT_VERSION,), "certificate", param="certificate")
+    check_hash(path, meta, arrays, param="certificate")
+    try:
+        s = dict(meta["settings"])
+        settings = CertifySettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in s.items()})
+        cert = Certificate(
+            _load_system(meta["system"]), meta["horizon"], arrays["states"], arrays["verdict"],
+            arrays.get("witness_actions"), arrays["refuted_by"], arrays["method"], tuple(meta["methods"]),
+            settings, float(meta["summary"]["seconds"]), dict(meta["info"]), str(path), meta["sha256"],
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{path}: certificate metadata is missing or invalid ({exc})", param="certificate") from None
+    return cert
+
+
+INVARIANT_FORMAT, INVARIANT_VERSION = "hjverify.invariant-proof", 1
+
+
+def ellipsoid_proof_cached(system, params: dict, *, root: str | os.PathLike | None = None) -> dict:
+    """The statistics of :func:`hjverify.certify.ellipsoid.prove` for ``system`` and the ellipsoid ``params``
+    (``T``, ``c``, ``delta``), from the cache folder when a proof of the same system, set and proof version is
+    there (hash-checked), else proved now and cached."""
+    from .certify.ellipsoid import PROOF_VERSION, prove
+
+    key = {"system": system.describe(), "ellipsoid": params, "proof_version": PROOF_VERSION}
+    digest = hashlib.sha256(json.dumps(clean(key), sort_keys=True).encode()).hexdigest()[:16]
+    root = Path(root) if root is not None else grids_folder()
+    path = root / f"{system.name}_ellipsoid_proof_{digest}.npz"
+    if path.exists():
+        with contextlib.suppress(ArtifactError):
+            meta, arrays = read_artifact(path, INVARIANT_FORMAT, (INVARIANT_VERSION,), "invariant proof")
+            check_hash(path, meta, arrays)
+            if meta.get("key") == clean(key):
+                return {**meta["stats"], "path": str(path), "sha256": meta["sha256"]}
+    stats = prove(system, params["T"], params["c"], params["delta"])
+    meta = {"format": INVARIANT_FORMAT, "format_version": INVARIANT_VERSION, "key": key, "stats": stats,
+            "libraries": library_versions()}
+    with contextlib.suppress(OSError, InputError):
+        path, sha = write_artifact(path, meta, {})
+        return {**stats, "path": str(path), "sha256": sha}
+    return stats
+
+
+def load_states(path: str | os.PathLike) -> np.ndarray:
+    """States from a ``.npy`` file (plain numeric array, never unpickled)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"states file {str(path)!r} does not exist or is not a file", param="states")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(f"{path}: not a readable .npy array of states ({exc})", param="states") from None
+    if isinstance(arr, np.lib.npyio.NpzFile):
+        raise InputError(f"{path}: an .npz archive; give a single .npy array of shape [N, d]", param="states")
+    return arr

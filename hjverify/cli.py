@@ -276,6 +276,90 @@ def cmd_audit(args) -> int:
     return 0
 
 
+def _horizon(text: str):
+    if text is None:
+        return "default"
+    if text.lower() in ("inf", "infinity", "forever"):
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise UsageError(f"--horizon {text!r} is not a number of steps or inf") from None
+
+
+def cmd_certify(args) -> int:
+
+    from .artifacts import save_certificate
+    from .certify import CertifySettings, certify, sample_states
+    from .systems import get_system
+
+    system = get_system(args.system)
+    if (args.states is None) == (args.samples is None):
+        raise UsageError("give either --states FILE.npy or --samples N")
+    if args.states is not None:
+        from .artifacts import load_states
+
+        states = load_states(args.states)
+        label = f"states-{__import__('pathlib').Path(args.states).stem}"
+    else:
+        states = sample_states(system, args.samples, args.seed)
+        label = f"samples{args.samples}_seed{args.seed}"
+    horizon = _horizon(args.horizon)
+    settings = CertifySettings(**({"frontier": args.frontier} if args.frontier else {}))
+    out = args.out
+    if out is None:
+        from .certify.core import resolve_horizon
+
+        h = resolve_horizon(system, horizon)
+        out = f"certificates/{system.name}_h{'inf' if h is None else h}_{label}.npz"
+    from .artifacts import check_writable
+
+    out = check_writable(out)
+    show = _progress_enabled()
+
+    def progress(stage, n_open):
+        if show:
+            print(f"\r{stage}: {n_open} states undecided" + " " * 10, end="", file=sys.stderr, flush=True)
+
+    cert = certify(system, states, horizon, settings, progress=progress)
+    if show:
+        print(file=sys.stderr)
+    save_certificate(cert, out)
+    summary = {**cert.summary(), "output": str(out)}
+    if args.format == "json":
+        print(dumps(summary))
+        return 0
+    print(_table([("system", summary["system"]), ("horizon", "inf" if cert.horizon is None else cert.horizon),
+                  ("states", summary["n"]), ("safe (witness)", summary["safe"]),
+                  ("unsafe (refuted)", summary["unsafe"]), ("undecided", summary["undecided"]),
+                  ("seconds", summary["seconds"]), ("states / s", summary["states_per_second"]),
+                  *[(f"  by {k}", v) for k, v in summary["decided_by"].items()], ("output", summary["output"])]))
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from .artifacts import load_solution
+    from .certify.validate import validate
+
+    sol = load_solution(args.solution)
+    res = validate(sol, args.samples, _horizon(args.horizon), args.seed)
+    if args.format == "json":
+        print(dumps(res))
+        return 0
+    rows = [("solution", args.solution), ("horizon", "inf" if res["horizon"] is None else res["horizon"]),
+            ("samples", res["samples"])]
+    for name in ("positive", "nonpositive"):
+        part = res[name]
+        rows.append((f"V {'> 0' if name == 'positive' else '<= 0'}", f"{part['n']} states"))
+        for key in ("certified_safe", "certified_unsafe", "undecided"):
+            c = part[key]
+            rows.append((f"  {key.replace('_', ' ')}", f"{100 * c['share']:.1f} % [{100 * c['ci95'][0]:.1f}, "
+                                                       f"{100 * c['ci95'][1]:.1f}]"))
+    rows.append(("seconds", res["seconds"]))
+    print(_table(rows))
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .bench import bench_systems, format_table, run_bench
 
@@ -359,6 +443,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--rollouts", type=int, default=100, help="closed-loop rollouts from the undiscounted safe set")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--report", default=None, help="report folder (default reports/audit_<system>)")
+    fmt(s)
+
+    s = command("certify", cmd_certify, "proven per-state verdicts: safe (witness), unsafe (refutation), undecided")
+    s.add_argument("system", help="system name")
+    s.add_argument("--states", default=None, help="states to certify: a .npy file of shape [N, state_dim]")
+    s.add_argument("--samples", type=int, default=None, help="or: N states uniform in the system's domain")
+    s.add_argument("--seed", type=int, default=0, help="seed of --samples (default: 0)")
+    s.add_argument("--horizon", default=None, help="steps to stay safe, or inf (default: the episode length)")
+    s.add_argument("--frontier", type=int, default=None, help="boxes per state in the interval enumeration")
+    s.add_argument("--out", default=None, help="output .npz (default certificates/<system>_h<H>_<states>.npz)")
+    fmt(s)
+
+    s = command("validate", cmd_validate, "measure a value grid against certified verdicts")
+    s.add_argument("solution", help="solution .npz")
+    s.add_argument("--samples", type=int, default=1000, help="uniform states to certify (default: 1000)")
+    s.add_argument("--horizon", default=None, help="steps, or inf (default: the solution's, else the episode's)")
+    s.add_argument("--seed", type=int, default=0)
     fmt(s)
 
     s = command("bench", cmd_bench, "sweep speed of the fast kernels against the straightforward gather")

@@ -92,6 +92,9 @@ class SolverSettings:
             bad("chunk", "must be >= 1")
         if self.horizon is not None and (int(self.horizon) < 1 or self.gamma != 1.0):
             raise InputError(f"horizon {self.horizon!r}: needs gamma = 1 and a horizon >= 1", param="horizon")
+        if self.horizon is not None and self.ordering != "jacobi":
+            raise InputError("horizon needs ordering 'jacobi': a Gauss–Seidel sweep is not one application of T, "
+                             "so H sweeps would not give the H-step value", param="ordering")
 
     def describe(self) -> dict:
         return asdict(self)
@@ -147,9 +150,12 @@ class Solution:
     residuals: np.ndarray  #: ‖V_k − V_{k−1}‖∞ for each sweep k = 1..iterations
     seconds: float
     success: bool
-    status: str  #: "converged", "sign_stable", "horizon" or "max_iterations"
+    status: str  #: "converged", "sign_stable", "horizon", "empty" or "max_iterations"
     message: str
     kernel: str | None  #: the sweep kernel that ran (None: not recorded, an old file)
+    #: γ < 1: ‖T V − V‖∞ / (1 − γ) for the returned V, with T evaluated in float64 after the solve: a bound on
+    #: ‖V − V*‖∞ that holds whatever the rounding of the sweeps (NaN where not computed)
+    verified_bound: float = float("nan")
     box_exit_fraction: float = float("nan")  #: share of safe nodes with a successor leaving the box (g ≥ 0)
     box_face_fraction: float = float("nan")  #: share of safe nodes lying on a face of the box where g ≥ 0
     source: str | None = None  #: the file this solution was read from or written to
@@ -169,9 +175,12 @@ class Solution:
 
     @property
     def error_bound(self) -> float:
-        """A-posteriori bound γ/(1−γ)·‖V_k − V_{k−1}‖∞ on ‖V_k − V*‖∞ (inf for γ = 1 or no sweep)."""
+        """Bound on ‖V − V*‖∞: the float64-verified one where it was computed, else the a-posteriori
+        γ/(1−γ)·‖V_k − V_{k−1}‖∞ of the sweeps (exact-arithmetic reasoning); inf for γ = 1 or no sweep."""
         if self.gamma >= 1.0 or not len(self.residuals):
             return float("inf")
+        if np.isfinite(self.verified_bound):
+            return float(self.verified_bound)
         return self.gamma / (1.0 - self.gamma) * self.last_change
 
     @property
@@ -218,11 +227,12 @@ class Solution:
             "message": self.message,
             "last_change": self.last_change,
             "error_bound": self.error_bound,
+            "sweep_bound": self.gamma / (1.0 - self.gamma) * self.last_change if self.gamma < 1 else float("inf"),
             "safe_fraction": self.safe_fraction,
             "constraint_fraction": float(np.mean(self.margin >= 0)),
             "box_exit_fraction": self.box_exit_fraction,
             "box_face_fraction": self.box_face_fraction,
-            "dtype": self.settings.dtype,
+            "dtype": str(self.values.dtype),
             "kernel": self.kernel,
             "seconds": self.seconds,
         }
@@ -280,8 +290,13 @@ def solve(
         if settings.devices > 1:
             op.shard(settings.devices)
         values, residuals, done = _iterate(op, settings, initial, progress)
+    verified, polished = np.nan, 0
+    if settings.gamma < 1 and len(residuals):
+        budget = int(settings.max_iterations) - len(residuals) if done and settings.dtype == "float32" else 0
+        values, extra, verified = verify_and_polish(system, grid, settings, kernel, values, budget)
+        residuals, polished = np.concatenate([residuals, extra]), len(extra)
     seconds = time.perf_counter() - t0
-    status, success, message = _outcome(settings, residuals, done, values)
+    status, success, message = _outcome(settings, residuals, done, values, verified, polished)
     exit_fraction, face_fraction = box_diagnostics(system, grid, op.box_exit, values)
     return Solution(
         system=system,
@@ -295,6 +310,7 @@ def solve(
         status=status,
         message=message,
         kernel=kernel,
+        verified_bound=float(verified),
         box_exit_fraction=exit_fraction,
         box_face_fraction=face_fraction,
     )
@@ -358,20 +374,66 @@ def _iterate(op, settings: SolverSettings, initial, progress):
 
 
 def _should_stop(settings: SolverSettings, change: float, stable: int) -> bool:
-    """The stop rule: the a-posteriori bound for γ < 1; an exact fixed point or a stable safe set for γ = 1."""
+    """The stop rule: the a-posteriori bound for γ < 1; for γ = 1 an exact fixed point, or a stable safe set
+    (never before the horizon, when one is set: only an exact fixed point ends an H-step value early)."""
     gamma = settings.gamma
     if gamma < 1.0:
         return change <= settings.tol * (1.0 - gamma) / gamma
+    if settings.horizon is not None:
+        return change == 0.0
     return change == 0.0 or (stable >= settings.sign_patience and change <= settings.tol)
 
 
-def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values: np.ndarray):
+def verify_and_polish(system: System, grid: Grid, settings: SolverSettings, kernel: str, values: np.ndarray,
+                      polish: int):
+    """Evaluate ``T`` in float64 at the result; while the bound misses ``tol``, take up to ``polish`` more
+    sweeps in float64 (float32 rounding can stall the sweeps above the tolerance).
+
+    Returns ``(values, extra_residuals, verified_bound)``, with ``verified_bound = ‖T V − V‖∞ / (1 − γ)`` for the
+    returned ``V``: by the contraction, a bound on ``‖V − V*‖∞`` that does not rely on the sweeps' rounding.
+    """
+    import jax.numpy as jnp
+
+    gamma = settings.gamma
+    extra: list[float] = []
+    with x64_context("float64"):
+        op = make_operator(system, grid, gamma, "float64", kernel)
+        step = op.make_step()
+        v = op.to_internal(jnp.asarray(values.reshape(-1).astype(np.float64)))
+        vn, change, _ = step(v)
+        while float(change) / (1.0 - gamma) > settings.tol and len(extra) < polish:
+            v = vn
+            extra.append(float(change))
+            vn, change, _ = step(v)
+        out = values if not extra else np.asarray(op.to_natural(v)).reshape(grid.shape)
+    return out, np.asarray(extra), float(change) / (1.0 - gamma)
+
+
+def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values: np.ndarray, verified: float,
+             polished: int = 0):
     """``(status, success, message)`` of a finished iteration."""
     gamma = settings.gamma
     total = len(residuals)
     last = float(residuals[-1]) if total else float("inf")
+    empty = not np.any(values > 0)
+    if done and gamma < 1.0 and verified > settings.tol:
+        return "max_iterations", False, (
+            f"stopped at max_iterations={total} while polishing in float64; the float64-verified error bound "
+            f"{verified:.3g} exceeds tol {settings.tol:g}"
+        )
     if done and gamma < 1.0:
-        return "converged", True, f"error bound {gamma / (1 - gamma) * last:.3g} <= tol {settings.tol:g}"
+        polish = (f"; the last {polished} sweeps in float64, since {settings.dtype} rounding stalled above the "
+                  "tolerance" if polished else "")
+        return "converged", True, f"error bound {verified:.3g} <= tol {settings.tol:g} (verified in float64{polish})"
+    if gamma == 1.0 and empty and (done or settings.horizon is not None and total == int(settings.horizon)):
+        return "empty", False, (
+            f"the safe set is empty after {total} sweeps: on this grid the undiscounted interpolating iteration "
+            "leaves no state with a positive value (value leaks through interpolation), so it says nothing about "
+            "which states are safe; use certified verdicts (hjverify certify) or a finer grid"
+        )
+    if done and last == 0.0 and settings.horizon is not None:
+        return "converged", True, (f"exact fixed point after {total} sweeps, before the horizon "
+                                   f"{settings.horizon}: it is also the {settings.horizon}-step value")
     if done and last == 0.0:
         return "converged", True, "exact fixed point (no value changed in the last sweep)"
     if done:

@@ -55,6 +55,10 @@ class System(ABC):
     preferred_kernel: ClassVar[str] = "fused"  #: the sweep kernel ``kernel="auto"`` picks for this system
     plot: ClassVar[PlotSpec]  #: how solutions of this system are pictured
     bench_grids: ClassVar[tuple[tuple[int, ...], ...]] = ()  #: grid shapes timed by ``hjverify bench``
+    #: certification strategy (:data:`hjverify.certify.strategies.STRATEGIES`)
+    certifier: ClassVar[str] = "generic"
+    #: cells per axis of the sound cell kernels the generic certifier uses (None: no cell kernel)
+    kernel_cells: ClassVar[tuple[int, ...] | None] = None
 
     params: Any  #: frozen dataclass of physical parameters
     state_vars: tuple[StateVar, ...]  #: the state coordinates (set by ``__init__``, may depend on params)
@@ -84,9 +88,20 @@ class System(ABC):
     def step(self, state, action: int, xp=np):
         """Successor of ``state`` (shape ``[..., d]``) under action index ``action``."""
 
+    def step_exact(self, state: np.ndarray, action: int) -> np.ndarray:
+        """One step of a single state ``[d]`` in exactly the environment's float64 arithmetic (what the shield and
+        the witness replays simulate). The default is :meth:`step` on the 1-D array, which is what ``Kart-v0``
+        calls; a system whose environment computes differently overrides it."""
+        return self.step(np.asarray(state, dtype=np.float64), action, xp=np)
+
     @abstractmethod
     def margin(self, state, xp=np):
         """Safety margin ``g`` (``< 0`` is failure), shape ``state.shape[:-1]``."""
+
+    def constraint_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)``: a box that contains every state with ``g ≥ 0`` (±inf where unconstrained). Certificates
+        intersect enclosures with it, since states outside it have failed. The default constrains nothing."""
+        return np.full(self.state_dim, -np.inf), np.full(self.state_dim, np.inf)
 
     def default_domain(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[int, ...]]:
         """``(low, high, nodes)`` of the default grid."""

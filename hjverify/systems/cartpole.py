@@ -95,6 +95,7 @@ class CartPole(System):
     preferred_kernel = "separable"
     plot = PlotSpec(axes=(0, 2), cuts={1: (-1.0, 0.0, 1.0), 3: (-1.0, 0.0, 1.0)})
     bench_grids = ((31, 31, 31, 31), (41, 41, 41, 41), (51, 51, 51, 51))
+    certifier = "cartpole"
 
     def __init__(self, params: CartPoleParams | None = None):
         self.params = params or CartPoleParams()
@@ -131,6 +132,26 @@ class CartPole(System):
             ],
             axis=-1,
         )
+
+    def step_exact(self, state, action: int) -> np.ndarray:
+        """Gymnasium's ``CartPoleEnv.step`` line by line: numpy float64 scalars, ``np.cos``, ``np.square``."""
+        p = self.params
+        x, x_dot, theta, theta_dot = np.asarray(state, dtype=np.float64)
+        force = p.force_mag if action == 1 else -p.force_mag
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + p.polemass_length * np.square(theta_dot) * sintheta) / p.total_mass
+        thetaacc = (p.gravity * sintheta - costheta * temp) / (
+            p.length * (4.0 / 3.0 - p.masspole * np.square(costheta) / p.total_mass)
+        )
+        xacc = temp - p.polemass_length * thetaacc * costheta / p.total_mass
+        return np.array((x + p.tau * x_dot, x_dot + p.tau * xacc, theta + p.tau * theta_dot,
+                         theta_dot + p.tau * thetaacc), dtype=np.float64)
+
+    def constraint_box(self):
+        p = self.params
+        return (np.array([-p.x_threshold, -np.inf, -p.theta_threshold, -np.inf]),
+                np.array([p.x_threshold, np.inf, p.theta_threshold, np.inf]))
 
     def margin(self, state, xp=np):
         p = self.params

@@ -47,6 +47,7 @@ class DoubleIntegrator(System):
     action_labels = ("accelerate −", "coast", "accelerate +")
     plot = PlotSpec(axes=(0, 1))
     bench_grids = ((201, 201), (801, 801))
+    kernel_cells = (384, 640)
 
     def __init__(self, params: DoubleIntegratorParams | None = None):
         self.params = params or DoubleIntegratorParams()
@@ -65,6 +66,9 @@ class DoubleIntegrator(System):
         u = (int(action) - 1) * self.params.u_max
         tau = self.params.tau
         return xp.stack([p + tau * v, v + tau * u], axis=-1)
+
+    def constraint_box(self):
+        return np.array([-self.params.p_max, -np.inf]), np.array([self.params.p_max, np.inf])
 
     def margin(self, state, xp=np):
         return self.params.p_max - xp.abs(state[..., 0])

@@ -123,6 +123,7 @@ class Kart(System):
     episode_steps = 300  # Kart-v0's time limit (30 s)
     plot = PlotSpec(axes=(0, 1), cuts={2: (4.0, 8.0, 12.0, 16.0)})
     bench_grids = ((77, 49, 29), (153, 97, 57))  # the default grid and about twice the nodes per axis
+    kernel_cells = (76, 48, 28)  # one cell between neighbouring nodes of the default grid
     action_labels = tuple(
         f"steer {d:+.3f} rad, {'brake' if a < 0 else 'coast' if a == 0 else 'throttle'} {a:+.1f} m/s²"
         for d in STEERING
@@ -144,6 +145,10 @@ class Kart(System):
 
     def step(self, state, action: int, xp=np):
         return kart_rk4(state, action, self.params, xp)[0]
+
+    def constraint_box(self):
+        p = self.params
+        return np.array([-p.width, -p.psi_max, -np.inf]), np.array([p.width, p.psi_max, np.inf])
 
     def margin(self, state, xp=np):
         p = self.params

@@ -1,0 +1,212 @@
+"""Per-state certificates: one verdict per state for "stays safe for H steps", each one proven.
+
+* **safe** (``1``): a witness. For finite H, an action sequence that survives H steps when replayed with the
+  environment's float64 arithmetic (every witness is replayed before it counts). For H = inf, a replayed prefix
+  that reaches a certified invariant set (its certificate is in the metadata).
+* **unsafe** (``−1``): a proof that every action sequence fails within ``refuted_by ≤ H`` steps: a sound interval
+  enumeration (:mod:`hjverify.intervals`), the outer cell kernel, or the start state has already failed.
+* **undecided** (``0``): neither was found. Never a guess.
+
+:func:`certify` runs a system's strategy (:mod:`hjverify.certify.strategies`): cheap witness policies first,
+then heavier search and refutation on the states still open.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from .replay import failed, survived
+
+SAFE, UNSAFE, UNDECIDED = 1, -1, 0
+DEFAULT = "default"
+
+
+@dataclass(frozen=True)
+class CertifySettings:
+    """Budgets of the certification. Larger budgets decide more states and take longer; none affects soundness."""
+
+    frontier: int = 4096  #: boxes the interval enumeration keeps per state before it merges or abstracts
+    beam: tuple[int, ...] = (128, 2048)  #: beam widths of the witness search, tried in turn
+    abstraction: tuple[int, ...] = (64, 128)  #: cells per axis of the refutation abstraction (fast, thorough)
+    adaptive_runs: int = 400  #: runs of the adaptive (prefix-splitting) refutation per state
+    thorough: bool = False  #: add a last, slower refutation pass (finer abstraction, 5x the runs)
+    env_replay: bool = False  #: also replay every witness in the Gymnasium environment itself
+
+    def __post_init__(self):
+        if int(self.frontier) < 1:
+            raise InputError(f"frontier must be >= 1, got {self.frontier!r}", param="frontier")
+        if any(int(b) < 1 for b in self.beam):
+            raise InputError(f"beam widths must be >= 1, got {self.beam!r}", param="beam")
+
+    def describe(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Certificate:
+    """Verdicts for a batch of states (see the module docstring)."""
+
+    system: object
+    horizon: int | None  #: steps the verdicts are about (None: forever)
+    states: np.ndarray  #: [N, d] float64
+    verdict: np.ndarray  #: [N] int8: 1 safe, −1 unsafe, 0 undecided
+    witness_actions: np.ndarray | None  #: [N, H] int16, −1 where there is no witness (None for H = inf)
+    refuted_by: np.ndarray  #: [N] int32: step by which every action sequence has failed, −1 if not refuted
+    method: np.ndarray  #: [N] int8: index into ``methods`` of what decided the state (−1: nothing)
+    methods: tuple[str, ...]  #: names of the methods, in the order of ``method``
+    settings: CertifySettings
+    seconds: float
+    info: dict = field(default_factory=dict)  #: method settings and certificates (invariant set, kernels)
+    source: str | None = None
+    sha256: str | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.states)
+
+    def counts(self) -> dict:
+        return {"n": self.n, "safe": int(np.sum(self.verdict == SAFE)), "unsafe": int(np.sum(self.verdict == UNSAFE)),
+                "undecided": int(np.sum(self.verdict == UNDECIDED))}
+
+    def summary(self) -> dict:
+        c = self.counts()
+        by = {m: int(np.sum(self.method == i)) for i, m in enumerate(self.methods) if np.any(self.method == i)}
+        return {"system": self.system.name, **c, "horizon": self.horizon, "seconds": self.seconds,
+                "states_per_second": self.n / self.seconds if self.seconds > 0 else float("inf"),
+                "undecided_fraction": c["undecided"] / c["n"] if c["n"] else float("nan"), "decided_by": by}
+
+
+class Ledger:
+    """The verdicts being built: every strategy stage records into it; witnesses are replayed on entry."""
+
+    def __init__(self, system, states: np.ndarray, horizon: int | None, settings: CertifySettings):
+        self.system, self.states, self.horizon, self.settings = system, states, horizon, settings
+        n = len(states)
+        self.verdict = np.zeros(n, np.int8)
+        self.refuted_by = np.full(n, -1, np.int32)
+        self.method = np.full(n, -1, np.int8)
+        self.witness = None if horizon is None else np.full((n, horizon), -1, np.int16)
+        self.methods: list[str] = []
+        self.info: dict = {}
+        self.rejected = 0  #: witnesses a finder proposed that did not survive replay (should stay 0)
+
+    def open(self) -> np.ndarray:
+        """Indices of the states still undecided."""
+        return np.flatnonzero(self.verdict == UNDECIDED)
+
+    def _method(self, name: str) -> int:
+        if name not in self.methods:
+            self.methods.append(name)
+        return self.methods.index(name)
+
+    def witnessed(self, idx, actions: np.ndarray, name: str) -> int:
+        """Record witnesses ``actions`` ``[len(idx), H]`` for states ``idx`` after replaying them; return how
+        many survived the replay (the others stay undecided)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if not len(idx):
+            return 0
+        ok = survived(self.system, self.states[idx], actions) == self.horizon
+        if self.settings.env_replay and self.system.env_id is not None:
+            from .replay import survived_in_env
+
+            ok &= np.array([survived_in_env(self.system, self.states[i], actions[j]) == self.horizon
+                            for j, i in enumerate(idx)], bool)
+        self.rejected += int(np.sum(~ok))
+        good = idx[ok]
+        self.verdict[good] = SAFE
+        self.witness[good] = actions[ok]
+        self.method[good] = self._method(name)
+        return len(good)
+
+    def safe_forever(self, idx, name: str) -> None:
+        """Record states proven safe forever (H = inf) by a certified invariant set and a replayed prefix."""
+        idx = np.asarray(idx, dtype=np.int64)
+        self.verdict[idx] = SAFE
+        self.method[idx] = self._method(name)
+
+    def refuted(self, idx, steps, name: str) -> None:
+        """Record states proven unsafe: every action sequence fails within ``steps`` (≤ H) steps."""
+        idx = np.asarray(idx, dtype=np.int64)
+        steps = np.broadcast_to(np.asarray(steps, np.int32), idx.shape)
+        ok = steps >= 0
+        if self.horizon is not None:
+            ok &= steps <= self.horizon
+        self.verdict[idx[ok]] = UNSAFE
+        self.refuted_by[idx[ok]] = steps[ok]
+        self.method[idx[ok]] = self._method(name)
+
+
+def resolve_horizon(system, horizon):
+    """The horizon a certificate is about: an int, None for forever, or the system's episode length."""
+    if horizon == DEFAULT:
+        return system.episode_steps
+    if horizon is None or horizon == "inf" or (isinstance(horizon, float) and np.isinf(horizon)):
+        return None
+    if isinstance(horizon, bool) or not float(horizon).is_integer() or int(horizon) < 1:
+        raise InputError(f"horizon must be a positive integer or inf, got {horizon!r}", param="horizon")
+    return int(horizon)
+
+
+def check_states(system, states) -> np.ndarray:
+    """``states`` as float64 ``[N, d]`` inside the system's domain (its default grid box), or an InputError
+    naming the first bad row."""
+    s = np.asarray(states)
+    d = system.state_dim
+    if s.ndim == 1 and s.shape[0] == d:
+        s = s[None]
+    if s.ndim != 2 or s.shape[1] != d:
+        raise InputError(f"states must have shape [N, {d}] for {system.name}, got {list(s.shape)}", param="states")
+    if not np.issubdtype(s.dtype, np.number) or np.issubdtype(s.dtype, np.complexfloating):
+        raise InputError(f"states must be real numbers, got dtype {s.dtype}", param="states")
+    s = s.astype(np.float64)
+    bad = ~np.all(np.isfinite(s), axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError(f"state row {i} is not finite: {s[i].tolist()}", param="states")
+    low, high, _ = system.default_domain()
+    out = ~np.all((s >= np.array(low)) & (s <= np.array(high)), axis=1)
+    if out.any():
+        i = int(np.flatnonzero(out)[0])
+        box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(system.state_names, low, high))
+        raise InputError(f"state row {i} {s[i].tolist()} is outside the domain of {system.name} ({box})",
+                         param="states")
+    return s
+
+
+def sample_states(system, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` states uniform in the system's domain (its default grid box)."""
+    if int(n) < 1:
+        raise InputError(f"samples must be >= 1, got {n!r}", param="samples")
+    low, high, _ = system.default_domain()
+    return np.random.default_rng(seed).uniform(low, high, size=(int(n), system.state_dim))
+
+
+def certify(system, states, horizon=DEFAULT, settings: CertifySettings | None = None, *, progress=None) -> Certificate:
+    """Certify every state of ``states`` ``[N, d]`` for ``horizon`` steps (an int, ``None`` / ``"inf"`` for
+    forever, or ``"default"``: the system's episode length, forever if it has none).
+
+    ``progress(stage, open_states)`` is called after each stage.
+    """
+    from .strategies import strategy_for
+
+    t0 = time.perf_counter()
+    settings = settings or CertifySettings()
+    states = check_states(system, states)
+    horizon = resolve_horizon(system, horizon)
+    ledger = Ledger(system, states, horizon, settings)
+    dead = np.flatnonzero(failed(system, states))
+    ledger.refuted(dead, 0, "failed at the start")
+    strategy = strategy_for(system)
+    for stage in strategy.stages(ledger):
+        if not len(ledger.open()):
+            break
+        stage(ledger)
+        if progress is not None:
+            progress(getattr(stage, "__name__", "stage"), len(ledger.open()))
+    info = {**ledger.info, "strategy": strategy.describe(), "rejected_witnesses": ledger.rejected}
+    return Certificate(system, horizon, states, ledger.verdict, ledger.witness, ledger.refuted_by, ledger.method,
+                       tuple(ledger.methods), settings, time.perf_counter() - t0, info)

@@ -1,0 +1,195 @@
+"""Generic witness finders and the generic sound refutation, vectorised with numpy.
+
+* :func:`rollout` — a batched policy, run with the exact float64 step; it hands over to a certified invariant
+  set as soon as a state enters it.
+* :func:`beam_search` — per start, the ``B`` best states by a heuristic score at every depth, all actions
+  expanded, failed states dropped; parents are kept so that the surviving path can be read back.
+* :func:`refute_by_enumeration` — every action sequence at once, as boxes: the interval images of the frontier
+  (:func:`hjverify.intervals.box_image`), intersected with the system's constraint box (states outside it have
+  failed), boxes that have failed everywhere dropped, and, when the frontier grows beyond its budget, boxes
+  merged into their hulls (an over-approximation, hence still sound). An empty frontier at step ``k`` proves that
+  every action sequence fails within ``k`` steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..intervals import box_image, box_margin
+from .replay import failed, step_rows
+
+
+def rollout(system, states: np.ndarray, policy, horizon: int, invariant=None):
+    """Run ``policy`` (``[B, d] -> [B]`` actions) from ``states`` for up to ``horizon`` steps, switching to the
+    invariant set's own action once a state is in it.
+
+    Returns ``(actions [N, horizon] int16 with −1 after a failure, survived [N], entered [N])`` where
+    ``entered`` is the step at which the state was first in the invariant set (−1: never).
+    """
+    s = np.array(states, dtype=np.float64)
+    n = len(s)
+    actions = np.full((n, horizon), -1, np.int16)
+    alive = ~failed(system, s)
+    surv = np.where(alive, horizon, -1)
+    entered = np.full(n, -1, np.int64)
+    for t in range(horizon):
+        idx = np.flatnonzero(alive)
+        if not len(idx):
+            break
+        a = np.asarray(policy(s[idx]), np.int64)
+        if invariant is not None:
+            inside = invariant.contains(s[idx])
+            first = inside & (entered[idx] < 0)
+            entered[idx[first]] = t
+            if inside.any():
+                a[inside] = invariant.action(s[idx[inside]])
+        actions[idx, t] = a
+        s[idx] = step_rows(system, s[idx], a)
+        bad = idx[failed(system, s[idx])]
+        surv[bad] = t
+        alive[bad] = False
+    if invariant is not None:  # a state that enters the set on the last step
+        idx = np.flatnonzero(alive & (entered < 0))
+        if len(idx):
+            entered[idx[invariant.contains(s[idx])]] = horizon
+    return actions, surv, entered
+
+
+def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, invariant=None):
+    """Beam search for witnesses from each start (vectorised over starts).
+
+    ``score(states [M, d]) -> [M]`` ranks states (lower is better). A path that enters ``invariant`` is completed
+    with the set's actions. Returns ``(actions [N, horizon] int16, reached [N])``: ``reached`` is the step at which
+    the path entered the invariant set, ``horizon`` if it survived every step without, −1 if no path was found.
+    """
+    A = system.n_actions
+    n = len(starts)
+    out = np.full((n, horizon), -1, np.int16)
+    beam = np.array(starts, dtype=np.float64)
+    owner = np.arange(n)
+    parents, acts = [], []
+    done_at = np.full(n, -1)  # depth at which a start's path reached the set (or the horizon)
+    hit_node = np.full(n, -1)
+    for depth in range(horizon):
+        if invariant is not None and len(beam):
+            inside = invariant.contains(beam)
+            for j in np.flatnonzero(inside):
+                o = owner[j]
+                if done_at[o] < 0:
+                    done_at[o], hit_node[o] = depth, j
+            keep = done_at[owner] < 0
+        else:
+            keep = np.ones(len(beam), bool)
+        live = np.flatnonzero(keep)
+        if not len(live):
+            break
+        cand_parent = np.repeat(live, A)
+        cand_act = np.tile(np.arange(A), len(live))
+        cand = step_rows(system, beam[cand_parent], cand_act)
+        ok = ~failed(system, cand)
+        cand_parent, cand_act, cand = cand_parent[ok], cand_act[ok], cand[ok]
+        cand_owner = owner[cand_parent]
+        if not len(cand):
+            parents.append(np.zeros(0, np.int64))
+            acts.append(np.zeros(0, np.int64))
+            beam, owner = cand, cand_owner
+            break
+        order = np.lexsort((score(cand), cand_owner))
+        rank = np.empty(len(order), np.int64)
+        sorted_owner = cand_owner[order]
+        starts_of = np.searchsorted(sorted_owner, sorted_owner, side="left")
+        rank[order] = np.arange(len(order)) - starts_of
+        sel = np.flatnonzero(rank < width)
+        parents.append(cand_parent[sel])
+        acts.append(cand_act[sel])
+        beam, owner = cand[sel], cand_owner[sel]
+    depth_reached = len(parents)
+    # starts whose beam survived every step: take the first surviving node of each
+    if depth_reached == horizon and len(beam):
+        for j in range(len(beam)):
+            o = owner[j]
+            if done_at[o] < 0:
+                done_at[o], hit_node[o] = horizon, j
+    found = done_at >= 0
+    for o in np.flatnonzero(found):
+        d, j = int(done_at[o]), int(hit_node[o])
+        path = np.empty(d, np.int64)
+        for k in range(d - 1, -1, -1):
+            path[k] = acts[k][j]
+            j = parents[k][j]
+        out[o, :d] = path
+    if invariant is not None and found.any():  # complete with the invariant set's actions
+        idx = np.flatnonzero(found & (done_at < horizon))
+        if len(idx):
+            s = np.array(starts[idx], dtype=np.float64)
+            for t in range(horizon):
+                pre = t < done_at[idx]
+                a = np.where(pre, out[idx, t], 0).astype(np.int64)
+                post = ~pre
+                if post.any():
+                    a[post] = invariant.action(s[post])
+                out[idx, t] = a
+                s = step_rows(system, s, a)
+    return out, done_at
+
+
+def _merge(lo, hi, owner, budget: int, scale: np.ndarray):
+    """Merge boxes of the same owner into hulls, on a quantisation grid that coarsens until every owner has at
+    most ``budget`` boxes (sound: hulls contain what they replace)."""
+    q = scale.copy()
+    while True:
+        counts = np.bincount(owner)
+        if counts.max(initial=0) <= budget:
+            return lo, hi, owner
+        key_cells = np.floor((lo + hi) / (2 * q)).astype(np.int64)
+        key = np.concatenate([owner[:, None], key_cells], axis=1)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        m = inv.max() + 1
+        nlo = np.full((m, lo.shape[1]), np.inf)
+        nhi = np.full((m, lo.shape[1]), -np.inf)
+        np.minimum.at(nlo, inv, lo)
+        np.maximum.at(nhi, inv, hi)
+        nowner = np.zeros(m, np.int64)
+        nowner[inv] = owner
+        lo, hi, owner = nlo, nhi, nowner
+        q = q * 2.0
+
+
+def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int, max_boxes: int = 1 << 18):
+    """For each start, the step by which every action sequence has failed (−1: not proven within ``horizon``).
+
+    ``budget`` boxes per start are kept before merging; all starts are propagated together, at most
+    ``max_boxes`` boxes in all.
+    """
+    low, high, _ = system.default_domain()
+    scale = (np.asarray(high) - np.asarray(low)) * 1e-6  # first quantisation: a millionth of the box
+    clo, chi = system.constraint_box()
+    n = len(starts)
+    result = np.full(n, -1, np.int32)
+    lo = np.array(starts, dtype=np.float64)
+    hi = lo.copy()
+    owner = np.arange(n)
+    per_start = max(1, min(int(budget), max_boxes // max(n, 1)))
+    for t in range(1, horizon + 1):
+        A = system.n_actions
+        nlo, nhi = [], []
+        for a in range(A):
+            ilo, ihi = box_image(system, lo, hi, a)
+            nlo.append(ilo)
+            nhi.append(ihi)
+        lo = np.maximum(np.concatenate(nlo), clo)
+        hi = np.minimum(np.concatenate(nhi), chi)
+        owner = np.tile(owner, A)
+        nonempty = np.all(lo <= hi, axis=1)
+        _, ghi = box_margin(system, lo, hi)
+        keep = nonempty & (ghi >= 0)
+        lo, hi, owner = lo[keep], hi[keep], owner[keep]
+        alive = np.zeros(n, bool)
+        alive[owner] = True
+        newly = np.flatnonzero(~alive & (result < 0))
+        result[newly] = t
+        if not len(owner):
+            break
+        lo, hi, owner = _merge(lo, hi, owner, per_start, scale)
+    return result

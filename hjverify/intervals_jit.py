@@ -1,0 +1,111 @@
+"""Scalar interval rules for compiled (numba) loops: the counterpart of :mod:`hjverify.intervals`.
+
+Intervals are pairs ``(lo, hi)`` of float64. Rounding rule: every arithmetic result ``r`` (computed with
+round-to-nearest) is widened to ``dn(r) = r − |r|·4.5e−16 − 1e−300`` and ``up(r) = r + |r|·4.5e−16 + 1e−300``.
+Round-to-nearest errs by at most ``2⁻⁵³|exact|`` (1.1e−16 relative) for normal results and ``2⁻¹⁰⁷⁵`` absolute for
+subnormal ones; the widening (≥ 3.3e−16 relative after its own rounding, plus 1e−300) exceeds that, so
+``[dn(lo), up(hi)]`` contains the exact real result for all operands in the operand intervals, and — rounding
+being monotone — the float64 result the environment computes from any float operands in them. By induction over
+the operations of the environment's formula (evaluated in the same tree), an interval image contains the
+environment's float successor. ``sin``, ``cos``, ``tan`` (and ``sec·tan``) results are widened by 1e−14 relative
+plus 1e−15 absolute: tens of ulps, far above the < 1 ulp of glibc and the ≤ 4 ulp of vectorised numpy kernels.
+The trigonometric rules use monotonicity on ``(−π/2, π/2)``; callers keep angles there.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+REL = 4.5e-16
+TINY = 1e-300
+LIBM_REL = 1e-14
+LIBM_ABS = 1e-15
+
+
+@njit(inline="always", cache=True)
+def dn(r):
+    return r - abs(r) * REL - TINY
+
+
+@njit(inline="always", cache=True)
+def up(r):
+    return r + abs(r) * REL + TINY
+
+
+@njit(inline="always", cache=True)
+def ldn(r):
+    return r - abs(r) * LIBM_REL - LIBM_ABS
+
+
+@njit(inline="always", cache=True)
+def lup(r):
+    return r + abs(r) * LIBM_REL + LIBM_ABS
+
+
+@njit(inline="always", cache=True)
+def iadd(alo, ahi, blo, bhi):
+    return dn(alo + blo), up(ahi + bhi)
+
+
+@njit(inline="always", cache=True)
+def isub(alo, ahi, blo, bhi):
+    return dn(alo - bhi), up(ahi - blo)
+
+
+@njit(inline="always", cache=True)
+def imul(alo, ahi, blo, bhi):
+    p1, p2, p3, p4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
+    return dn(min(min(p1, p2), min(p3, p4))), up(max(max(p1, p2), max(p3, p4)))
+
+
+@njit(inline="always", cache=True)
+def iscale(c, alo, ahi):
+    """``c·[alo, ahi]`` for a float constant ``c``."""
+    if c >= 0:
+        return dn(c * alo), up(c * ahi)
+    return dn(c * ahi), up(c * alo)
+
+
+@njit(inline="always", cache=True)
+def idiv(alo, ahi, blo, bhi):
+    """``[a] / [b]`` for ``0 ∉ [b]`` (callers guarantee it)."""
+    q1, q2, q3, q4 = alo / blo, alo / bhi, ahi / blo, ahi / bhi
+    return dn(min(min(q1, q2), min(q3, q4))), up(max(max(q1, q2), max(q3, q4)))
+
+
+@njit(inline="always", cache=True)
+def isqr(alo, ahi):
+    if alo >= 0:
+        return dn(alo * alo), up(ahi * ahi)
+    if ahi <= 0:
+        return dn(ahi * ahi), up(alo * alo)
+    return 0.0, up(max(alo * alo, ahi * ahi))
+
+
+@njit(inline="always", cache=True)
+def isin(lo, hi):
+    return ldn(math.sin(lo)), lup(math.sin(hi))
+
+
+@njit(inline="always", cache=True)
+def icos(lo, hi):
+    if lo >= 0:
+        return ldn(math.cos(hi)), min(1.0, lup(math.cos(lo)))
+    if hi <= 0:
+        return ldn(math.cos(lo)), min(1.0, lup(math.cos(hi)))
+    return ldn(min(math.cos(lo), math.cos(hi))), 1.0
+
+
+@njit(inline="always", cache=True)
+def itan(lo, hi):
+    return ldn(math.tan(lo)), lup(math.tan(hi))
+
+
+@njit(inline="always", cache=True)
+def isectan(lo, hi):
+    """``sec t · tan t``, increasing on (−π/2, π/2); each end evaluated as tan/cos and widened."""
+    a = math.tan(lo) / math.cos(lo)
+    b = math.tan(hi) / math.cos(hi)
+    return ldn(a) - 1e-15, lup(b) + 1e-15
