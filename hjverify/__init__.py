@@ -21,6 +21,18 @@ from .systems import available as available_systems
 from .systems import get_system
 
 
+def __getattr__(name):  # heavier parts load on first use
+    if name == "SafetyShield":
+        from .shield import SafetyShield
+
+        return SafetyShield
+    if name == "certify":
+        from .certify import certify
+
+        return certify
+    raise AttributeError(f"module 'hjverify' has no attribute {name!r}")
+
+
 def _register() -> None:
     from .envs import register_envs
 
@@ -37,9 +49,11 @@ __all__ = [
     "HjverifyError",
     "InputError",
     "ResourceError",
+    "SafetyShield",
     "Solution",
     "SolverSettings",
     "available_systems",
+    "certify",
     "get_system",
     "load_solution",
     "save_solution",

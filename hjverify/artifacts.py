@@ -134,6 +134,7 @@ class Persisted:
     key: str  #: metadata key, also the Solution field it fills
     dump: Callable[[Any], Any]  #: Solution -> JSON-ready value
     load: Callable[[Any], Any]  #: JSON value -> field value (raises ValueError / TypeError / KeyError if bad)
+    optional: bool = False  #: a file without the key reads it as None (fields added within a format version)
 
 
 def _load_system(d):
@@ -178,7 +179,7 @@ PERSISTED: tuple[Persisted, ...] = (
     Persisted("status", lambda s: s.status, _typed(str)),
     Persisted("message", lambda s: s.message, _typed(str)),
     Persisted("seconds", lambda s: s.seconds, _number),
-    Persisted("verified_bound", lambda s: s.verified_bound, _number),
+    Persisted("verified_bound", lambda s: s.verified_bound, _number, optional=True),
     Persisted("box_exit_fraction", lambda s: s.box_exit_fraction, _number),
     Persisted("box_face_fraction", lambda s: s.box_face_fraction, _number),
 )
@@ -274,7 +275,7 @@ def _read_v2(path: Path, meta: dict, arrays: dict) -> dict:
     out = {}
     for p in PERSISTED:
         try:
-            out[p.key] = p.load(meta[p.key])
+            out[p.key] = p.load(meta.get(p.key) if p.optional else meta[p.key])
         except (KeyError, TypeError, ValueError) as exc:
             raise ArtifactError(f"{path}: metadata field {p.key!r} is missing or invalid ({exc})") from None
     if meta.get("gamma") != out["settings"].gamma:

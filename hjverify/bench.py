@@ -98,3 +98,51 @@ def format_table(res: dict) -> str:
             f"{r.get(f'{k}_seconds_to_tol', float('nan')):.1f} ({r.get('gather_seconds_to_tol', float('nan')):.1f}) |"
         )
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Certified truth: decisiveness and speed of `certify`, failures and cost of the shield
+
+def bench_certify(name: str, n: int, horizon="default", seed: int = 0) -> dict:
+    """Certify ``n`` benchmark states (after one warm-up state, so compilation is not timed)."""
+    from .certify import certify, sample_states
+    from .systems import get_system
+
+    system = get_system(name)
+    states = sample_states(system, n, seed)
+    certify(system, states[:1], horizon)  # compile, prove and cache what the strategy needs
+    cert = certify(system, states, horizon)
+    s = cert.summary()
+    return {"system": name, "horizon": s["horizon"], "n": s["n"], "safe": s["safe"], "unsafe": s["unsafe"],
+            "undecided": s["undecided"], "undecided_fraction": s["undecided_fraction"], "seconds": s["seconds"],
+            "states_per_second": s["states_per_second"], "rejected_witnesses": cert.info["rejected_witnesses"]}
+
+
+def bench_shield(name: str, episodes: int, seed: int = 0) -> dict:
+    """``episodes`` shielded episodes of the system's environment under a uniformly random nominal policy."""
+    import gymnasium as gym
+    import numpy as np
+
+    from .shield import SafetyShield
+    from .systems import get_system
+
+    system = get_system(name)
+    env = SafetyShield(gym.make(system.env_id))
+    rng = np.random.default_rng(seed)
+    failures = guaranteed = steps = overrides = 0
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for ep in range(episodes):
+        _, info = env.reset(seed=seed + ep)
+        guaranteed += info["shield"]["guaranteed"]
+        done = False
+        while not done:
+            _, _, term, trunc, info = env.step(int(rng.integers(env.action_space.n)))
+            steps += 1
+            overrides += info["shield"]["overridden"]
+            failures += bool(term) and info["shield"]["guaranteed"]
+            done = term or trunc
+    seconds = time.perf_counter() - t0
+    return {"system": name, "episodes": episodes, "certified_starts": guaranteed, "failures": failures,
+            "steps": steps, "shield_rate": overrides / max(steps, 1), "us_per_step": 1e6 * seconds / max(steps, 1),
+            "seconds": seconds}

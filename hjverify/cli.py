@@ -77,7 +77,7 @@ def field_values(args, cls, **fixed) -> dict:
     return {**out, **fixed}
 
 
-SOLVE_FIELDS = ("gamma", "tol", "max_iterations", "horizon", "dtype", "kernel", "devices", "ordering")
+SOLVE_FIELDS = ("gamma", "tol", "max_iterations", "horizon", "dtype", "kernel", "devices", "ordering", "steps")
 TRAIN_FIELDS = ("episodes", "seed", "filter", "gamma", "gamma_safety", "threshold", "hidden", "lr", "safety_lr",
                 "batch_size", "buffer_size", "learning_starts", "tau", "target_entropy_scale", "updates_per_step",
                 "safety_updates_per_step", "max_episode_steps")
@@ -342,7 +342,12 @@ def cmd_validate(args) -> int:
     from .certify.validate import validate
 
     sol = load_solution(args.solution)
-    res = validate(sol, args.samples, _horizon(args.horizon), args.seed)
+    cert = None
+    if args.certificate:
+        from .artifacts import load_certificate
+
+        cert = load_certificate(args.certificate)
+    res = validate(sol, args.samples, _horizon(args.horizon), args.seed, certificate=cert)
     if args.format == "json":
         print(dumps(res))
         return 0
@@ -372,6 +377,8 @@ def cmd_bench(args) -> int:
         if show:
             print(f"{row['system']} {row['grid']}: {row['speedup']:.2f}x", file=sys.stderr)
 
+    if args.certify or args.shield:
+        return _bench_certified(args)
     res = run_bench(args.systems or None, quick=args.quick, progress=progress)
     if args.format == "json":
         print(dumps(res))
@@ -379,6 +386,36 @@ def cmd_bench(args) -> int:
         m = res["machine"]
         print(f"machine: {m['cpus']} CPUs, {m['processor']}, {m['platform']}, jax {m['jax']} on {m['device']}")
         print(format_table(res))
+    return 0
+
+
+def _bench_certified(args) -> int:
+    from .bench import bench_certify, bench_shield, machine
+    from .systems import get_system, trainable
+
+    names = args.systems or ["cartpole", "kart", "double-integrator"]
+    out = {"machine": machine(), "certify": [], "shield": []}
+    for name in names if args.certify else []:
+        for horizon in ("default", None) if get_system(name).episode_steps else (None,):
+            out["certify"].append(bench_certify(name, args.certify, horizon))
+    for name in [n for n in names if n in trainable()] if args.shield else []:
+        out["shield"].append(bench_shield(name, args.shield))
+    if args.format == "json":
+        print(dumps(out))
+        return 0
+    if out["certify"]:
+        print("| system | horizon | states | safe | unsafe | undecided | states/s |")
+        print("|---|---|---|---|---|---|---|")
+        for r in out["certify"]:
+            print(f"| {r['system']} | {'inf' if r['horizon'] is None else r['horizon']} | {r['n']} | {r['safe']} | "
+                  f"{r['unsafe']} | {r['undecided']} ({100 * r['undecided_fraction']:.2f} %) | "
+                  f"{r['states_per_second']:.0f} |")
+    if out["shield"]:
+        print("| environment | episodes | certified starts | failures | shield rate | µs / step |")
+        print("|---|---|---|---|---|---|")
+        for r in out["shield"]:
+            print(f"| {r['system']} | {r['episodes']} | {r['certified_starts']} | {r['failures']} | "
+                  f"{100 * r['shield_rate']:.1f} % | {r['us_per_step']:.0f} |")
     return 0
 
 
@@ -460,11 +497,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--samples", type=int, default=1000, help="uniform states to certify (default: 1000)")
     s.add_argument("--horizon", default=None, help="steps, or inf (default: the solution's, else the episode's)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--certificate", default=None,
+                   help="use the states and verdicts of this certificate instead of certifying new samples")
     fmt(s)
 
     s = command("bench", cmd_bench, "sweep speed of the fast kernels against the straightforward gather")
     s.add_argument("systems", nargs="*", help="systems to benchmark (default: all)")
     s.add_argument("--quick", action="store_true", help="smallest grid of each system, timing only")
+    s.add_argument("--certify", type=int, default=0, metavar="N",
+                   help="instead: certify N benchmark states per system (episode horizon and inf)")
+    s.add_argument("--shield", type=int, default=0, metavar="EPISODES",
+                   help="instead: run the shield for EPISODES episodes with a random nominal policy")
     fmt(s)
     return p
 

@@ -1,4 +1,4 @@
-"""Sweep kernels: the grid operator T_γ, computed four ways. Each kernel is an :class:`Operator` subclass
+"""Sweep kernels: the grid operator T_γ, computed four ways (and its m-step variant). Each kernel is an :class:`Operator` subclass
 registered in :data:`KERNELS`; the settings, the solver, the CLI and the benchmark read the list from there.
 
 * ``gather`` — the straightforward reference: per node and action, the ``2^d`` cell corners are gathered and
@@ -9,6 +9,8 @@ registered in :data:`KERNELS`; the settings, the solver, the CLI and the benchma
 * ``weights`` — the ``2^d`` corner indices and weights computed once (a sweep is ``2^d`` gathers and
   multiply-adds per node and action); correct, but slower than the gather on CPU (``2^d`` times more table
   memory).
+* ``multistep`` — m-step backups over all ``A^m`` action sequences with exact intermediate states, interpolating
+  only at the m-th (``SolverSettings.steps``): m times fewer interpolations, less numerical diffusion.
 * ``separable`` — CartPole's structure: ``x' = x + τẋ`` is a uniform shift along x that depends on ẋ only;
   ``ẋ' = ẋ + τẍ(θ, θ̇, a)`` is a uniform shift along ẋ that depends on (θ, θ̇) only; (θ', θ̇') depend on (θ, θ̇)
   only. The tensor-product interpolation then factors into a 4-point stencil on the (θ, θ̇) plane (shared by
@@ -146,6 +148,7 @@ class Operator:
     name: ClassVar[str] = "?"
     shardable: ClassVar[bool] = False  #: supports ``devices > 1``
     gauss_seidel: ClassVar[bool] = False  #: supports ``ordering="gauss-seidel"``
+    multistep: ClassVar[bool] = False  #: supports ``steps > 1``
     #: bytes of kernel-specific tables per node and action, as a function of (state dim, dtype itemsize)
     _table_bytes: ClassVar = staticmethod(lambda d, b: 0)
     #: bytes of intermediates per node and action while a sweep runs
@@ -153,12 +156,15 @@ class Operator:
 
     pad = 0  #: nodes appended so that the node axis divides evenly across devices
 
-    def __init__(self, system, grid: Grid, gamma: float, dtype: str = "float32"):
+    def __init__(self, system, grid: Grid, gamma: float, dtype: str = "float32", steps: int = 1):
         import jax
         import jax.numpy as jnp
 
         self.check_applicable(system, grid)
-        self.system, self.grid, self.gamma = system, grid, float(gamma)
+        if steps != 1 and not self.multistep:
+            raise InputError(f"kernel {self.name!r} backs up one step at a time; use kernel 'multistep' for "
+                             f"steps = {steps}", param="steps")
+        self.system, self.grid, self.gamma, self.steps = system, grid, float(gamma), int(steps)
         succ, tables = self._build(system, grid, dtype)
         self.box_exit = succ.box_exit  #: [N] bool, for the solver's box diagnostics
         self.tables = jax.tree.map(jnp.asarray, tables)
@@ -172,9 +178,9 @@ class Operator:
         raise NotImplementedError
 
     @classmethod
-    def estimate_bytes(cls, system, grid: Grid, dtype: str, transient: bool = True) -> int:
+    def estimate_bytes(cls, system, grid: Grid, dtype: str, transient: bool = True, steps: int = 1) -> int:
         """Bytes the tables and the iteration need (device arrays, plus the build's transient host memory)."""
-        A, N, d = system.n_actions, grid.size, grid.ndim
+        A, N, d = system.n_actions ** int(steps), grid.size, grid.ndim
         b = np.dtype(dtype).itemsize
         per_node = A * (1 + b) + b + 1 + 4 * b  # interp, fixed, g, box_exit, v / v_new / residual work
         per_node += A * (cls._table_bytes(d, b) + cls._work_bytes(d, b))
@@ -555,12 +561,107 @@ def _shifted(X, shifts, axis):
     return [jax.lax.slice_in_dim(Xp, lo + m, lo + m + n, axis=axis) for m in shifts]
 
 
+class MultiStepTables(NamedTuple):
+    interp: object  #: [S, N] bool: the m-th state of the sequence lies in the grid box (interpolated)
+    fixed: object  #: [S, N]: the sequence's backed-up value where it left the box before step m
+    g: object  #: [N]
+    base: object  #: [S, N] int32, cell of the m-th state
+    frac: object  #: [S, d, N]
+    A: object  #: [S, N]: min over j < m of (B_j + γ^j g(s_j))
+    B: object  #: [S, N]: Σ_{j<m} γ^j (1 − γ) g(s_j)
+
+
+class MultiStepOperator(GatherOperator):
+    """m-step backups over all ``A^m`` action sequences, interpolating only at the m-th state.
+
+    With ``b(g, v) = (1 − γ)g + γ·min{g, v} = min{g, (1 − γ)g + γv}``, the backup along a sequence with exact
+    intermediate states ``s_0 … s_m`` is ``min{A, B + γ^m V(s_m)}`` with ``A = min_j (B_j + γ^j g(s_j))`` and
+    ``B = Σ_{j<m} γ^j (1 − γ) g(s_j)`` (``B_j`` the partial sums); a sequence whose state leaves the grid box at step
+    ``j`` takes the successor rule's fixed value there. The sweep is ``max`` over sequences: a monotone
+    γ^m-contraction, the same continuous problem with m times fewer interpolations (less numerical diffusion).
+    Failed intermediate states inside the box keep evolving, as in the one-step operator.
+    """
+
+    name = "multistep"
+    shardable = False
+    gauss_seidel = False
+    multistep = True
+    _table_bytes = staticmethod(lambda d, b: 4 + d * b + 2 * b)
+
+    def _build(self, system, grid, dtype):
+        m, A0 = self.steps, system.n_actions
+        S, N, d = A0**m, grid.size, grid.ndim
+        gamma = self.gamma
+        strides = _strides(grid.shape)
+        top = N - 1 - int(strides.sum())
+        g_all = node_margin(system, grid)
+        exit_value = -float(np.max(np.abs(g_all)))
+        t = {k: np.empty((S, N), dtype) for k in ("fixed", "A", "B")}
+        interp = np.empty((S, N), bool)
+        base = np.zeros((S, N), np.int32)
+        frac_t = np.zeros((S, d, N), dtype)
+        box_exit = np.zeros(N, bool)
+        low, high = np.asarray(grid.low), np.asarray(grid.high)
+        for s0 in range(0, N, CHUNK):
+            e0 = min(N, s0 + CHUNK)
+            start = _chunk_states(grid, s0, e0)
+            for sigma in range(S):
+                acts = [(sigma // A0**j) % A0 for j in range(m)]
+                x = start.copy()
+                a_min = np.full(len(x), np.inf)
+                b_sum = np.zeros(len(x))
+                out = np.zeros(len(x), bool)
+                fixed = np.zeros(len(x))
+                power = 1.0
+                for a in acts:
+                    g = np.asarray(system.margin(x, xp=np))
+                    live = ~out
+                    a_min = np.where(live, np.minimum(a_min, b_sum + power * g), a_min)
+                    b_sum = np.where(live, b_sum + power * (1.0 - gamma) * g, b_sum)
+                    power *= gamma
+                    x = np.where(live[:, None], np.asarray(system.step(x, a, xp=np), dtype=np.float64), x)
+                    inside = np.all((x >= low) & (x <= high), axis=1)
+                    gn = np.asarray(system.margin(x, xp=np))
+                    leave = live & ~inside
+                    fx = np.where(gn < 0, gn, exit_value)
+                    fixed = np.where(leave, np.minimum(a_min, b_sum + power * fx), fixed)
+                    box_exit[s0:e0] |= leave & (gn >= 0)
+                    out |= leave
+                lower, frac, _ = stencil(grid, x)
+                interp[sigma, s0:e0] = ~out
+                t["fixed"][sigma, s0:e0] = fixed
+                t["A"][sigma, s0:e0] = a_min
+                t["B"][sigma, s0:e0] = b_sum
+                base[sigma, s0:e0] = np.clip((lower * strides).sum(-1), 0, top)
+                frac_t[sigma, :, s0:e0] = frac.T
+        succ = Successors(interp, t["fixed"], g_all, exit_value, box_exit)
+        tables = MultiStepTables(interp, t["fixed"], g_all.astype(dtype), base, frac_t, t["A"], t["B"])
+        return succ, tables
+
+    def apply(self, v, t=None):
+        import jax.numpy as jnp
+
+        t = self.tables if t is None else t
+        power = self.gamma**self.steps
+        strides = _strides(self.grid.shape)
+
+        def value(k):
+            raw = _interp_gather(v, t.base[k], t.frac[k], strides)
+            return jnp.where(t.interp[k], jnp.minimum(t.A[k], t.B[k] + power * raw), t.fixed[k])
+
+        return _best(value(k) for k in range(t.base.shape[0]))
+
+    def q_values(self, v, t=None):
+        raise InputError("an m-step operator has no one-step Q-values; use the gather operator of the solution",
+                         param="steps")
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Registry
 
 #: Every sweep kernel by name. The reference is "gather"; ``System.preferred_kernel`` names the fast one.
 KERNELS: dict[str, type[Operator]] = {
-    k.name: k for k in (GatherOperator, FusedGatherOperator, WeightsOperator, SeparableOperator)
+    k.name: k for k in (GatherOperator, FusedGatherOperator, WeightsOperator, SeparableOperator, MultiStepOperator)
 }
 
 
@@ -575,15 +676,17 @@ def get_kernel(name: str) -> type[Operator]:
     return KERNELS[name]
 
 
-def make_operator(system, grid: Grid, gamma: float, dtype: str = "float32", kernel: str = "gather") -> Operator:
+def make_operator(system, grid: Grid, gamma: float, dtype: str = "float32", kernel: str = "gather",
+                  steps: int = 1) -> Operator:
     """Build the operator of ``kernel`` (a registered name, or "auto" for the system's preferred one)."""
     name = system.preferred_kernel if kernel == "auto" else kernel
-    return get_kernel(name)(system, grid, gamma, dtype)
+    return get_kernel(name)(system, grid, gamma, dtype, steps)
 
 
 __all__ = [
     "KERNELS",
     "FusedGatherOperator",
+    "MultiStepOperator",
     "GatherOperator",
     "Operator",
     "SeparableOperator",

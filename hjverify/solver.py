@@ -70,6 +70,8 @@ class SolverSettings:
     devices: int = _setting(1, "shard the grid's tables across this many JAX devices")
     ordering: str = _setting("jacobi", "sweep ordering (gauss-seidel: in place, block by block along the first "
                              "axis)", choices=("jacobi", "gauss-seidel"))
+    steps: int = _setting(1, "back up this many steps over all action sequences before interpolating (kernel "
+                          "multistep; fewer interpolations, less numerical diffusion)")
 
     def __post_init__(self):
         def bad(name, why):
@@ -92,12 +94,21 @@ class SolverSettings:
             bad("chunk", "must be >= 1")
         if self.horizon is not None and (int(self.horizon) < 1 or self.gamma != 1.0):
             raise InputError(f"horizon {self.horizon!r}: needs gamma = 1 and a horizon >= 1", param="horizon")
+        if not (isinstance(self.steps, int) and 1 <= self.steps <= 12):
+            bad("steps", "must be an integer in [1, 12]")
+        if self.horizon is not None and int(self.horizon) % self.steps:
+            raise InputError(f"horizon {self.horizon} is not a multiple of steps {self.steps}", param="horizon")
         if self.horizon is not None and self.ordering != "jacobi":
             raise InputError("horizon needs ordering 'jacobi': a Gauss–Seidel sweep is not one application of T, "
                              "so H sweeps would not give the H-step value", param="ordering")
 
     def describe(self) -> dict:
         return asdict(self)
+
+    @property
+    def contraction(self) -> float:
+        """The contraction factor of one sweep: γ^steps."""
+        return self.gamma**self.steps
 
 
 def _choices(name: str) -> tuple:
@@ -181,7 +192,8 @@ class Solution:
             return float("inf")
         if np.isfinite(self.verified_bound):
             return float(self.verified_bound)
-        return self.gamma / (1.0 - self.gamma) * self.last_change
+        q = self.settings.contraction
+        return q / (1.0 - q) * self.last_change
 
     @property
     def margin(self) -> np.ndarray:
@@ -227,7 +239,8 @@ class Solution:
             "message": self.message,
             "last_change": self.last_change,
             "error_bound": self.error_bound,
-            "sweep_bound": self.gamma / (1.0 - self.gamma) * self.last_change if self.gamma < 1 else float("inf"),
+            "sweep_bound": (self.settings.contraction / (1.0 - self.settings.contraction) * self.last_change
+                            if self.gamma < 1 else float("inf")),
             "safe_fraction": self.safe_fraction,
             "constraint_fraction": float(np.mean(self.margin >= 0)),
             "box_exit_fraction": self.box_exit_fraction,
@@ -286,7 +299,7 @@ def solve(
     check_memory(system, grid, settings, kernel)
     t0 = time.perf_counter()
     with x64_context(settings.dtype):
-        op = make_operator(system, grid, settings.gamma, settings.dtype, kernel)
+        op = make_operator(system, grid, settings.gamma, settings.dtype, kernel, settings.steps)
         if settings.devices > 1:
             op.shard(settings.devices)
         values, residuals, done = _iterate(op, settings, initial, progress)
@@ -321,11 +334,15 @@ def choose_kernel(system: System, settings: SolverSettings) -> str:
     honour the settings (sharding, ordering) and the gather otherwise. An explicit kernel that cannot honour
     them is refused, never silently replaced."""
     needs = []
+    if settings.steps > 1:
+        needs.append(("multistep", f"steps = {settings.steps}"))
     if settings.devices > 1:
         needs.append(("shardable", f"devices = {settings.devices}"))
     if settings.ordering == "gauss-seidel":
         needs.append(("gauss_seidel", "ordering = 'gauss-seidel'"))
     if settings.kernel == "auto":
+        if settings.steps > 1:
+            return "multistep"
         name = system.preferred_kernel
         return name if all(getattr(KERNELS[name], cap) for cap, _ in needs) else "gather"
     cls = get_kernel(settings.kernel)
@@ -338,7 +355,7 @@ def choose_kernel(system: System, settings: SolverSettings) -> str:
 
 def check_memory(system: System, grid: Grid, settings: SolverSettings, kernel: str) -> None:
     """Refuse (:class:`ResourceError`) a grid whose tables cannot fit, before anything is allocated."""
-    need = get_kernel(kernel).estimate_bytes(system, grid, settings.dtype)
+    need = get_kernel(kernel).estimate_bytes(system, grid, settings.dtype, steps=settings.steps)
     avail = settings.memory_limit or available_memory() * max(1, settings.devices)
     if need > avail:
         raise ResourceError(
@@ -359,7 +376,7 @@ def _iterate(op, settings: SolverSettings, initial, progress):
     step = op.make_gauss_seidel_step() if settings.ordering == "gauss-seidel" else op.make_step()
     cap = int(settings.max_iterations)
     if settings.horizon is not None:
-        cap = min(cap, int(settings.horizon))
+        cap = min(cap, int(settings.horizon) // settings.steps)
     residuals: list[float] = []
     stable, done = 0, False
     while len(residuals) < cap and not done:
@@ -376,9 +393,9 @@ def _iterate(op, settings: SolverSettings, initial, progress):
 def _should_stop(settings: SolverSettings, change: float, stable: int) -> bool:
     """The stop rule: the a-posteriori bound for γ < 1; for γ = 1 an exact fixed point, or a stable safe set
     (never before the horizon, when one is set: only an exact fixed point ends an H-step value early)."""
-    gamma = settings.gamma
-    if gamma < 1.0:
-        return change <= settings.tol * (1.0 - gamma) / gamma
+    if settings.gamma < 1.0:
+        q = settings.contraction
+        return change <= settings.tol * (1.0 - q) / q
     if settings.horizon is not None:
         return change == 0.0
     return change == 0.0 or (stable >= settings.sign_patience and change <= settings.tol)
@@ -394,19 +411,19 @@ def verify_and_polish(system: System, grid: Grid, settings: SolverSettings, kern
     """
     import jax.numpy as jnp
 
-    gamma = settings.gamma
+    q = settings.contraction
     extra: list[float] = []
     with x64_context("float64"):
-        op = make_operator(system, grid, gamma, "float64", kernel)
+        op = make_operator(system, grid, settings.gamma, "float64", kernel, settings.steps)
         step = op.make_step()
         v = op.to_internal(jnp.asarray(values.reshape(-1).astype(np.float64)))
         vn, change, _ = step(v)
-        while float(change) / (1.0 - gamma) > settings.tol and len(extra) < polish:
+        while float(change) / (1.0 - q) > settings.tol and len(extra) < polish:
             v = vn
             extra.append(float(change))
             vn, change, _ = step(v)
         out = values if not extra else np.asarray(op.to_natural(v)).reshape(grid.shape)
-    return out, np.asarray(extra), float(change) / (1.0 - gamma)
+    return out, np.asarray(extra), float(change) / (1.0 - q)
 
 
 def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values: np.ndarray, verified: float,
@@ -421,13 +438,16 @@ def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values
             f"stopped at max_iterations={total} while polishing in float64; the float64-verified error bound "
             f"{verified:.3g} exceeds tol {settings.tol:g}"
         )
+    q = settings.contraction
     if done and gamma < 1.0:
         polish = (f"; the last {polished} sweeps in float64, since {settings.dtype} rounding stalled above the "
                   "tolerance" if polished else "")
         return "converged", True, f"error bound {verified:.3g} <= tol {settings.tol:g} (verified in float64{polish})"
-    if gamma == 1.0 and empty and (done or settings.horizon is not None and total == int(settings.horizon)):
+    steps = f" of {settings.steps} steps each" if settings.steps > 1 else ""
+    at_horizon = settings.horizon is not None and total * settings.steps == int(settings.horizon)
+    if gamma == 1.0 and empty and (done or at_horizon):
         return "empty", False, (
-            f"the safe set is empty after {total} sweeps: on this grid the undiscounted interpolating iteration "
+            f"the safe set is empty after {total} sweeps{steps}: on this grid the undiscounted interpolating iteration "
             "leaves no state with a positive value (value leaks through interpolation), so it says nothing about "
             "which states are safe; use certified verdicts (hjverify certify) or a finer grid"
         )
@@ -441,14 +461,14 @@ def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values
             f"safe set unchanged for {settings.sign_patience} sweeps; last sup-norm change {last:.3g} "
             "(no error bound without discount)"
         )
-    if settings.horizon is not None and total == int(settings.horizon):
+    if at_horizon:
         return "horizon", True, (
-            f"{total}-step value (finite horizon; the undiscounted iteration is cut there); "
-            f"last sup-norm change {last:.3g}"
+            f"{settings.horizon}-step value ({total} sweeps{steps}; finite horizon, the undiscounted iteration is "
+            f"cut there); last sup-norm change {last:.3g}"
         )
     message = f"stopped at max_iterations={total}; last sup-norm change {last:.3g}"
     rounding = float(np.finfo(np.float32).eps) * float(np.max(np.abs(values)))
-    needed = settings.tol * (1.0 - gamma) / gamma if gamma < 1.0 else settings.tol
+    needed = settings.tol * (1.0 - q) / q if gamma < 1.0 else settings.tol
     if settings.dtype == "float32" and gamma < 1.0 and needed < 4 * rounding:
         message += (
             f" (the change needed, {needed:.2g}, is near float32 rounding of the values, {rounding:.2g}; "

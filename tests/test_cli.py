@@ -82,3 +82,47 @@ def test_console_script_entry_point():
 
     r = subprocess.run([sys.executable, "-m", "hjverify.cli", "solve", "nope"], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown system" in r.stderr
+
+
+def test_certify_cli_writes_a_self_describing_certificate(capsys, tmp_path):
+    import numpy as np
+
+    from hjverify.artifacts import load_certificate
+
+    out = tmp_path / "c.npz"
+    rc, stdout, err = run(capsys, "certify", "double-integrator", "--samples", "40", "--horizon", "100",
+                          "--out", str(out), "--format", "json")
+    assert rc == 0 and err == ""
+    s = json.loads(stdout)
+    for key in ("n", "safe", "unsafe", "undecided", "horizon", "seconds"):
+        assert key in s
+    assert s["n"] == 40 and s["safe"] + s["unsafe"] + s["undecided"] == 40 and s["horizon"] == 100
+    with np.load(out, allow_pickle=False) as z:
+        assert z["states"].dtype == np.float64 and z["states"].shape == (40, 2)
+        assert z["verdict"].dtype == np.int8 and z["witness_actions"].dtype == np.int16
+        assert z["witness_actions"].shape == (40, 100) and z["refuted_by"].dtype == np.int32
+        meta = json.loads(str(z["metadata"]))
+    assert meta["format"] == "hjverify.certificate" and meta["horizon"] == 100 and meta["system"]["name"]
+    back = load_certificate(out)
+    assert back.counts() == {k: s[k] for k in ("n", "safe", "unsafe", "undecided")}
+    states = tmp_path / "s.npy"
+    np.save(states, np.array([[0.0, 0.0], [0.5, np.nan]]))
+    rc, _, err = run(capsys, "certify", "double-integrator", "--states", str(states))
+    assert rc == 2 and "row 1 is not finite" in err and len(err.strip().splitlines()) == 1
+    rc, _, err = run(capsys, "certify", "double-integrator", "--samples", "5", "--states", str(states))
+    assert rc == 2 and "either" in err
+    rc, _, err = run(capsys, "certify", "double-integrator", "--samples", "5", "--horizon", "soon")
+    assert rc == 2 and "--horizon" in err
+
+
+def test_validate_cli(capsys, tmp_path):
+    sol = tmp_path / "di.npz"
+    assert run(capsys, "solve", "double-integrator", "--gamma", "0.95", "--grid", "41", "--out", str(sol))[0] == 0
+    rc, stdout, _ = run(capsys, "validate", str(sol), "--samples", "60", "--horizon", "inf", "--format", "json")
+    res = json.loads(stdout)
+    assert rc == 0 and res["horizon"] is None
+    for part in ("positive", "nonpositive"):
+        shares = [res[part][k]["share"] for k in ("certified_safe", "certified_unsafe", "undecided")]
+        assert abs(sum(shares) - 1) < 1e-9 and all(0 <= lo <= hi <= 1 for lo, hi in
+                                                   (res[part][k]["ci95"] for k in ("certified_safe",)))
+    assert res["positive"]["n"] + res["nonpositive"]["n"] == 60

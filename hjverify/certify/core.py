@@ -178,10 +178,10 @@ def check_states(system, states) -> np.ndarray:
 
 
 def sample_states(system, n: int, seed: int = 0) -> np.ndarray:
-    """``n`` states uniform in the system's domain (its default grid box)."""
-    if int(n) < 1:
-        raise InputError(f"samples must be >= 1, got {n!r}", param="samples")
-    low, high, _ = system.default_domain()
+    """``n`` states uniform in the system's sample box (:meth:`System.sample_box`)."""
+    if isinstance(n, bool) or int(n) != n or int(n) < 1:
+        raise InputError(f"samples must be a positive integer, got {n!r}", param="samples")
+    low, high = system.sample_box()
     return np.random.default_rng(seed).uniform(low, high, size=(int(n), system.state_dim))
 
 

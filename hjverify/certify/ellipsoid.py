@@ -365,13 +365,22 @@ def prove(system, T=None, c: float | None = None, delta: float | None = None, *,
     return stats
 
 
+_PROVEN: dict[str, dict] = {}  # proofs already run in this process, by system description
+
+
 def certified_ellipsoid(system) -> EllipsoidInvariant:
-    """The shipped ellipsoid for ``system``, with its proof run now (about 10 s) or read from the cache folder.
+    """The shipped ellipsoid for ``system``, with its proof run now (about 10 s), read from the cache folder, or
+    remembered from an earlier call in this process.
 
     Raises ``ValueError`` if the proof does not go through (e.g. for other CartPole parameters)."""
+    import json
+
     from ..artifacts import ellipsoid_proof_cached
 
-    proof = ellipsoid_proof_cached(system, CARTPOLE_ELLIPSOID)
+    key = json.dumps(system.describe(), sort_keys=True)
+    if key not in _PROVEN:
+        _PROVEN[key] = ellipsoid_proof_cached(system, CARTPOLE_ELLIPSOID)
+    proof = _PROVEN[key]
     if not proof.get("ok"):
         raise ValueError(f"the shipped invariant ellipsoid is not invariant for {system!r}")
     return EllipsoidInvariant(system, CARTPOLE_ELLIPSOID["T"], CARTPOLE_ELLIPSOID["c"], CARTPOLE_ELLIPSOID["delta"],

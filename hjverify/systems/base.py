@@ -103,6 +103,12 @@ class System(ABC):
         intersect enclosures with it, since states outside it have failed. The default constrains nothing."""
         return np.full(self.state_dim, -np.inf), np.full(self.state_dim, np.inf)
 
+    def sample_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of the box that ``certify --samples`` and ``validate`` draw states from: by default the
+        domain (the default grid box)."""
+        low, high, _ = self.default_domain()
+        return np.array(low), np.array(high)
+
     def default_domain(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[int, ...]]:
         """``(low, high, nodes)`` of the default grid."""
         return (

@@ -148,6 +148,13 @@ class CartPole(System):
         return np.array((x + p.tau * x_dot, x_dot + p.tau * xacc, theta + p.tau * theta_dot,
                          theta_dot + p.tau * thetaacc), dtype=np.float64)
 
+    def sample_box(self):
+        """The constraint set with velocities within ±3 (m/s, rad/s): the states an episode meets, where the grid's
+        velocity box (±4) does not cut the safe set."""
+        p = self.params
+        return (np.array([-p.x_threshold, -3.0, -p.theta_threshold, -3.0]),
+                np.array([p.x_threshold, 3.0, p.theta_threshold, 3.0]))
+
     def constraint_box(self):
         p = self.params
         return (np.array([-p.x_threshold, -np.inf, -p.theta_threshold, -np.inf]),

@@ -1,0 +1,209 @@
+"""Certified truth: every verdict re-checked by a second, independent route.
+
+Witnesses are replayed in the Gymnasium environments; refutations are checked against independent searches (exact
+enumeration of point states, beam searches with other heuristics) that must never outlive the proof step; the
+enclosures are checked against sampled float steps; the double integrator against its exact kernel.
+"""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import hjverify  # noqa: F401  (registers hjverify/Kart-v0)
+from hjverify import InputError, get_system
+from hjverify.certify import SAFE, UNDECIDED, UNSAFE, certify, sample_states
+from hjverify.certify.replay import failed, step_rows, survived, survived_in_env
+from hjverify.intervals import box_image, box_margin
+
+THETA_MAX = 12 * 2 * math.pi / 360
+
+
+def benchmark_states(n, seed=0):
+    return np.random.default_rng(seed).uniform([-2.4, -3, -THETA_MAX, -3], [2.4, 3, THETA_MAX, 3], size=(n, 4))
+
+
+@pytest.fixture(scope="module")
+def cartpole_certificate():
+    return certify(get_system("cartpole"), benchmark_states(160, seed=3), 500)
+
+
+def test_cartpole_step_equals_gymnasium_bit_for_bit(rng):
+    cp = get_system("cartpole")
+    env = gym.make("CartPole-v1").unwrapped
+    env.reset(seed=0)
+    S = rng.uniform([-2.4, -4, -THETA_MAX, -4], [2.4, 4, THETA_MAX, 4], size=(3000, 4))
+    A = rng.integers(0, 2, len(S))
+    batched = step_rows(cp, S, A)
+    for s, a, b in zip(S, A, batched):
+        env.state = s.copy()
+        env.steps_beyond_terminated = None
+        env.step(int(a))
+        assert np.array_equal(env.state, b) and np.array_equal(cp.step_exact(s, int(a)), b)
+    # and along a long trajectory
+    s = np.array([0.1, -0.2, 0.05, 0.3])
+    env.state = s.copy()
+    for t in range(400):
+        a = int(rng.integers(2))
+        env.steps_beyond_terminated = None
+        env.step(a)
+        s = step_rows(cp, s[None], np.array([a]))[0]
+        assert np.array_equal(env.state, s), t
+
+
+@pytest.mark.parametrize("name", ["cartpole", "kart", "double-integrator"])
+def test_interval_images_enclose_float_steps(name, rng):
+    system = get_system(name)
+    low, high, _ = system.default_domain()
+    lo, hi = np.array(low), np.array(high)
+    c = rng.uniform(lo, hi, size=(3000, len(lo)))
+    w = rng.uniform(0, 1, size=c.shape) * (hi - lo) * rng.choice([0.0, 1e-12, 1e-4, 0.03], size=(len(c), 1))
+    blo, bhi = c - w, c + w
+    for a in range(system.n_actions):
+        ilo, ihi = box_image(system, blo, bhi, a)
+        glo, ghi = box_margin(system, blo, bhi)
+        for k in range(8):
+            pts = blo + rng.uniform(size=c.shape) * (bhi - blo) if k > 1 else (blo if k == 0 else bhi)
+            f = system.step(pts, a)
+            assert np.all((f >= ilo) & (f <= ihi))
+            g = system.margin(pts)
+            assert np.all((g >= glo) & (g <= ghi))
+
+
+def test_compiled_interval_step_encloses_float_steps(rng):
+    from hjverify.certify.cartpole import _clip, _ia_step, constants
+
+    cp = get_system("cartpole")
+    c = constants(cp.params)
+    out = np.empty(8)
+    for _ in range(3000):
+        s = rng.uniform([-2.4, -4, -THETA_MAX, -4], [2.4, 4, THETA_MAX, 4])
+        w = rng.uniform(0, 1, 4) * rng.choice([0.0, 1e-10, 1e-3, 0.05]) * np.array([4.8, 8, 0.4, 8])
+        box = np.stack([s - w, s + w], axis=1).reshape(-1)
+        a = int(rng.integers(2))
+        _ia_step(c, box, a, out)
+        for _ in range(4):
+            x = s + w * rng.uniform(-1, 1, 4)
+            f = cp.step(x[None], a)[0]
+            assert np.all((f >= out[0::2]) & (f <= out[1::2]))
+        clipped = out.copy()
+        if not _clip(c, clipped):
+            f = cp.step(s[None], a)[0]
+            assert failed(cp, f[None])[0]  # an empty clip means the whole image has failed
+
+
+def test_cartpole_verdicts_are_decisive_and_witnesses_replay_in_gymnasium(cartpole_certificate):
+    cert = cartpole_certificate
+    counts = cert.counts()
+    assert counts["undecided"] <= 0.02 * counts["n"]
+    assert cert.info["rejected_witnesses"] == 0
+    cp = cert.system
+    safe = np.flatnonzero(cert.verdict == SAFE)
+    assert len(safe) > 40
+    for i in safe[::3]:
+        assert survived_in_env(cp, cert.states[i], cert.witness_actions[i]) == 500
+    assert np.all(survived(cp, cert.states[safe], cert.witness_actions[safe]) == 500)
+    assert np.all(cert.witness_actions[cert.verdict != SAFE] == -1)
+    assert np.all(cert.refuted_by[cert.verdict != UNSAFE] == -1)
+    assert np.all((cert.refuted_by[cert.verdict == UNSAFE] >= 0) & (cert.refuted_by[cert.verdict == UNSAFE] <= 500))
+
+
+def _exact_enumeration(system, state, max_steps, budget=100_000):
+    """Every action sequence from one state, as exact float points; returns the step at which all have failed,
+    or None if the frontier outgrew the budget first."""
+    front = np.asarray(state, np.float64)[None]
+    for t in range(1, max_steps + 1):
+        nxt = np.concatenate([system.step(front, a, xp=np) for a in range(system.n_actions)])
+        front = np.unique(nxt[~failed(system, nxt)], axis=0)
+        if not len(front):
+            return t
+        if len(front) > budget:
+            return None
+    return None
+
+
+def _greedy_margin_search(system, state, steps, width=256):
+    """A beam search ranked by the margin itself (another heuristic than the certifier's): the number of steps
+    its best path survives (−1 if the start has failed)."""
+    beam = np.asarray(state, np.float64)[None]
+    if failed(system, beam)[0]:
+        return -1
+    for t in range(steps):
+        cand = np.concatenate([system.step(beam, a, xp=np) for a in range(system.n_actions)])
+        cand = cand[~failed(system, cand)]
+        if not len(cand):
+            return t
+        beam = cand[np.argsort(-np.asarray(system.margin(cand)))[:width]]
+    return steps
+
+
+def test_cartpole_refutations_hold_against_independent_searches(cartpole_certificate):
+    cert = cartpole_certificate
+    cp = cert.system
+    unsafe = np.flatnonzero(cert.verdict == UNSAFE)
+    assert len(unsafe) > 40
+    checked = 0
+    for i in unsafe:
+        k = int(cert.refuted_by[i])
+        if k <= 14:
+            done = _exact_enumeration(cp, cert.states[i], k + 2)
+            assert done is not None and done <= k  # plain enumeration empties no later than the proof says
+            checked += 1
+        assert _greedy_margin_search(cp, cert.states[i], k) < k  # no searched path outlives the proof
+    assert checked > 20
+
+
+def test_double_integrator_verdicts_agree_with_the_exact_kernel():
+    di = get_system("double-integrator")
+    states = sample_states(di, 400, seed=5)
+    exact = di.exact_kernel(states)
+    for horizon in (None, 120):
+        cert = certify(di, states, horizon)
+        safe, unsafe = cert.verdict == SAFE, cert.verdict == UNSAFE
+        if horizon is None:  # forever: exactly the discrete viability kernel
+            assert not np.any(safe & ~exact) and not np.any(unsafe & exact)
+        else:
+            assert np.all(survived(di, states[safe], cert.witness_actions[safe]) == horizon)
+            assert not np.any(unsafe & exact)
+        assert np.mean(cert.verdict == UNDECIDED) <= 0.02
+
+
+def test_kart_witnesses_replay_in_kart_env():
+    kart = get_system("kart")
+    states = sample_states(kart, 60, seed=2)
+    cert = certify(kart, states)  # the default horizon: Kart-v0's time limit
+    assert cert.horizon == 300 and cert.counts()["undecided"] <= 3
+    safe = np.flatnonzero(cert.verdict == SAFE)
+    assert len(safe) > 10
+    for i in safe[:8]:
+        assert survived_in_env(kart, states[i], cert.witness_actions[i]) == 300
+    for i in np.flatnonzero(cert.verdict == UNSAFE)[:20]:
+        assert _greedy_margin_search(kart, states[i], int(cert.refuted_by[i]), width=64) < cert.refuted_by[i]
+
+
+def test_bad_states_get_one_line_errors():
+    cp = get_system("cartpole")
+    with pytest.raises(InputError, match="row 1 is not finite"):
+        certify(cp, [[0, 0, 0, 0], [np.nan, 0, 0, 0]])
+    with pytest.raises(InputError, match="shape"):
+        certify(cp, np.zeros((3, 3)))
+    with pytest.raises(InputError, match="row 0 .* outside the domain"):
+        certify(cp, [[3.0, 0, 0, 0]])
+    with pytest.raises(InputError, match="horizon"):
+        certify(cp, [[0, 0, 0, 0]], horizon=-3)
+
+
+@pytest.mark.slow
+def test_the_cartpole_benchmark_is_decided_and_every_verdict_holds():
+    """README's figure: the 1500 benchmark states, every witness replayed in Gymnasium, every refutation checked
+    against an independent search."""
+    cp = get_system("cartpole")
+    states = sample_states(cp, 1500, seed=0)
+    np.testing.assert_array_equal(states, benchmark_states(1500, seed=0))
+    cert = certify(cp, states, 500)
+    assert cert.counts()["undecided"] <= 15  # 1 measured
+    for i in np.flatnonzero(cert.verdict == SAFE):
+        assert survived_in_env(cp, states[i], cert.witness_actions[i]) == 500
+    for i in np.flatnonzero(cert.verdict == UNSAFE):
+        assert _greedy_margin_search(cp, states[i], int(cert.refuted_by[i]), width=64) < cert.refuted_by[i]

@@ -1,0 +1,92 @@
+"""Sound cell kernels and the invariant ellipsoid."""
+
+import numpy as np
+import pytest
+
+from hjverify import get_system
+from hjverify.artifacts import load_cell_kernel, save_cell_kernel
+from hjverify.certify.ellipsoid import CARTPOLE_ELLIPSOID, EllipsoidInvariant, prove
+from hjverify.viability import FOREVER, NEVER, Cells, cell_kernel
+
+
+def _sample_in_cells(cells, mask, rng, per_cell=4):
+    """Points inside (and on the corners of) the cells of ``mask``."""
+    idx = np.flatnonzero(mask.reshape(-1))
+    lo, hi = cells.boxes(0, cells.size)
+    lo, hi = lo[idx], hi[idx]
+    pts = [lo, hi] + [lo + rng.uniform(size=lo.shape) * (hi - lo) for _ in range(per_cell)]
+    return np.concatenate(pts)
+
+
+def test_double_integrator_inner_exact_outer_with_the_gap_shrinking(rng):
+    di = get_system("double-integrator")
+    probe = rng.uniform([-1.2, -2], [1.2, 2], size=(60000, 2))
+    exact = di.exact_kernel(probe)
+    gaps = []
+    for shape in ((48, 80), (96, 160), (192, 320)):
+        cells = Cells.for_system(di, shape)
+        k = cell_kernel(di, cells)
+        assert k.inner_converged and k.outer_converged
+        inner = k.inner_level == FOREVER
+        removed = k.outer_removed != NEVER
+        assert not np.any(inner & removed)
+        # inner ⊆ exact: every point of an invariant cell is in the exact kernel
+        assert np.all(di.exact_kernel(_sample_in_cells(cells, inner, rng)))
+        # exact ⊆ outer: no point of a removed cell is in the exact kernel
+        assert not np.any(di.exact_kernel(_sample_in_cells(cells, removed, rng)))
+        gaps.append(np.mean(~k.safe_for(probe, None) & (k.refuted_within(probe) < 0)))
+        assert np.all(exact[k.safe_for(probe, None)]) and not np.any(exact[k.refuted_within(probe) >= 0])
+    assert gaps[0] > gaps[1] > gaps[2]
+
+
+def test_kart_inner_kernel_is_useful_and_invariant_in_simulation(rng, tmp_path):
+    kart = get_system("kart")
+    cells = Cells.for_system(kart, (38, 24, 14))
+    k = cell_kernel(kart, cells)
+    assert k.inner_converged and k.invariant_fraction > 0.1  # 0.47 at the default 76x48x28 cells
+    path = save_cell_kernel(k, tmp_path / "k.npz")
+    back = load_cell_kernel(path)
+    np.testing.assert_array_equal(back.inner_level, k.inner_level)
+    # simulate the kernel policy from points of invariant cells: never fails, never leaves the kernel
+    s = _sample_in_cells(cells, k.inner_level == FOREVER, rng, per_cell=1)[:400]
+    for _ in range(60):
+        a = np.array([k.policy_action(x) for x in s])
+        assert np.all(a >= 0)
+        s = np.stack([kart.step(x, int(u)) for x, u in zip(s, a)])
+        assert np.all(kart.margin(s) >= 0) and np.all(k.safe_for(s, None))
+
+
+def test_ellipsoid_proof_and_its_negative_control():
+    cp = get_system("cartpole")
+    stats = prove(cp)
+    assert stats["ok"] and stats["failures"] == 0 and stats["inside_constraints"]
+    assert stats["extents"][2] < cp.params.theta_threshold and stats["extents"][0] < 2.4
+    # a larger level set is not invariant (there are states in it from which both successors leave it)
+    E = EllipsoidInvariant(cp, CARTPOLE_ELLIPSOID["T"], 1.13, 1.13e-6)
+    z = np.random.default_rng(0).normal(size=(200000, 4))
+    s = (z / np.linalg.norm(z, axis=1, keepdims=True) * np.sqrt(1.13) * (1 - 1e-9)) @ np.linalg.inv(E.T).T
+    worst = np.min(np.stack([E.value(cp.step(s, a)) for a in (0, 1)]), axis=0)
+    assert np.any(worst > 1.13)
+    bigger = prove(cp, c=1.13, max_depth=stats["max_depth"] + 1, max_failures=1)
+    assert not bigger["ok"] and bigger["failures"] > 0
+
+
+def test_ellipsoid_rule_keeps_states_inside_for_long(rng):
+    cp = get_system("cartpole")
+    E = EllipsoidInvariant(cp, **CARTPOLE_ELLIPSOID)
+    Ti = np.linalg.inv(E.T)
+    z = rng.normal(size=(3000, 4))
+    z *= np.sqrt(E.c) * (1 - 1e-9) * rng.uniform(size=(3000, 1)) ** 0.25 / np.linalg.norm(z, axis=1, keepdims=True)
+    z[:600] *= np.sqrt(E.level * (1 - 1e-12)) / np.linalg.norm(z[:600], axis=1, keepdims=True)  # on the boundary
+    s = z @ Ti.T
+    s = s[E.contains(s)]
+    for _ in range(1000):
+        a = E.action(s)
+        s = np.where(a[:, None] == 1, cp.step(s, 1), cp.step(s, 0))
+        assert np.all(E.value(s) <= E.c - E.delta / 2) and np.all(cp.margin(s) >= 0)
+
+
+@pytest.mark.parametrize("bad", [{"T": np.tril(np.ones((4, 4)))}, {"T": -np.eye(4)}])
+def test_ellipsoid_refuses_a_malformed_matrix(bad):
+    with pytest.raises(ValueError, match="upper-triangular"):
+        prove(get_system("cartpole"), **bad)
