@@ -231,47 +231,53 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_audit(args) -> int:
+    import math
+
     import torch
 
-    from .audit import audit, load_truths
+    from .audit import audit, certified_sample, load_truths
     from .critics import load_critic
     from .grid import Grid
     from .report import write_audit_report
     from .systems import get_system
 
-    if args.rollouts < 0 or args.samples < 0:
-        raise UsageError("--rollouts and --samples must be >= 0")
+    if args.rollouts < 0 or args.samples < 1:
+        raise UsageError("--rollouts must be >= 0 and --samples >= 1")
+    if args.threshold is not None and not math.isfinite(args.threshold):
+        raise UsageError(f"--threshold {args.threshold} is not a finite number")
     torch.set_num_threads(1)  # small networks: one thread is much faster
     critic = load_critic(args.model, args.system, args.gamma)
+    if args.threshold is not None:
+        critic.threshold = float(args.threshold)
     system = get_system(critic.system_name)
     grid = None if args.solution else Grid.for_system(system, parse_grid(args.grid))
 
     def announce(path):
-        print(f"hjverify: no cached solution at {path}; solving {system.name} now", file=sys.stderr)
+        print(f"hjverify: no cached result at {path}; computing it now", file=sys.stderr)
 
     discounted, undiscounted = load_truths(system, critic.gamma, grid, args.solution, args.solution_inf,
-                                           on_solve=announce)
-    rep = audit(critic, discounted, undiscounted, samples=args.samples, rollouts=args.rollouts, seed=args.seed)
+                                           on_solve=announce, allow_unconverged=args.allow_unconverged)
+    cert = certified_sample(system, args.samples, args.seed, on_certify=announce)
+    rep = audit(critic, discounted, undiscounted, cert, rollouts=args.rollouts, seed=args.seed,
+                allow_unconverged=args.allow_unconverged)
     report = write_audit_report(rep, args.report or f"reports/audit_{system.name}", args.command_line)
     if args.format == "json":
         print(dumps({**rep.to_json(), "report": str(report)}))
         return 0
-    rows = [("system", rep.system), ("gamma", rep.gamma), ("grid nodes", rep.n_states)]
-    for key, m in (("V_gamma", rep.discounted), ("V_inf", rep.undiscounted)):
-        rows += [
-            (f"false-safe rate vs {key}", m["false_safe_rate"]),
-            (f"false-unsafe rate vs {key}", m["false_unsafe_rate"]),
-            (f"tolerant false-safe rate vs {key}", m["tolerant"]["false_safe_rate"]),
-            (f"max |value error| vs {key}", m["value_error"]["max_abs"]),
-        ]
-    c = rep.contraction
-    rows += [("Bellman residual", c["bellman_residual"]), ("error bound r/(1-gamma)", c["error_bound"]),
-             ("bound respected", c["bound_respected"]), ("certified fraction", c["certified_fraction"])]
-    if rep.closed_loop:
-        cl = rep.closed_loop
-        rows += [("closed-loop failures", f"{cl['failures']}/{cl['episodes']}"),
-                 ("failure rate 95% upper", cl["failure_rate_upper95"]), ("shield rate", cl["shield_rate"])]
-    rows.append(("report", str(report)))
+    c = rep.certified
+
+    def interval(d):
+        return f"[{100 * d['lower']:.2f} %, {100 * d['upper']:.2f} %]"
+
+    rows = [("system", rep.system), ("gamma", rep.gamma), ("threshold", rep.threshold),
+            ("certified states", f"{c['n']} ({c['safe']} safe, {c['unsafe']} unsafe, {c['undecided']} undecided)"),
+            ("false-safe rate (certified)", interval(c["false_safe_rate"])),
+            ("false-unsafe rate (certified)", interval(c["false_unsafe_rate"]))]
+    for row in (rep.closed_loop or {}).get("rows", []):
+        rows.append((f"closed loop: {row['filter']}, {row['starts']}, {row['nominal']}",
+                     f"{row['failures']}/{row['episodes']} failed, shield rate {100 * row['shield_rate']:.1f} %"))
+    rows += [("Bellman residual", rep.contraction["bellman_residual"]),
+             ("error bound r/(1-gamma)", rep.contraction["error_bound"]), ("report", str(report))]
     print(_table(rows))
     return 0
 
@@ -476,8 +482,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--solution-inf", "--solution-undiscounted", dest="solution_inf", default=None,
                    help="undiscounted (gamma = 1) solution .npz on the same grid")
     s.add_argument("--grid", default=None, help="grid for solutions computed on the fly")
-    s.add_argument("--samples", type=int, default=0, help="also evaluate N uniform states (interpolated truth)")
-    s.add_argument("--rollouts", type=int, default=100, help="closed-loop rollouts from the undiscounted safe set")
+    s.add_argument("--samples", type=int, default=20000,
+                   help="certified states inside the constraint set for the certified rates (default: 20000)")
+    s.add_argument("--rollouts", type=int, default=100, help="closed-loop episodes per row (default: 100)")
+    s.add_argument("--threshold", type=float, default=None,
+                   help="the critic's safety threshold (default: the checkpoint's, 0 for a foreign critic)")
+    s.add_argument("--allow-unconverged", action="store_true",
+                   help="use truths that did not converge (the JSON and the report say so)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--report", default=None, help="report folder (default reports/audit_<system>)")
     fmt(s)

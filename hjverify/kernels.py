@@ -72,7 +72,7 @@ def node_margin(system, grid: Grid) -> np.ndarray:
 class Successors(NamedTuple):
     """What every kernel knows about the successors of the nodes (host arrays, flat node order)."""
 
-    interp: np.ndarray  #: [A, N] bool: the successor lies in the closed grid box (it is interpolated)
+    interp: np.ndarray  #: [A, N] bool: the successor has not failed and lies in the grid box (interpolated)
     fixed: np.ndarray  #: [A, N]: the value used where it does not (SUCCESSOR_RULE)
     g: np.ndarray  #: [N] float64: margin of the nodes
     exit_value: float  #: value of a successor that leaves the box without having failed
@@ -95,7 +95,7 @@ def scan_successors(system, grid: Grid, dtype: str, visit=None) -> Successors:
             nxt = np.asarray(system.step(states, a, xp=np), dtype=np.float64)
             lower, frac, inside = stencil(grid, nxt)
             gn = np.asarray(system.margin(nxt, xp=np))
-            interp[a, s:e] = inside
+            interp[a, s:e] = inside & (gn >= 0)  # failure is terminal (SUCCESSOR_RULE)
             fixed[a, s:e] = np.where(gn < 0, gn, exit_value)
             box_exit[s:e] |= ~inside & (gn >= 0)
             if visit is not None:
@@ -572,14 +572,14 @@ class MultiStepTables(NamedTuple):
 
 
 class MultiStepOperator(GatherOperator):
-    """m-step backups over all ``A^m`` action sequences, interpolating only at the m-th state.
+    """m-step backups over all ``A^m`` action sequences, interpolating only at the m-th state (a sequence ends with
+    the successor rule's fixed value where a state fails or leaves the box).
 
     With ``b(g, v) = (1 − γ)g + γ·min{g, v} = min{g, (1 − γ)g + γv}``, the backup along a sequence with exact
     intermediate states ``s_0 … s_m`` is ``min{A, B + γ^m V(s_m)}`` with ``A = min_j (B_j + γ^j g(s_j))`` and
     ``B = Σ_{j<m} γ^j (1 − γ) g(s_j)`` (``B_j`` the partial sums); a sequence whose state leaves the grid box at step
     ``j`` takes the successor rule's fixed value there. The sweep is ``max`` over sequences: a monotone
     γ^m-contraction, the same continuous problem with m times fewer interpolations (less numerical diffusion).
-    Failed intermediate states inside the box keep evolving, as in the one-step operator.
     """
 
     name = "multistep"
@@ -622,7 +622,7 @@ class MultiStepOperator(GatherOperator):
                     x = np.where(live[:, None], np.asarray(system.step(x, a, xp=np), dtype=np.float64), x)
                     inside = np.all((x >= low) & (x <= high), axis=1)
                     gn = np.asarray(system.margin(x, xp=np))
-                    leave = live & ~inside
+                    leave = live & (~inside | (gn < 0))  # left the box, or failed (terminal)
                     fx = np.where(gn < 0, gn, exit_value)
                     fixed = np.where(leave, np.minimum(a_min, b_sum + power * fx), fixed)
                     box_exit[s0:e0] |= leave & (gn >= 0)

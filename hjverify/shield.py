@@ -92,8 +92,16 @@ class SafetyShield(gym.Wrapper):
         return self.invariant.action_one(s)  # an empty plan means "inside the invariant set"
 
     # -- gymnasium API --------------------------------------------------------------------------------------
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
+    def reset(self, *, seed=None, options=None):
+        """Reset the environment (``options={"state": s}`` starts from the exact state ``s``, for any of the
+        supported environments) and look for a witness for the whole episode."""
+        options = dict(options or {})
+        start = options.pop("state", None)
+        obs, info = self.env.reset(seed=seed, options=options or None)
+        if start is not None:
+            from .envs import set_state
+
+            obs = set_state(self.env, start)
         self._t = 0
         self._plan = self._backup_plan(self._state(), self.horizon)
         if self._plan is None:

@@ -41,10 +41,10 @@ from .systems import System
 
 #: The rule for successors the grid cannot interpolate, stored in every artifact.
 SUCCESSOR_RULE = (
-    "a successor s' inside the closed grid box is interpolated multilinearly (failed states inside the box keep "
-    "evolving, so V is the min-over-time margin); outside the box it takes the fixed value g(s') if g(s') < 0 "
-    "(a failure beyond the grid) and otherwise exit_value = -max_nodes |g| (leaving the box counts as failure). "
-    "Fixed values do not depend on V, so monotonicity and contraction are kept"
+    "failure is terminal: a successor s' with g(s') < 0 takes the fixed value g(s') (as the environment ends the "
+    "episode there, and as the learner's target does); a successor that has not failed is interpolated "
+    "multilinearly if it lies in the closed grid box and otherwise takes exit_value = -max_nodes |g| (leaving the "
+    "box counts as failure). Fixed values do not depend on V, so monotonicity and contraction are kept"
 )
 
 
@@ -135,7 +135,7 @@ def reference_next_values(values: np.ndarray, system: System, grid: Grid) -> np.
         nxt = np.asarray(system.step(states, a, xp=np), dtype=np.float64)
         v = interpolate(values.astype(np.float64), grid, nxt)
         gn = np.asarray(system.margin(nxt, xp=np))
-        out.append(np.where(np.isnan(v), np.where(gn < 0, gn, exit_value), v))
+        out.append(np.where(gn < 0, gn, np.where(np.isnan(v), exit_value, v)))
     return np.stack(out)
 
 

@@ -11,14 +11,15 @@
 # ---
 
 # %% [markdown]
-# # A tour of hjverify: solve, train, audit
+# # A tour of hjverify: solve, certify, train, audit
 #
-# 1. compute the grid ground truth of CartPole's discounted safety value `V_γ` and its undiscounted
-#    counterpart `V_∞`;
-# 2. train a discrete SAC agent with a learned safety critic and a least-restrictive filter;
-# 3. audit the learned critic against both truths and look at the pictures.
+# 1. compute the grid values of CartPole's discounted safety value `V_γ` and of the 500-step value;
+# 2. certify states: proven safe (a replayed witness) or proven unsafe, and see how wrong the grid values are;
+# 3. train a discrete SAC agent with a learned safety critic and a least-restrictive filter;
+# 4. audit the learned critic against the certificates, in the closed loop beside the exact grid critic and the
+#    certified shield, and against the grids.
 #
-# `HJVERIFY_TOUR_SIZE=small` (used in CI) shrinks every budget; the default `full` runs in a few minutes.
+# `HJVERIFY_TOUR_SIZE=small` (used in CI) shrinks every budget; the default `full` runs in about fifteen minutes.
 
 # %%
 import os
@@ -32,12 +33,13 @@ SIZE = os.environ.get("HJVERIFY_TOUR_SIZE", "full")
 small = SIZE == "small"
 grid_nodes = (9, 9, 11, 11) if small else None  # None: the system's default grid
 episodes = 3 if small else 100
-rollouts = 5 if small else 100
-horizon = 25 if small else 500  # undiscounted horizon: CartPole's episode is 500 steps
+certified_n = 150 if small else 20000
+rollouts = 2 if small else 100
+horizon = 25 if small else 500  # the grid's undiscounted horizon: CartPole's episode is 500 steps
 print("hjverify", hjverify.__version__, "| size:", SIZE)
 
 # %% [markdown]
-# ## 1. Ground truth
+# ## 1. Grid values
 # `V_γ` with the learner's discount, and the undiscounted value over CartPole's 500-step episode.
 
 # %%
@@ -49,17 +51,40 @@ for sol in (discounted, undiscounted):
     s = sol.summary()
     print(f"gamma={s['gamma']:<5} {s['status']:<10} sweeps={s['iterations']:<4} safe={s['safe_fraction']:.3f} "
           f"bound={s['error_bound']}")
-print("optimism of discounting: safe under V_γ but not V_∞ =",
-      f"{np.mean(discounted.safe & ~undiscounted.safe):.3%} of the grid")
-
-# %%
-from hjverify.plotting import plot_solutions
-
-figs = plot_solutions([discounted, undiscounted], "tour_figures")
-print([str(p) for p in figs][:3])
 
 # %% [markdown]
-# ## 2. Learning a safety filter
+# ## 2. Certified truth
+# Each state gets a proven verdict for "survives 500 steps": a witness replayed with Gymnasium's own arithmetic, or a
+# proof that every action sequence fails. Then: what share of each grid value's safe set is proven unsafe?
+
+# %%
+from hjverify.audit import certified_sample
+from hjverify.certify.validate import validate
+
+cert = certified_sample(cartpole, certified_n, seed=0)
+print(cert.summary())
+for sol in (discounted, undiscounted):
+    v = validate(sol, certificate=cert)
+    print(f"gamma={sol.gamma:<5} of V > 0: {v['positive']['certified_unsafe']['share']:.1%} certified unsafe; "
+          f"of V <= 0: {v['nonpositive']['certified_safe']['share']:.1%} certified safe")
+
+# %%
+import gymnasium as gym
+
+shielded = hjverify.SafetyShield(gym.make("CartPole-v1"))
+obs, info = shielded.reset(seed=0)
+rng = np.random.default_rng(0)
+steps, failed = 0, False
+for _ in range(50 if small else 500):
+    obs, _, terminated, truncated, info = shielded.step(int(rng.integers(2)))  # a random nominal policy
+    steps += 1
+    failed |= terminated
+    if terminated or truncated:
+        break
+print(f"shield: {steps} steps with random nominal actions, failed: {failed}, overrides: {shielded.overrides}")
+
+# %% [markdown]
+# ## 3. Learning a safety filter
 
 # %%
 from hjverify.learning import TrainConfig, train
@@ -70,22 +95,20 @@ summary = run.summary()
 print({k: summary[k] for k in ("episodes", "mean_return_first10", "mean_return_last10", "failures", "shield_rate")})
 
 # %% [markdown]
-# ## 3. Audit
+# ## 4. Audit
 
 # %%
 from hjverify.audit import audit
 from hjverify.critics import Critic
 
 critic = Critic(run.agent.safety, "in-memory", "cartpole", 0.99, "<tour>", "", 2, agent=run.agent)
-report = audit(critic, discounted, undiscounted, rollouts=rollouts, samples=1000)
-for key, m in (("V_γ", report.discounted), ("V_∞", report.undiscounted)):
-    print(f"against {key}: false-safe rate {m['false_safe_rate']:.3f}, false-unsafe rate "
-          f"{m['false_unsafe_rate']:.3f}, max |error| {m['value_error']['max_abs']:.3g}")
-c = report.contraction
-print(f"Bellman residual {c['bellman_residual']:.3g} -> bound {c['error_bound']:.3g} "
-      f"(measured {c['measured_error']:.3g}); certified sign on {c['certified_fraction']:.1%} of the grid")
-cl = report.closed_loop
-print(f"closed loop: {cl['failures']}/{cl['episodes']} failures, 95% upper bound {cl['failure_rate_upper95']:.3f}")
+report = audit(critic, discounted, undiscounted, cert, rollouts=rollouts, slice_points=9 if small else 41)
+c = report.certified
+print(f"certified false-safe rate in [{c['false_safe_rate']['lower']:.3f}, {c['false_safe_rate']['upper']:.3f}], "
+      f"false-unsafe rate in [{c['false_unsafe_rate']['lower']:.3f}, {c['false_unsafe_rate']['upper']:.3f}]")
+for row in report.closed_loop["rows"]:
+    print(f"closed loop: {row['filter']:<16} from {row['starts']:<14} with {row['nominal']:<17} "
+          f"{row['failures']}/{row['episodes']} failed")
 
 # %%
 from hjverify.report import write_audit_report

@@ -13,6 +13,18 @@ def rng():
     return np.random.default_rng(12345)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _session_grids(tmp_path_factory):
+    """Module- and session-scoped fixtures cache under a temporary folder too, never the project's grids/."""
+    old = os.environ.get("HJVERIFY_GRIDS")
+    os.environ["HJVERIFY_GRIDS"] = str(tmp_path_factory.mktemp("grids"))
+    yield
+    if old is None:
+        os.environ.pop("HJVERIFY_GRIDS", None)
+    else:
+        os.environ["HJVERIFY_GRIDS"] = old
+
+
 @pytest.fixture(autouse=True)
 def _grids_in_tmp(tmp_path, monkeypatch):
     """Never write into the project's grids/ from tests."""

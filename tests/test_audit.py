@@ -1,3 +1,6 @@
+"""The audit: certified rates of critics with known answers, the closed-loop table with its baselines, the
+checks on the truths, and the command line."""
+
 import json
 import pickle
 
@@ -5,8 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from hjverify import Grid, get_system, solve
-from hjverify.audit import audit, boundary_mask, clopper_pearson, scenario_epsilon, set_metrics
+from hjverify import Grid, InputError, get_system, save_solution, solve
+from hjverify.audit import (
+    audit,
+    audit_states,
+    boundary_mask,
+    certified_rates,
+    certified_sample,
+    check_truth,
+    clopper_pearson,
+    scenario_epsilon,
+    set_metrics,
+)
+from hjverify.certify import SAFE, UNDECIDED, UNSAFE
 from hjverify.cli import main
 from hjverify.critics import Critic, CriticError, grid_critic, load_critic
 
@@ -18,44 +32,122 @@ def truths():
     return solve(cp, grid, gamma=0.9, dtype="float64", tol=1e-9), solve(cp, grid, gamma=1.0, horizon=25)
 
 
-def test_grid_solution_as_critic_has_zero_error(truths):
-    sol_g, sol_inf = truths
-    rep = audit(grid_critic(sol_g), sol_g, sol_inf, rollouts=0)
-    d = rep.discounted
-    assert d["false_safe_rate"] == 0 and d["false_unsafe_rate"] == 0
-    assert d["state_action"]["false_safe_rate"] == 0 and d["state_action"]["false_unsafe_rate"] == 0
-    assert d["value_error"]["max_abs"] < 1e-6  # float32 inputs: nodes are rounded
+@pytest.fixture(scope="module")
+def cert():
+    return certified_sample(get_system("cartpole"), 300, seed=1)
+
+
+def _constant_critic(value, n_actions=2):
+    def fn(x):
+        return torch.full((x.shape[0], n_actions), float(value), dtype=torch.float64)
+
+    return Critic(fn, "test", "cartpole", 0.9, "<constant>", "", n_actions)
+
+
+def test_audit_states_lie_inside_the_constraint_set():
+    kart = get_system("kart")
+    s = audit_states(kart, 500, seed=0)
+    assert s.shape == (500, 3) and np.all(kart.margin(s) >= 0)
+
+
+def test_certified_rates_of_critics_with_known_answers(cert):
+    n_safe, n_unsafe = int(np.sum(cert.verdict == SAFE)), int(np.sum(cert.verdict == UNSAFE))
+    assert n_safe > 50 and n_unsafe > 50
+    everything = certified_rates(np.ones(cert.n, bool), cert)
+    assert everything["false_safe_rate"]["lower"] == pytest.approx(n_unsafe / (n_unsafe + 0))
+    assert everything["false_unsafe_rate"] == {"lower": 0.0, "upper": 0.0}
+    nothing = certified_rates(np.zeros(cert.n, bool), cert)
+    assert nothing["false_safe_rate"] == {"lower": 0.0, "upper": 0.0}
+    assert nothing["false_unsafe_rate"]["upper"] == pytest.approx(1.0)
+    oracle = certified_rates(cert.verdict == SAFE, cert)  # the certificate itself as the critic
+    assert oracle["false_safe_rate"]["lower"] == 0 and oracle["false_unsafe_rate"]["lower"] == 0
+    und = int(np.sum(cert.verdict == UNDECIDED))
+    assert oracle["false_safe_rate"]["upper"] <= und / max(n_unsafe, 1) + 1e-12
+
+
+def test_rate_intervals_cover_every_truth_of_the_undecided():
+    from hjverify.certify.core import Certificate, CertifySettings
+
+    rng = np.random.default_rng(0)
+    verdict = rng.choice([SAFE, UNSAFE, UNDECIDED], size=40, p=[0.4, 0.4, 0.2]).astype(np.int8)
+    critic_safe = rng.random(40) < 0.5
+    cert = Certificate(get_system("double-integrator"), 10, np.zeros((40, 2)), verdict, None,
+                       np.full(40, -1, np.int32), np.full(40, -1, np.int8), (), CertifySettings(), 0.0)
+    r = certified_rates(critic_safe, cert)
+    und = np.flatnonzero(verdict == UNDECIDED)
+    for _ in range(300):  # every completion of the truth lies in the interval
+        truth = verdict.copy()
+        truth[und] = rng.choice([SAFE, UNSAFE], size=len(und))
+        fs = np.sum(critic_safe & (truth == UNSAFE)) / np.sum(truth == UNSAFE)
+        fu = np.sum(~critic_safe & (truth == SAFE)) / np.sum(truth == SAFE)
+        assert r["false_safe_rate"]["lower"] - 1e-12 <= fs <= r["false_safe_rate"]["upper"] + 1e-12
+        assert r["false_unsafe_rate"]["lower"] - 1e-12 <= fu <= r["false_unsafe_rate"]["upper"] + 1e-12
+
+
+def test_audit_of_the_grid_critic_and_its_baseline_rows(truths, cert):
+    discounted, undiscounted = truths
+    crit = grid_critic(discounted)
+    rep = audit(crit, discounted, undiscounted, cert, rollouts=3, slice_points=9)
+    d = rep.grid["discounted"]
+    assert d["false_safe_rate"] == 0 and d["false_unsafe_rate"] == 0  # it agrees with its own grid
     c = rep.contraction
     assert c["bellman_residual"] < 1e-6 and c["bound_respected"]
-    # against V_∞ only the optimism of discounting remains: never false-unsafe
-    assert sol_inf.safe_fraction > 0.05
-    assert rep.undiscounted["false_unsafe_rate"] == 0
+    rows = rep.closed_loop["rows"]
+    assert {r["filter"] for r in rows} == {"critic", "grid Q_gamma", "certified shield"}
+    assert {r["starts"] for r in rows} == {"reset", "certified safe", "critic safe"}
+    for r in rows:
+        if r["filter"] == "certified shield" and r["starts"] in ("reset", "certified safe"):
+            assert r["failures"] == 0 and r["zero_failure_bound"] == pytest.approx(np.log(1e6) / r["episodes"])
+        if r["filter"] in ("critic", "grid Q_gamma"):
+            twin = [q for q in rows if q["starts"] == r["starts"] and q["nominal"] == r["nominal"]
+                    and q["filter"] != r["filter"] and q["filter"] != "certified shield"][0]
+            assert r["failures"] == twin["failures"]  # the grid critic behind the filter is the same filter
+    # the certified rates of the grid critic are the grid value's own validation against the certificate (up to
+    # max_a of interpolated Q versus interpolated max_a Q, and float32 inputs)
+    acc = d["grid_accuracy"]
+    fs = rep.certified["counts"]["critic_safe_certified_unsafe"]
+    assert abs(fs - acc["positive"]["certified_unsafe"]["count"]) <= 0.02 * cert.n
+    assert rep.verdict_slice["verdict"].shape == (81,)
 
 
-def test_critic_wrong_in_a_constructed_region(truths):
-    sol_g, sol_inf = truths
-    base = grid_critic(sol_g)
-    grid = sol_g.grid
+def test_a_critic_wrong_in_a_constructed_region(truths, cert):
+    discounted, undiscounted = truths
+    base = grid_critic(discounted)
 
     def fn(x):
         q = base.fn(x)
-        wrong = x[:, 0] > 1.0  # claims everything with x > 1 m is safe, with value 0.5
-        q[wrong] = 0.5
+        q[x[:, 0] > 1.0] = 0.5  # claims everything with x > 1 m is safe
         return q
 
-    crit = Critic(fn, "test", "cartpole", sol_g.gamma, "<constructed>", "", 2)
-    rep = audit(crit, sol_g, sol_inf, rollouts=0)
-    states = grid.states().reshape(-1, 4)
-    v = sol_g.values.reshape(-1)
-    region = states[:, 0] > 1.0
-    expect_fs = np.sum(region & (v <= 0)) / np.sum(v <= 0)
-    assert rep.discounted["false_safe_rate"] == pytest.approx(expect_fs)
-    assert rep.discounted["false_unsafe_rate"] == 0
-    assert rep.discounted["false_safe_fraction"] == pytest.approx(np.sum(region & (v <= 0)) / len(v))
-    assert rep.discounted["value_error"]["max_abs"] == pytest.approx(np.max(0.5 - v[region]))
-    c = rep.contraction
-    assert c["bound_respected"] and c["measured_error"] <= c["error_bound"] + 1e-9
-    assert c["bellman_residual"] > 0.1
+    crit = Critic(fn, "test", "cartpole", discounted.gamma, "<constructed>", "", 2)
+    rep = audit(crit, discounted, undiscounted, cert, rollouts=0, slice_points=0)
+    region = cert.states[:, 0] > 1.0
+    base_safe = base(cert.states).max(axis=1) > 0
+    expect = int(np.sum((region | base_safe) & (cert.verdict == UNSAFE)))
+    assert rep.certified["counts"]["critic_safe_certified_unsafe"] == expect
+    assert rep.closed_loop is None
+
+
+def test_truths_are_checked_before_use(truths, tmp_path):
+    discounted, undiscounted = truths
+    cp = get_system("cartpole")
+    check_truth(discounted, cp, 0.9, None, "V")
+    with pytest.raises(InputError, match="gamma"):
+        check_truth(discounted, cp, 0.99, None, "V")
+    with pytest.raises(InputError, match="horizon"):
+        check_truth(undiscounted, cp, 1.0, 500, "V")
+    other = get_system("cartpole", {"force_mag": 5.0})
+    with pytest.raises(InputError, match="critic for"):
+        check_truth(discounted, other, 0.9, None, "V")
+    short = solve(cp, discounted.grid, gamma=0.9, max_iterations=2)
+    with pytest.raises(InputError, match="did not converge"):
+        check_truth(short, cp, 0.9, None, "V")
+    check_truth(short, cp, 0.9, None, "V", allow_unconverged=True)
+    bad = solve(cp, discounted.grid, gamma=0.9, max_iterations=2)
+    bad.values = bad.values.copy()
+    bad.values.flat[0] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        check_truth(bad, cp, 0.9, None, "V", allow_unconverged=True)
 
 
 def test_set_metrics_by_hand():
@@ -64,8 +156,7 @@ def test_set_metrics_by_hand():
     m = set_metrics(v_hat, v_true)
     assert m["false_safe_rate"] == pytest.approx(1 / 3)
     assert m["false_unsafe_rate"] == pytest.approx(1 / 2)
-    assert m["false_safe_fraction"] == pytest.approx(1 / 5)
-    assert m["value_error"]["max_abs"] == pytest.approx(1.5)
+    assert set_metrics(v_hat, v_true, threshold=0.5)["false_safe_rate"] == 0
 
 
 def test_boundary_mask():
@@ -91,11 +182,6 @@ class _Evil:
         return (os.system, (f"touch {self.flag}",))
 
 
-def _mlp():
-    torch.manual_seed(0)
-    return torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
-
-
 def test_malicious_pickle_refused_runs_nothing(tmp_path):
     flag = tmp_path / "pwned"
     bare = tmp_path / "evil.pt"
@@ -109,9 +195,50 @@ def test_malicious_pickle_refused_runs_nothing(tmp_path):
     assert not flag.exists()
 
 
-def test_foreign_torchscript_and_export(tmp_path, truths):
-    sol_g, sol_inf = truths
-    m = _mlp()
+def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, truths):
+    from hjverify.learning import TrainConfig, save_checkpoint, train
+
+    discounted, undiscounted = truths
+    res = train("cartpole", TrainConfig(episodes=3, learning_starts=20, batch_size=16, gamma_safety=0.9))
+    ck = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "ck.pt")
+    sg = save_solution(discounted, tmp_path / "g.npz")
+    si = tmp_path / "i.npz"
+    assert main(["solve", "cartpole", "--grid", "7,7,9,9", "--gamma", "1", "--horizon", "500", "--out", str(si)]) == 0
+    capsys.readouterr()
+    rc = main(["audit", str(ck), "--solution", str(sg), "--solution-inf", str(si), "--rollouts", "2",
+               "--samples", "120", "--report", str(tmp_path / "rep"), "--format", "json", "--allow-unconverged"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    for key in ("horizon", "n", "safe", "unsafe", "undecided", "false_safe_rate", "false_unsafe_rate"):
+        assert key in out["certified"]
+    assert set(out["certified"]["false_safe_rate"]) == {"lower", "upper"}
+    assert out["closed_loop"]["rows"] and out["allow_unconverged"] is True
+    assert out["truths"]["undiscounted"]["status"] == "empty"  # the coarse grid's horizon value leaks away
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "Certified rates" in text and text.index("Certified rates") < text.index("Grid comparisons")
+    assert str(tmp_path) not in text  # paths relative or by name
+    assert (tmp_path / "rep" / "critic_vs_certified.png").exists()
+    assert any("empty" in w for w in out["info"]["truth_warnings"])
+    # an empty horizon value is a computed answer: the audit runs without the flag and says so
+    rc = main(["audit", str(ck), "--solution", str(sg), "--solution-inf", str(si), "--samples", "120",
+               "--rollouts", "0", "--report", str(tmp_path / "rep2"), "--format", "json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["allow_unconverged"] is False and out["info"]["truth_warnings"]
+    # a truth stopped before its stop rule is refused without the flag, with a one-line error
+    short = tmp_path / "short.npz"
+    assert main(["solve", "cartpole", "--grid", "7,7,9,9", "--gamma", "0.9", "--max-iterations", "2",
+                 "--out", str(short)]) == 0
+    capsys.readouterr()
+    rc = main(["audit", str(ck), "--solution", str(short), "--solution-inf", str(si), "--samples", "120"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "did not converge" in err and len(err.strip().splitlines()) == 1
+    rc = main(["audit", str(ck), "--gamma", "0.5", "--solution", str(sg)])
+    assert rc == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_foreign_torchscript_and_export(tmp_path):
+    torch.manual_seed(0)
+    m = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
     ts = tmp_path / "critic.pt"
     torch.jit.save(torch.jit.trace(m, torch.zeros(3, 4)), ts)
     ep = torch.export.export(m, (torch.zeros(3, 4),), dynamic_shapes=({0: torch.export.Dim("n")},))
@@ -123,55 +250,5 @@ def test_foreign_torchscript_and_export(tmp_path, truths):
         c = load_critic(path, "cartpole", 0.9)
         assert c.kind == kind and len(c.sha256) == 64
         np.testing.assert_allclose(c(x), expect, atol=1e-6)
-        rep = audit(c, sol_g, sol_inf, rollouts=3)
-        assert rep.closed_loop["episodes"] == 3 and rep.closed_loop["nominal_policy"] == "uniform random"
     with pytest.raises(CriticError, match="system and gamma"):
         load_critic(ts)
-
-
-def test_bad_shapes_and_nan(tmp_path):
-    wrong = torch.nn.Linear(4, 3)
-    p = tmp_path / "wrong.pt"
-    torch.jit.save(torch.jit.trace(wrong, torch.zeros(2, 4)), p)
-    with pytest.raises(CriticError, match=r"\[N, 2\]"):
-        load_critic(p, "cartpole", 0.9)
-
-    class NaNNet(torch.nn.Module):
-        def forward(self, x):
-            return torch.full((x.shape[0], 2), float("nan"))
-
-    q = tmp_path / "nan.pt"
-    torch.jit.save(torch.jit.script(NaNNet()), q)
-    with pytest.raises(CriticError, match="NaN"):
-        load_critic(q, "cartpole", 0.9)
-    with pytest.raises(CriticError, match="unknown system"):
-        load_critic(q, "nope", 0.9)
-
-
-def test_audit_cli_json_on_checkpoint(tmp_path, capsys, truths):
-    from hjverify import save_solution
-    from hjverify.learning import TrainConfig, save_checkpoint, train
-
-    sol_g, sol_inf = truths
-    res = train("cartpole", TrainConfig(episodes=3, learning_starts=20, batch_size=16, gamma_safety=0.9))
-    ck = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "ck.pt")
-    sg = save_solution(sol_g, tmp_path / "g.npz")
-    si = save_solution(sol_inf, tmp_path / "i.npz")
-    rc = main(["audit", str(ck), "--solution", str(sg), "--solution-inf", str(si), "--rollouts", "4",
-               "--samples", "200", "--report", str(tmp_path / "rep"), "--format", "json"])
-    out = json.loads(capsys.readouterr().out)
-    assert rc == 0
-    for key in ("system", "gamma", "n_states", "discounted", "undiscounted", "bellman_residual", "error_bound",
-                "certified_fraction", "closed_loop"):
-        assert key in out
-    for part in ("discounted", "undiscounted"):
-        for key in ("false_safe_rate", "false_unsafe_rate", "false_safe_fraction", "false_unsafe_fraction",
-                    "tolerant", "state_action", "value_error"):
-            assert key in out[part]
-    assert out["closed_loop"]["nominal_policy"] == "checkpoint policy"
-    text = (tmp_path / "rep" / "report.md").read_text()
-    assert res.agent is not None and "sha256" in text and "hjverify audit" in text
-    assert (tmp_path / "rep" / "error_histogram.png").exists()
-    # gamma mismatch between checkpoint and --gamma: one-line error
-    rc = main(["audit", str(ck), "--gamma", "0.5", "--solution", str(sg)])
-    assert rc == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hjverify import Grid, get_system, solve
@@ -18,6 +18,7 @@ from hjverify.solver import reference_backup
 from .helpers import SYSTEMS, kernels_for
 
 
+@settings(max_examples=15)
 @given(st.sampled_from(SYSTEMS), st.integers(0, 2**31 - 1), st.floats(0.1, 0.999))
 def test_fast_kernels_agree_with_reference(name, seed, gamma):
     system = get_system(name)

@@ -29,27 +29,28 @@ def test_safety_target_on_hand_made_batch():
     torch.testing.assert_close(y, expect)
 
 
-def test_learner_backup_is_the_solver_backup_on_a_tiny_problem():
-    """Fitted Q-iteration with the learner's target on every grid transition reproduces the grid Q."""
-    di = get_system("double-integrator")
-    grid = Grid.for_system(di, 7)
+@pytest.mark.parametrize("name, shape", [("double-integrator", (7, 7)), ("kart", (9, 7, 5))])
+def test_learner_backup_is_the_solver_backup_on_a_tiny_problem(name, shape):
+    """The learner's target, applied with the exact next-state values, reproduces the grid Q: one failure rule on
+    both sides (a failed successor is terminal with its own margin)."""
+    system = get_system(name)
+    grid = Grid.for_system(system, shape)
     gamma = 0.8
-    sol = solve(di, grid, gamma=gamma, dtype="float64", tol=1e-12)
-    q_grid = sol.q_values().reshape(di.n_actions, -1).T  # [N, A]
-    # the learner's target, applied with exact next-state values, must equal the solver's Q
-    states = grid.states().reshape(-1, 2)
-    g = torch.tensor(di.margin(states))
-    for a in range(di.n_actions):
-        nxt = di.step(states, a)
+    sol = solve(system, grid, gamma=gamma, dtype="float64", tol=1e-12)
+    q_grid = sol.q_values().reshape(system.n_actions, -1).T  # [N, A]
+    states = grid.states().reshape(-1, grid.ndim)
+    g = torch.tensor(system.margin(states))
+    for a in range(system.n_actions):
+        nxt = system.step(states, a)
+        g2 = torch.tensor(system.margin(nxt))
+        failed = g2 < 0
         v_next = torch.tensor(sol.value_at(nxt))
-        g2 = torch.tensor(di.margin(nxt))
-        outside = torch.isnan(v_next)
-        # outside the grid the solver uses g(s') for failures: the learner's failure rule
-        failed = outside & (g2 < 0)
+        ok = ~torch.isnan(v_next) | failed  # non-failed successors that leave the box are the solver's only extra rule
         q_like = torch.where(torch.isnan(v_next), torch.zeros_like(v_next), v_next)[:, None].repeat(1, 2)
         y = safety_target(g, g2, failed, q_like, gamma)
-        ok = ~outside | failed
         np.testing.assert_allclose(y[ok].numpy(), q_grid[ok.numpy(), a], atol=1e-9)
+        if name == "kart":
+            assert bool(ok.all())  # the kart's box contains every state that has not failed
     assert safety_backup(0.5, 0.2, 1.0) == 0.2
 
 

@@ -17,6 +17,6 @@ def test_tour_notebook_executes(tmp_path, monkeypatch):
     outputs = "".join(
         o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
     )
-    assert "false-safe rate" in outputs and "closed loop" in outputs
+    assert "certified false-safe rate" in outputs and "closed loop" in outputs and "shield:" in outputs
     assert (tmp_path / "tour_audit" / "report.md").exists()
     assert os.environ["HJVERIFY_TOUR_SIZE"] == "small"

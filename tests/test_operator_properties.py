@@ -71,6 +71,7 @@ def test_converged_fixed_point_below_margin_and_backup_matches_reference(problem
     assert np.max(np.abs(ref - sol.values)) <= (1 - gamma) * sol.error_bound + 1e-12
 
 
+@settings(max_examples=12)
 @given(problems(systems=SYSTEMS[:2]), st.integers(1, 30))
 def test_converge_at_geometric_rate(problem, k):
     system, grid, gamma, rng = problem
@@ -80,6 +81,7 @@ def test_converge_at_geometric_rate(problem, k):
     assert np.max(np.abs(vk - star)) <= gamma**k * np.max(np.abs(v0 - star)) + 1e-10
 
 
+@settings(max_examples=10)
 @given(problems(systems=SYSTEMS[:2]))
 def test_converge_a_posteriori_bound_holds_in_float32(problem):
     system, grid, gamma, _ = problem

@@ -54,6 +54,8 @@ class System(ABC):
     undiscounted_horizon: ClassVar[int | None] = None
     preferred_kernel: ClassVar[str] = "fused"  #: the sweep kernel ``kernel="auto"`` picks for this system
     plot: ClassVar[PlotSpec]  #: how solutions of this system are pictured
+    #: the slice on which an audit pictures a critic against certified verdicts: (axes, {other axis: value})
+    verdict_slice: ClassVar[tuple[tuple[int, int], dict[int, float]]] = ((0, 1), {})
     bench_grids: ClassVar[tuple[tuple[int, ...], ...]] = ()  #: grid shapes timed by ``hjverify bench``
     #: certification strategy (:data:`hjverify.certify.strategies.STRATEGIES`)
     certifier: ClassVar[str] = "generic"

@@ -94,6 +94,7 @@ class CartPole(System):
     undiscounted_horizon = 500  # the interpolating undiscounted iteration leaks value without end (README)
     preferred_kernel = "separable"
     plot = PlotSpec(axes=(0, 2), cuts={1: (-1.0, 0.0, 1.0), 3: (-1.0, 0.0, 1.0)})
+    verdict_slice = ((2, 3), {0: 0.0, 1: 0.0})  # θ–θ̇ at x = ẋ = 0, the picture people know
     bench_grids = ((31, 31, 31, 31), (41, 41, 41, 41), (51, 51, 51, 51))
     certifier = "cartpole"
 

@@ -122,6 +122,7 @@ class Kart(System):
     env_id = "hjverify/Kart-v0"
     episode_steps = 300  # Kart-v0's time limit (30 s)
     plot = PlotSpec(axes=(0, 1), cuts={2: (4.0, 8.0, 12.0, 16.0)})
+    verdict_slice = ((0, 1), {2: 8.0})  # e_y–e_ψ at 8 m/s
     bench_grids = ((77, 49, 29), (153, 97, 57))  # the default grid and about twice the nodes per axis
     kernel_cells = (76, 48, 28)  # one cell between neighbouring nodes of the default grid
     action_labels = tuple(
