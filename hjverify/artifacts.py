@@ -16,8 +16,10 @@ Layout of format ``hjverify.solution`` version 2 (one list, :data:`PERSISTED`, d
 ``residuals``: editing either is detected on load. Version 1 files (whose hash covered the values only) are
 still read.
 
-Writes are atomic: the file is written under a temporary name in the target folder, flushed to disk and then
-renamed, so an interrupted write never leaves a partial file under the final name.
+Writes are atomic (:func:`hjverify.safeio.atomic_path`): the file is written under a temporary name in the target
+folder, flushed to disk and renamed, so an interrupted write never leaves a partial file under the final name.
+Reads check the file (a regular file of bounded size, an archive that does not expand beyond its limits) before
+anything in it is parsed, and nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import hashlib
 import json
 import os
 import platform
-import tempfile
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +39,7 @@ import numpy as np
 
 from ._json import clean, dumps
 from .errors import ArtifactError, InputError
+from .safeio import atomic_path, check_npy_header, check_npz, check_output, regular_file
 
 FORMAT = "hjverify.solution"
 FORMAT_VERSION = 2
@@ -82,45 +85,6 @@ def content_hash(metadata: dict, arrays: dict[str, np.ndarray]) -> str:
         h.update(name.encode())
         h.update(array_hash(arrays[name]).encode())
     return h.hexdigest()
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path next to ``path``; on success rename it to ``path``, on any error remove it."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def check_writable(path: str | os.PathLike) -> Path:
-    """Create the parent folder if needed and check that ``path`` can be written; return it as a Path."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise InputError(f"output path {str(path)!r} is a directory; give a file name", param="out")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output folder {str(folder)!r}: {exc.strerror}; choose another output path",
-                         param="out") from None
-    try:  # the only reliable test (root ignores permission bits; some file systems refuse anyway)
-        fd, probe = tempfile.mkstemp(prefix=".hjverify-probe.", dir=folder)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise InputError(f"output folder {str(folder)!r} is not writable ({exc.strerror}); choose another output "
-                         "path", param="out") from None
-    return path
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -202,7 +166,7 @@ def write_artifact(path: str | os.PathLike, metadata: dict, arrays: dict[str, np
                    derived: dict[str, np.ndarray] | None = None) -> tuple[Path, str]:
     """Write an ``.npz`` artifact atomically: ``arrays`` and ``derived`` arrays (for readers, not hashed) and a
     JSON ``metadata`` string whose ``sha256`` covers the metadata and ``arrays``. Returns ``(path, sha256)``."""
-    path = check_writable(path)
+    path = check_output(path)
     meta = clean(metadata)
     meta["sha256"] = content_hash(meta, arrays)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
@@ -211,23 +175,32 @@ def write_artifact(path: str | os.PathLike, metadata: dict, arrays: dict[str, np
 
 
 def read_artifact(path: str | os.PathLike, fmt: str, versions, what: str, param: str | None = None):
-    """``(metadata, arrays)`` of an ``.npz`` artifact of format ``fmt`` in one of ``versions``; nothing is
-    unpickled. The content hash is checked by the caller (it depends on the version)."""
-    path = Path(path)
-    if not path.exists():
-        raise ArtifactError(f"{what} file {str(path)!r} does not exist", param=param)
+    """``(metadata, arrays)`` of an ``.npz`` artifact of format ``fmt`` in one of ``versions``. The file is checked
+    first (a regular file, an archive within its size limits, only ``.npy`` members); nothing is unpickled. The
+    content hash is checked by the caller (it depends on the version)."""
+    path = regular_file(path, f"{what} file", param)
+    names = check_npz(path, what, param)
+    if "metadata.npy" not in names:
+        raise ArtifactError(f"{path}: not an hjverify {what} file (its members are {names[:6]})", param=param)
     try:
         with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["metadata"]))
+            raw = z["metadata"]
+            if raw.dtype.kind not in "US" or raw.shape != ():
+                raise ValueError(f"metadata is a {raw.dtype} array of shape {raw.shape}, not one string")
+            meta = json.loads(str(raw))
             arrays = {k: z[k] for k in z.files if k != "metadata"}
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as exc:
-        raise ArtifactError(f"{path}: not a readable hjverify {what} file ({exc})", param=param) from None
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        found = meta.get("format") if isinstance(meta, dict) else None
-        raise ArtifactError(f"{path}: format is {found!r}, expected {fmt!r}", param=param)
+    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError, EOFError, zipfile.BadZipFile) as exc:
+        raise ArtifactError(f"{path}: not a readable hjverify {what} file ({str(exc)[:160]})", param=param) from None
+    if not isinstance(meta, dict):
+        raise ArtifactError(f"{path}: metadata is a JSON {type(meta).__name__}, not an object", param=param)
+    if meta.get("format") != fmt:
+        raise ArtifactError(f"{path}: format is {meta.get('format')!r}, expected {fmt!r}", param=param)
     if meta.get("format_version") not in versions:
         raise ArtifactError(f"{path}: format version {meta.get('format_version')!r} is not supported (this "
                             f"hjverify reads {', '.join(map(str, versions))})", param=param)
+    for name, a in arrays.items():
+        if a.dtype.kind not in "biuf":
+            raise ArtifactError(f"{path}: array {name!r} has dtype {a.dtype}, not a number type", param=param)
     return meta, arrays
 
 
@@ -255,6 +228,8 @@ def load_solution(path: str | os.PathLike):
 
     meta, raw = read_artifact(path, FORMAT, READABLE_VERSIONS, "solution", param="solution")
     path = Path(path)
+    if not np.issubdtype(raw.get("values", np.zeros(0)).dtype, np.floating):
+        raise ArtifactError(f"{path}: values are not floating point numbers", param="solution")
     if "values" not in raw:
         raise ArtifactError(f"{path}: no 'values' array", param="solution")
     arrays = {"values": raw["values"], "residuals": raw.get("residuals", np.zeros(0))}
@@ -276,8 +251,10 @@ def _read_v2(path: Path, meta: dict, arrays: dict) -> dict:
     for p in PERSISTED:
         try:
             out[p.key] = p.load(meta.get(p.key) if p.optional else meta[p.key])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ArtifactError(f"{path}: metadata field {p.key!r} is missing or invalid ({exc})") from None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as exc:
+            why = " ".join(str(exc).split())[:160]
+            raise ArtifactError(f"{path}: metadata field {p.key!r} is missing or invalid ({why})",
+                                param="solution") from None
     if meta.get("gamma") != out["settings"].gamma:
         raise ArtifactError(f"{path}: gamma {meta.get('gamma')!r} disagrees with the settings' "
                             f"{out['settings'].gamma!r}")
@@ -304,8 +281,9 @@ def _read_v1(path: Path, meta: dict, arrays: dict) -> dict:
             "box_exit_fraction": _number(conv.get("box_exit_fraction")),
             "box_face_fraction": _number(conv.get("box_face_fraction")),
         }
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ArtifactError(f"{path}: format-1 metadata is missing or invalid ({exc})") from None
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as exc:
+        why = " ".join(str(exc).split())[:160]
+        raise ArtifactError(f"{path}: format-1 metadata is missing or invalid ({why})", param="solution") from None
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -321,7 +299,7 @@ def default_solution_path(system_name: str, gamma: float, shape, root: str | os.
                           horizon: int | None = None) -> Path:
     """``grids/<system>_gamma<γ>[_h<H>]_<n0>x<n1>….npz`` under ``root`` (default: :func:`grids_folder`)."""
     root = Path(root) if root is not None else grids_folder()
-    g = f"{gamma:.6g}"
+    g = np.format_float_positional(float(gamma), trim="-")  # exact shortest repr: 0.9999999 is not 1
     h = f"_h{int(horizon)}" if horizon else ""
     return root / f"{system_name}_gamma{g}{h}_{'x'.join(str(n) for n in shape)}.npz"
 
@@ -492,14 +470,16 @@ def ellipsoid_proof_cached(system, params: dict, *, root: str | os.PathLike | No
 
 
 def load_states(path: str | os.PathLike) -> np.ndarray:
-    """States from a ``.npy`` file (plain numeric array, never unpickled)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"states file {str(path)!r} does not exist or is not a file", param="states")
+    """States from a ``.npy`` file (a plain numeric array; never unpickled)."""
+    path = regular_file(path, "states file", "states", error=InputError)
+    with open(path, "rb") as f:
+        if f.read(6) != b"\x93NUMPY":
+            raise InputError(f"{path}: not a .npy array; give an array of shape [N, d] saved with numpy.save",
+                             param="states")
+        f.seek(0)
+        check_npy_header(f, path.stat().st_size, str(path), "states", InputError)
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: not a readable .npy array of states ({exc})", param="states") from None
-    if isinstance(arr, np.lib.npyio.NpzFile):
-        raise InputError(f"{path}: an .npz archive; give a single .npy array of shape [N, d]", param="states")
+        raise InputError(f"{path}: not a readable .npy array of states ({str(exc)[:160]})", param="states") from None
     return arr

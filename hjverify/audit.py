@@ -26,6 +26,7 @@ import numpy as np
 
 from .errors import InputError
 from .kernels import x64_context
+from .safeio import check_interrupt
 
 
 def boundary_mask(values: np.ndarray) -> np.ndarray:
@@ -413,6 +414,7 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
         if not len(starts):
             continue
         for nominal in nominals:
+            check_interrupt()
             run_seed = seed + 1000 * s_i
             if "critic" in filters:
                 rows.append(_row("critic", starts_name, nominal,

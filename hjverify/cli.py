@@ -9,9 +9,11 @@ and choices), and validated there; this module only translates. Library errors
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 from dataclasses import MISSING, fields
+from pathlib import Path
 
 from ._json import dumps
 from .errors import HjverifyError
@@ -53,7 +55,39 @@ def _int_tuple(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
 
 
-_PARSERS = {"float": float, "int": int, "str": str, "int | None": int, "float | None": float,
+def finite_float(text: str) -> float:
+    """A float option: a finite number (``nan`` and ``inf`` are refused where they enter)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+MAX_SEED = 2**32 - 1
+
+
+def seed_int(text: str) -> int:
+    """A seed option: an integer in [0, 2**32 - 1] (what numpy, torch and Gymnasium all accept)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= v <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"{v} is outside [0, {MAX_SEED}]")
+    return v
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit status 2), like every other hjverify error."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+_PARSERS = {"float": finite_float, "int": int, "str": str, "int | None": int, "float | None": finite_float,
             "tuple[int, ...]": _int_tuple}
 
 
@@ -66,7 +100,8 @@ def add_field_options(parser, cls, names) -> None:
         choices = choices() if callable(choices) else choices
         default = f.default if f.default is not MISSING else None
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_PARSERS[str(f.type)],
+        kind = seed_int if f.name == "seed" else _PARSERS[str(f.type)]
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind,
                             choices=choices, default=argparse.SUPPRESS,
                             help=f"{f.metadata['help']} (default: {shown})")
 
@@ -88,15 +123,16 @@ TRAIN_FIELDS = ("episodes", "seed", "filter", "gamma", "gamma_safety", "threshol
 
 
 def cmd_solve(args) -> int:
-    from .artifacts import check_writable, default_solution_path, save_solution
+    from .artifacts import default_solution_path, save_solution
     from .grid import Grid
+    from .safeio import check_output
     from .solver import SolverSettings, print_progress, solve
     from .systems import get_system
 
     system = get_system(args.system)
     grid = Grid.for_system(system, parse_grid(args.grid))
     settings = SolverSettings(**field_values(args, SolverSettings))
-    out = check_writable(args.out or default_solution_path(system.name, settings.gamma, grid.shape,
+    out = check_output(args.out or default_solution_path(system.name, settings.gamma, grid.shape,
                                                             horizon=settings.horizon))
     progress = print_progress if _progress_enabled() else None
     sol = solve(system, grid, settings, progress=progress)
@@ -163,13 +199,13 @@ def cmd_train(args) -> int:
 
     import torch
 
-    from .artifacts import atomic_path, check_writable
     from .learning import TrainConfig, save_checkpoint, train
+    from .safeio import atomic_path, check_output
     from .systems import get_system
 
     _check_trainable(args.system)
     cfg = TrainConfig(**field_values(args, TrainConfig))
-    out = check_writable(args.out or f"reports/train/{args.system}_{cfg.filter}_seed{cfg.seed}.pt")
+    out = check_output(args.out or f"reports/train/{args.system}_{cfg.filter}_seed{cfg.seed}.safetensors")
     torch.set_num_threads(cfg.torch_threads)
     show = _progress_enabled()
 
@@ -239,6 +275,7 @@ def cmd_audit(args) -> int:
     from .critics import load_critic
     from .grid import Grid
     from .report import write_audit_report
+    from .safeio import check_output
     from .systems import get_system
 
     if args.rollouts < 0 or args.samples < 1:
@@ -246,10 +283,12 @@ def cmd_audit(args) -> int:
     if args.threshold is not None and not math.isfinite(args.threshold):
         raise UsageError(f"--threshold {args.threshold} is not a finite number")
     torch.set_num_threads(1)  # small networks: one thread is much faster
-    critic = load_critic(args.model, args.system, args.gamma)
+    critic = load_critic(args.model, args.system, args.gamma, trust_model=args.trust_model)
     if args.threshold is not None:
         critic.threshold = float(args.threshold)
     system = get_system(critic.system_name)
+    report_dir = Path(args.report or f"reports/audit_{system.name}")
+    check_output(report_dir / "report.md", param="report")  # before the work, not after it
     grid = None if args.solution else Grid.for_system(system, parse_grid(args.grid))
 
     def announce(path):
@@ -260,7 +299,7 @@ def cmd_audit(args) -> int:
     cert = certified_sample(system, args.samples, args.seed, on_certify=announce)
     rep = audit(critic, discounted, undiscounted, cert, rollouts=args.rollouts, seed=args.seed,
                 allow_unconverged=args.allow_unconverged)
-    report = write_audit_report(rep, args.report or f"reports/audit_{system.name}", args.command_line)
+    report = write_audit_report(rep, report_dir, args.command_line)
     if args.format == "json":
         print(dumps({**rep.to_json(), "report": str(report)}))
         return 0
@@ -318,9 +357,9 @@ def cmd_certify(args) -> int:
 
         h = resolve_horizon(system, horizon)
         out = f"certificates/{system.name}_h{'inf' if h is None else h}_{label}.npz"
-    from .artifacts import check_writable
+    from .safeio import check_output
 
-    out = check_writable(out)
+    out = check_output(out)
     show = _progress_enabled()
 
     def progress(stage, n_open):
@@ -433,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .learning import TrainConfig
     from .solver import SolverSettings
 
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="hjverify",
         description="Hamilton-Jacobi reachability ground truth and verification of learned safety critics.",
     )
@@ -441,7 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     def command(name, func, help):
-        s = sub.add_parser(name, help=help)
+        s = sub.add_parser(name, help=help)  # a Parser too (argparse uses the parent's class)
         s.set_defaults(func=func, subparser=s)
         return s
 
@@ -463,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("train", cmd_train, "discrete SAC with a safety critic and a least-restrictive filter")
     s.add_argument("system", help="cartpole or kart")
     add_field_options(s, TrainConfig, TRAIN_FIELDS)
-    s.add_argument("--out", default=None, help="checkpoint path (default reports/train/<system>_<filter>_seed<S>.pt)")
+    s.add_argument("--out", default=None, help="checkpoint path (default reports/train/<system>_<filter>_seed<S>.safetensors)")
     fmt(s)
 
     s = command("experiment", cmd_experiment, "baseline vs filtered SAC over seeds, with bootstrap intervals")
@@ -477,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("audit", cmd_audit, "measure a learned safety critic against the grid ground truth")
     s.add_argument("model", help="hjverify checkpoint (.pt), TorchScript (.pt) or torch.export program (.pt2)")
     s.add_argument("--system", default=None, help="system of a foreign critic (checkpoints know theirs)")
-    s.add_argument("--gamma", type=float, default=None, help="discount of a foreign critic")
+    s.add_argument("--gamma", type=finite_float, default=None, help="discount of a foreign critic")
     s.add_argument("--solution", default=None, help="V_gamma solution .npz (default: cached under grids/ or solved)")
     s.add_argument("--solution-inf", "--solution-undiscounted", dest="solution_inf", default=None,
                    help="undiscounted (gamma = 1) solution .npz on the same grid")
@@ -485,19 +524,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--samples", type=int, default=20000,
                    help="certified states inside the constraint set for the certified rates (default: 20000)")
     s.add_argument("--rollouts", type=int, default=100, help="closed-loop episodes per row (default: 100)")
-    s.add_argument("--threshold", type=float, default=None,
+    s.add_argument("--threshold", type=finite_float, default=None,
                    help="the critic's safety threshold (default: the checkpoint's, 0 for a foreign critic)")
     s.add_argument("--allow-unconverged", action="store_true",
                    help="use truths that did not converge (the JSON and the report say so)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed_int, default=0)
     s.add_argument("--report", default=None, help="report folder (default reports/audit_<system>)")
+    s.add_argument("--trust-model", action="store_true",
+                   help="load TorchScript / torch.export critics, which run the code they carry (only for files "
+                        "you trust; ONNX and hjverify checkpoints never need this)")
     fmt(s)
 
     s = command("certify", cmd_certify, "proven per-state verdicts: safe (witness), unsafe (refutation), undecided")
     s.add_argument("system", help="system name")
     s.add_argument("--states", default=None, help="states to certify: a .npy file of shape [N, state_dim]")
     s.add_argument("--samples", type=int, default=None, help="or: N states uniform in the system's domain")
-    s.add_argument("--seed", type=int, default=0, help="seed of --samples (default: 0)")
+    s.add_argument("--seed", type=seed_int, default=0, help="seed of --samples (default: 0)")
     s.add_argument("--horizon", default=None, help="steps to stay safe, or inf (default: the episode length)")
     s.add_argument("--frontier", type=int, default=None, help="boxes per state in the interval enumeration")
     s.add_argument("--out", default=None, help="output .npz (default certificates/<system>_h<H>_<states>.npz)")
@@ -507,7 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("solution", help="solution .npz")
     s.add_argument("--samples", type=int, default=1000, help="uniform states to certify (default: 1000)")
     s.add_argument("--horizon", default=None, help="steps, or inf (default: the solution's, else the episode's)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed_int, default=0)
     s.add_argument("--certificate", default=None,
                    help="use the states and verdicts of this certificate instead of certifying new samples")
     fmt(s)
@@ -534,13 +576,19 @@ def _flag(subparser, param: str | None) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a one-line usage error (already printed)
+        return exc.code if isinstance(exc.code, int) else 2
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
     args.command_line = "hjverify " + shlex.join(argv)
+    from .safeio import Terminated, interrupts_at_safe_points
+
     try:
-        return int(args.func(args) or 0)
+        with interrupts_at_safe_points():
+            return int(args.func(args) or 0)
     except HjverifyError as exc:
         flag = _flag(args.subparser, exc.param)
         where = f" ({flag})" if flag and flag not in str(exc) else ""
@@ -550,6 +598,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hjverify {args.command}: interrupted; no partial output was written", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"hjverify {args.command}: terminated; no partial output was written", file=sys.stderr)
+        return 143
 
 
 if __name__ == "__main__":

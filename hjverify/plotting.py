@@ -48,7 +48,7 @@ def new_figure(figsize):
 
 
 def save_png(fig, path: Path) -> Path:
-    from .artifacts import atomic_path
+    from .safeio import atomic_path
 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

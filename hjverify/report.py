@@ -195,7 +195,7 @@ def _error_histogram(rep, out_dir: Path) -> Path:
 
 def write_audit_report(rep, out_dir, command: str) -> Path:
     """Write ``report.md`` with its figures under ``out_dir``; return the report's path."""
-    from .artifacts import atomic_path
+    from .safeio import atomic_path
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

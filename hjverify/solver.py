@@ -37,6 +37,7 @@ from .errors import InputError, ResourceError
 from .grid import Grid
 from .interpolation import interpolate
 from .kernels import KERNELS, GatherOperator, get_kernel, kernel_names, make_operator, x64_context
+from .safeio import check_interrupt
 from .systems import System
 
 #: The rule for successors the grid cannot interpolate, stored in every artifact.
@@ -380,6 +381,7 @@ def _iterate(op, settings: SolverSettings, initial, progress):
     residuals: list[float] = []
     stable, done = 0, False
     while len(residuals) < cap and not done:
+        check_interrupt()  # Ctrl-C / SIGTERM raise here, in the main thread, between sweeps
         v, change, same = step(v)
         residuals.append(float(change))
         stable = stable + 1 if bool(same) else 0

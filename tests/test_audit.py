@@ -37,13 +37,6 @@ def cert():
     return certified_sample(get_system("cartpole"), 300, seed=1)
 
 
-def _constant_critic(value, n_actions=2):
-    def fn(x):
-        return torch.full((x.shape[0], n_actions), float(value), dtype=torch.float64)
-
-    return Critic(fn, "test", "cartpole", 0.9, "<constant>", "", n_actions)
-
-
 def test_audit_states_lie_inside_the_constraint_set():
     kart = get_system("kart")
     s = audit_states(kart, 500, seed=0)
@@ -119,7 +112,7 @@ def test_a_critic_wrong_in_a_constructed_region(truths, cert):
         q[x[:, 0] > 1.0] = 0.5  # claims everything with x > 1 m is safe
         return q
 
-    crit = Critic(fn, "test", "cartpole", discounted.gamma, "<constructed>", "", 2)
+    crit = Critic(fn, "test", "cartpole", discounted.gamma, "<constructed>", "", 2, torch_input=False)
     rep = audit(crit, discounted, undiscounted, cert, rollouts=0, slice_points=0)
     region = cert.states[:, 0] > 1.0
     base_safe = base(cert.states).max(axis=1) > 0
@@ -200,7 +193,7 @@ def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, trut
 
     discounted, undiscounted = truths
     res = train("cartpole", TrainConfig(episodes=3, learning_starts=20, batch_size=16, gamma_safety=0.9))
-    ck = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "ck.pt")
+    ck = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "ck.safetensors")
     sg = save_solution(discounted, tmp_path / "g.npz")
     si = tmp_path / "i.npz"
     assert main(["solve", "cartpole", "--grid", "7,7,9,9", "--gamma", "1", "--horizon", "500", "--out", str(si)]) == 0
@@ -236,19 +229,63 @@ def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, trut
     assert rc == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
-def test_foreign_torchscript_and_export(tmp_path):
+def _export_onnx(m, path, **meta):
+    import onnx
+
+    torch.onnx.export(m, (torch.zeros(3, 4),), str(path), input_names=["obs"], output_names=["q"],
+                      dynamic_axes={"obs": {0: "n"}, "q": {0: "n"}}, dynamo=False)
+    model = onnx.load(str(path))
+    for k, v in meta.items():
+        model.metadata_props.add(key=f"hjverify.{k}", value=str(v))
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_foreign_critics_onnx_and_trusted_torch(tmp_path):
+    from hjverify.critics import TrustedCodeWarning
+
     torch.manual_seed(0)
     m = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
+    x = np.random.default_rng(0).normal(size=(10, 4)).astype(np.float32)
+    expect = m(torch.from_numpy(x)).detach().numpy()
+    # ONNX: the format for foreign critics; system and γ from its metadata or from the caller
+    onnx_path = _export_onnx(m, tmp_path / "critic.onnx", system="cartpole", gamma=0.95, threshold=0.01)
+    c = load_critic(onnx_path)
+    assert (c.kind, c.system_name, c.gamma, c.threshold) == ("onnx", "cartpole", 0.95, 0.01)
+    np.testing.assert_allclose(c(x), expect, atol=1e-5)
+    bare = _export_onnx(m, tmp_path / "bare.onnx")
+    with pytest.raises(CriticError, match="system and gamma"):
+        load_critic(bare)
+    assert load_critic(bare, "cartpole", 0.9).gamma == 0.9
+    # TorchScript and torch.export carry code: refused unless trusted, then loaded with a warning
     ts = tmp_path / "critic.pt"
     torch.jit.save(torch.jit.trace(m, torch.zeros(3, 4)), ts)
     ep = torch.export.export(m, (torch.zeros(3, 4),), dynamic_shapes=({0: torch.export.Dim("n")},))
     pt2 = tmp_path / "critic.pt2"
     torch.export.save(ep, pt2)
-    x = np.random.default_rng(0).normal(size=(10, 4)).astype(np.float32)
-    expect = m(torch.from_numpy(x)).detach().numpy()
     for path, kind in ((ts, "torchscript"), (pt2, "torch-export")):
-        c = load_critic(path, "cartpole", 0.9)
+        with pytest.raises(CriticError, match="carries code"):
+            load_critic(path, "cartpole", 0.9)
+        with pytest.warns(TrustedCodeWarning, match="runs the code"):
+            c = load_critic(path, "cartpole", 0.9, trust_model=True)
         assert c.kind == kind and len(c.sha256) == 64
         np.testing.assert_allclose(c(x), expect, atol=1e-6)
-    with pytest.raises(CriticError, match="system and gamma"):
-        load_critic(ts)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_onnx_critic_audits_end_to_end_from_the_cli(tmp_path, capsys, truths):
+    torch.manual_seed(1)
+    m = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+    path = _export_onnx(m, tmp_path / "c.onnx", system="cartpole", gamma=0.9)
+    sol, sol_inf = save_solution(truths[0], tmp_path / "v.npz"), tmp_path / "vinf.npz"
+    assert main(["solve", "cartpole", "--grid", "7,7,9,9", "--gamma", "1", "--horizon", "500", "--out",
+                 str(sol_inf)]) == 0
+    capsys.readouterr()
+    rc = main(["audit", str(path), "--solution", str(sol), "--solution-inf", str(sol_inf), "--samples", "200",
+               "--rollouts", "3", "--report", str(tmp_path / "rep"), "--format", "json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    out = json.loads(captured.out)
+    assert out["critic"]["kind"] == "onnx" and out["certified"]["n"] == 200
+    assert (tmp_path / "rep" / "report.md").exists()

@@ -51,7 +51,7 @@ def test_max_iterations_exact_and_reported(capsys, tmp_path):
         (["solve", "double-integrator", "--grid", "5,5,5"], "2 state axes"),
         (["solve", "double-integrator", "--gamma", "0"], "gamma must be in (0, 1]"),
         (["solve", "double-integrator", "--gamma", "1.01"], "(--gamma)"),
-        (["solve", "double-integrator", "--gamma", "nan"], "gamma must be in (0, 1]"),
+        (["solve", "double-integrator", "--gamma", "nan"], "not a finite number"),
         (["solve", "double-integrator", "--max-iterations", "-1"], "max_iterations must be >= 0"),
         (["solve", "double-integrator", "--out", "/proc/forbidden/x.npz"], "(--out)"),
         (["solve", "double-integrator", "--ordering", "gauss-seidel", "--kernel", "fused"], "does not support"),
@@ -62,7 +62,7 @@ def test_max_iterations_exact_and_reported(capsys, tmp_path):
 )
 def test_bad_input_is_one_line_error(capsys, argv, needle):
     rc, out, err = run(capsys, *argv)
-    assert rc != 0
+    assert rc == 2
     assert out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0]

@@ -84,9 +84,13 @@ def test_training_logs_and_seeding(tiny_run):
 
 
 def test_checkpoint_round_trip_and_system_check(tiny_run, tmp_path):
-    path = save_checkpoint(tiny_run.agent, get_system("cartpole"), tiny_run.config, tmp_path / "c.pt")
-    raw = torch.load(path, weights_only=True)
-    meta = json.loads(raw["metadata"])
+    from safetensors import safe_open
+
+    path = save_checkpoint(tiny_run.agent, get_system("cartpole"), tiny_run.config, tmp_path / "c.safetensors")
+    with safe_open(str(path), framework="pt") as f:  # a plain safetensors file any tool can read
+        meta = json.loads(f.metadata()["hjverify"])
+        assert "safety.q1.net.0.weight" in f.keys()
+    assert meta["format_version"] == 2
     assert meta["system"]["name"] == "cartpole" and meta["gamma_safety"] == 0.99
     assert meta["observation"]["names"] == ["x", "x_dot", "theta", "theta_dot"]
     assert meta["architecture"]["hidden"] == [64, 64] and "torch" in meta["libraries"]
@@ -113,13 +117,13 @@ def test_malicious_checkpoint_is_refused_and_runs_nothing(tmp_path):
     path = tmp_path / "evil.pt"
     with open(path, "wb") as f:
         pickle.dump({"format": "hjverify.checkpoint", "x": _Evil(flag)}, f)
-    with pytest.raises(CheckpointError, match="refused"):
+    with pytest.raises(CheckpointError, match="bare pickle, refused"):
         load_checkpoint(path)
     assert not flag.exists()
 
 
 def test_train_cli_tiny(tmp_path, capsys):
-    out = tmp_path / "ck.pt"
+    out = tmp_path / "ck.safetensors"
     rc = main(["train", "cartpole", "--episodes", "2", "--seed", "1", "--filter", "none", "--out", str(out),
                "--format", "json"])
     s = json.loads(capsys.readouterr().out)

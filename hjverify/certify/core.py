@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..errors import InputError
+from ..safeio import check_interrupt
 from .replay import failed, survived
 
 SAFE, UNSAFE, UNDECIDED = 1, -1, 0
@@ -202,6 +203,7 @@ def certify(system, states, horizon=DEFAULT, settings: CertifySettings | None = 
     ledger.refuted(dead, 0, "failed at the start")
     strategy = strategy_for(system)
     for stage in strategy.stages(ledger):
+        check_interrupt()
         if not len(ledger.open()):
             break
         stage(ledger)

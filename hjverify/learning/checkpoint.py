@@ -1,30 +1,48 @@
-"""Self-describing checkpoints that load with ``torch.load(path, weights_only=True)``.
+"""Self-describing checkpoints without pickle: weights in safetensors, metadata as JSON in its header.
 
-Contents: ``format``, ``format_version``, ``metadata`` (a JSON string: system, observation layout, action set,
-γ of the safety critic, architecture, filter threshold, training configuration, library versions) and
-``state`` (a dict of plain ``state_dict``s: policy, q1, q2, safety). No pickled Python objects.
+Format ``hjverify.checkpoint`` version 2 is one ``.safetensors`` file: the tensors of the policy, the twin Q
+networks and the twin safety critic (keys ``policy.…``, ``q1.…``, ``q2.…``, ``safety.…``, ``log_alpha``) and, in the
+header's metadata, ``hjverify`` = a JSON object (system with parameters, observation layout, action count, γ of the
+safety critic, architecture, filter threshold, training configuration, library versions). Nothing is unpickled.
+
+Reading validates everything before anything is allocated: the file (a regular file of bounded size, a header of
+bounded size), every metadata field (types, ranges, the system and its parameters, the architecture's size), and
+every tensor's name, dtype and shape against the declared architecture. Version 1 checkpoints (a ``torch.save``
+archive) are still read, through ``torch.load(weights_only=True)`` after the archive is checked, with the same
+validation.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import struct
 from pathlib import Path
 
-import torch
+import numpy as np
 
 from .._json import dumps
-from ..errors import CheckpointError
+from ..errors import CheckpointError, InputError
 
 FORMAT = "hjverify.checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+MAX_BYTES = 256 << 20  #: largest checkpoint file read
+MAX_HEADER = 16 << 20  #: largest safetensors header read
+MAX_WIDTH = 4096  #: widest hidden layer accepted
+MAX_LAYERS = 8
+MAX_PARAMETERS = 20_000_000  #: all networks together
 
 
-def save_checkpoint(agent, system, cfg, path, extra: dict | None = None) -> Path:
-    from ..artifacts import atomic_path, check_writable, library_versions
+# ---------------------------------------------------------------------------------------------------------
+# Writing
+
+
+def checkpoint_metadata(agent, system, cfg, extra: dict | None = None) -> dict:
+    from ..artifacts import library_versions
     from ..bellman import BELLMAN_FORM
 
-    path = check_writable(path)
-    meta = {
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "system": system.describe(),
@@ -34,7 +52,7 @@ def save_checkpoint(agent, system, cfg, path, extra: dict | None = None) -> Path
         "threshold": cfg.threshold,
         "filter": cfg.filter,
         "bellman_form": BELLMAN_FORM,
-        "safe_iff": "max_a Q_safe(s, a) > 0",
+        "safe_iff": "max_a Q_safe(s, a) > threshold",
         "architecture": {
             "type": "mlp-relu",
             "hidden": list(cfg.hidden),
@@ -46,64 +64,259 @@ def save_checkpoint(agent, system, cfg, path, extra: dict | None = None) -> Path
         "libraries": library_versions(),
         **(extra or {}),
     }
-    payload = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "metadata": dumps(meta),
-        "state": {
-            "policy": agent.policy.state_dict(),
-            "q1": agent.q1.state_dict(),
-            "q2": agent.q2.state_dict(),
-            "safety": agent.safety.state_dict(),
-            "log_alpha": agent.log_alpha.detach().clone(),
-        },
-    }
+
+
+def agent_tensors(agent) -> dict:
+    """The agent's tensors under the checkpoint's names."""
+    out = {}
+    for part in ("policy", "q1", "q2", "safety"):
+        for k, v in getattr(agent, part).state_dict().items():
+            out[f"{part}.{k}"] = v.detach().contiguous()
+    out["log_alpha"] = agent.log_alpha.detach().clone().reshape(())
+    return out
+
+
+def save_checkpoint(agent, system, cfg, path, extra: dict | None = None) -> Path:
+    """Write the agent as a version-2 checkpoint (safetensors + JSON metadata), atomically."""
+    from safetensors.torch import save
+
+    from ..safeio import atomic_path, check_output
+
+    path = check_output(path)
+    blob = save(agent_tensors(agent), metadata={"hjverify": dumps(checkpoint_metadata(agent, system, cfg, extra))})
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(blob)
     return path
 
 
-def read_checkpoint(path) -> tuple[dict, dict]:
-    """``(metadata, state)`` of an hjverify checkpoint; never unpickles arbitrary objects."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+# ---------------------------------------------------------------------------------------------------------
+# Reading
+
+
+def _bad(path, field: str, why: str):
+    return CheckpointError(f"{path}: checkpoint field {field!r} {why}", param="model")
+
+
+def _mlp_shapes(prefix: str, d_in: int, n_out: int, hidden) -> dict:
+    shapes, d, layer = {}, d_in, 0
+    for h in (*hidden, n_out):
+        shapes[f"{prefix}net.{layer}.weight"] = (h, d)
+        shapes[f"{prefix}net.{layer}.bias"] = (h,)
+        d, layer = h, layer + 2
+    shapes[f"{prefix}obs_scale"] = (d_in,)
+    return shapes
+
+
+def expected_shapes(obs_dim: int, n_actions: int, hidden) -> dict:
+    """Every tensor of a checkpoint with this architecture, with its shape."""
+    shapes = {}
+    for part in ("policy", "q1", "q2"):
+        shapes.update(_mlp_shapes(f"{part}.", obs_dim, n_actions, hidden))
+    for twin in ("q1", "q2"):
+        shapes.update(_mlp_shapes(f"safety.{twin}.", obs_dim, n_actions, hidden))
+    shapes["safety.out_scale"] = ()
+    shapes["log_alpha"] = ()
+    return shapes
+
+
+def validate_metadata(meta, path) -> dict:
+    """Check every field a checkpoint's metadata must have; return what loading needs (raises CheckpointError)."""
+    from ..systems import get_system
+    from .config import TrainConfig
+
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: checkpoint metadata is a {type(meta).__name__}, not a JSON object",
+                              param="model")
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an hjverify checkpoint (format {meta.get('format')!r})", param="model")
+    if meta.get("format_version") not in READABLE_VERSIONS:
+        raise _bad(path, "format_version", f"is {meta.get('format_version')!r}; this hjverify reads "
+                                           f"{', '.join(map(str, READABLE_VERSIONS))}")
+    sysd = meta.get("system")
+    if not isinstance(sysd, dict) or not isinstance(sysd.get("name"), str) or not isinstance(sysd.get("params"), dict):
+        raise _bad(path, "system", "is missing or not {name, params}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        system = get_system(sysd["name"], sysd["params"])
+    except InputError as exc:
+        raise _bad(path, "system", f"is not usable ({exc})") from None
+    obs = meta.get("observation")
+    if not isinstance(obs, dict) or obs.get("names") != list(system.state_names):
+        raise _bad(path, "observation.names", f"must be {list(system.state_names)}")
+    if meta.get("n_actions") != system.n_actions or isinstance(meta.get("n_actions"), bool):
+        raise _bad(path, "n_actions", f"must be {system.n_actions} for {system.name}")
+    g = meta.get("gamma_safety")
+    if not isinstance(g, (int, float)) or isinstance(g, bool) or not 0.0 < g < 1.0:
+        raise _bad(path, "gamma_safety", f"must be a number in (0, 1), got {g!r}")
+    thr = meta.get("threshold")
+    if not isinstance(thr, (int, float)) or isinstance(thr, bool) or not math.isfinite(thr):
+        raise _bad(path, "threshold", f"must be a finite number, got {thr!r}")
+    arch = meta.get("architecture")
+    if not isinstance(arch, dict):
+        raise _bad(path, "architecture", "is missing")
+    hidden = arch.get("hidden")
+    if (not isinstance(hidden, list) or not 1 <= len(hidden) <= MAX_LAYERS
+            or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= MAX_WIDTH for h in hidden)):
+        raise _bad(path, "architecture.hidden", f"must be 1 to {MAX_LAYERS} widths in [1, {MAX_WIDTH}], got "
+                                                f"{str(hidden)[:80]}")
+    d, A = system.state_dim, system.n_actions
+    shapes = expected_shapes(d, A, hidden)
+    n_params = sum(int(np.prod(s)) for s in shapes.values())
+    if n_params > MAX_PARAMETERS:
+        raise _bad(path, "architecture.hidden", f"declares {n_params:,} parameters, more than {MAX_PARAMETERS:,}")
+    scale = arch.get("obs_scale")
+    if (not isinstance(scale, list) or len(scale) != d
+            or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in scale)):
+        raise _bad(path, "architecture.obs_scale", f"must be {d} finite positive numbers")
+    ms = arch.get("margin_scale")
+    if not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms <= 0:
+        raise _bad(path, "architecture.margin_scale", "must be a finite positive number")
+    cfg_d = meta.get("config")
+    if not isinstance(cfg_d, dict):
+        raise _bad(path, "config", "is missing")
+    try:
+        cfg = TrainConfig(**{**cfg_d, "hidden": tuple(cfg_d.get("hidden", ()))})
+    except (InputError, TypeError, ValueError) as exc:
+        raise _bad(path, "config", f"is not a valid training configuration ({str(exc)[:120]})") from None
+    if list(cfg.hidden) != hidden or cfg.gamma_safety != g:
+        raise _bad(path, "config", "disagrees with architecture.hidden or gamma_safety")
+    return {"system": system, "config": cfg, "shapes": shapes, "obs_scale": scale, "margin_scale": float(ms)}
+
+
+def _read_safetensors(path: Path):
+
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise CheckpointError(f"{path}: too short to be a checkpoint", param="model")
+        (n,) = struct.unpack("<Q", head)
+        if not 2 <= n <= min(MAX_HEADER, size - 8):
+            raise CheckpointError(f"{path}: neither a safetensors checkpoint nor a torch.save archive (header "
+                                  f"length {n} does not fit the file)", param="model")
+        try:
+            header = json.loads(f.read(n))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise CheckpointError(f"{path}: not a safetensors checkpoint (its header is not JSON)",
+                                  param="model") from None
+    if not isinstance(header, dict) or not isinstance(header.get("__metadata__"), dict) or \
+            "hjverify" not in header["__metadata__"]:
+        raise CheckpointError(f"{path}: a safetensors file without hjverify metadata; audit foreign critics as "
+                              "ONNX", param="model")
+    try:
+        meta = json.loads(header["__metadata__"]["hjverify"])
+    except (json.JSONDecodeError, TypeError):
+        raise CheckpointError(f"{path}: checkpoint metadata is not JSON", param="model") from None
+    info = {k: v for k, v in header.items() if k != "__metadata__"}
+    return meta, info, lambda: _tensors(path)
+
+
+def _tensors(path):
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return {k: f.get_tensor(k) for k in f.keys()}
+
+
+def _check_tensor_table(path, got: dict, shapes: dict) -> None:
+    """``got``: name -> (dtype string, shape) from the file; must be exactly the declared architecture's."""
+    missing = sorted(set(shapes) - set(got))
+    extra = sorted(set(got) - set(shapes))
+    if missing or extra:
+        raise CheckpointError(f"{path}: tensors do not match the declared architecture (missing "
+                              f"{missing[:3]}, unexpected {extra[:3]})", param="model")
+    for name, shape in shapes.items():
+        dtype, have = got[name]
+        if tuple(have) != tuple(shape) or dtype not in ("F32", "float32", "torch.float32"):
+            raise CheckpointError(f"{path}: tensor {name!r} is {dtype} {list(have)}, expected float32 {list(shape)}",
+                                  param="model")
+
+
+def _read_legacy(path: Path):
+    """A version-1 ``torch.save`` archive, after checking the archive, through ``weights_only=True``."""
+    import warnings
+
+    import torch
+
+    from ..safeio import check_zip
+
+    check_zip(path, "checkpoint", "model", max_total=MAX_BYTES, error=CheckpointError)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # weights_only refuses anything but tensors and plain containers
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{path}: refused to load (not a plain-tensor checkpoint; nothing in it was run): {first[:200]}"
-        ) from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not an hjverify checkpoint (format {payload.get('format') if isinstance(payload, dict) else type(payload).__name__!r})")
-    if payload.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format version {payload.get('format_version')} is not supported")
-    return json.loads(payload["metadata"]), payload["state"]
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        # torch's message opens with advice to load with weights_only=False: keep only what it found
+        found = [ln for ln in lines if not ln.startswith(("Weights only load failed", "Check the documentation",
+                                                          "Please file an issue"))
+                 and "weights_only" not in ln]
+        first = (found[0] if found else type(exc).__name__)[:160]
+        raise CheckpointError(f"{path}: refused to load (not a plain-tensor checkpoint; nothing in it was run): "
+                              f"{first}", param="model") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT or not isinstance(payload.get("metadata"), str):
+        raise CheckpointError(f"{path}: not an hjverify checkpoint", param="model")
+    try:
+        meta = json.loads(payload["metadata"])
+    except json.JSONDecodeError:
+        raise CheckpointError(f"{path}: checkpoint metadata is not JSON", param="model") from None
+    state = payload.get("state")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: checkpoint has no state", param="model")
+    flat = {}
+    for part in ("policy", "q1", "q2", "safety"):
+        sd = state.get(part)
+        if not isinstance(sd, dict):
+            raise CheckpointError(f"{path}: checkpoint state has no {part!r}", param="model")
+        flat.update({f"{part}.{k}": v for k, v in sd.items()})
+    flat["log_alpha"] = state.get("log_alpha")
+    if not all(isinstance(v, torch.Tensor) for v in flat.values()):
+        raise CheckpointError(f"{path}: checkpoint state holds something other than tensors", param="model")
+    info = {k: {"dtype": str(v.dtype), "shape": list(v.shape)} for k, v in flat.items()}
+    return meta, info, lambda: flat
+
+
+def read_checkpoint(path):
+    """``(validated, tensors)`` of an hjverify checkpoint (version 1 or 2), everything checked before the tensors
+    are loaded."""
+    from ..safeio import regular_file
+
+    path = regular_file(path, "checkpoint", "model", MAX_BYTES, error=CheckpointError)
+    with open(path, "rb") as f:
+        magic = f.read(8)
+    if not magic:
+        raise CheckpointError(f"{path}: the file is empty, not a checkpoint", param="model")
+    if magic[:1] == b"\x80" and magic[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
+        raise CheckpointError(f"{path}: a bare pickle, refused unread (a pickle can run code); hjverify "
+                              "checkpoints are .safetensors files", param="model")
+    reader = _read_legacy if magic[:4] == b"PK\x03\x04" else _read_safetensors
+    meta, info, load = reader(path)
+    valid = validate_metadata(meta, path)
+    got = {k: (v.get("dtype"), v.get("shape", [])) for k, v in info.items() if isinstance(v, dict)}
+    _check_tensor_table(path, got, valid["shapes"])
+    return {**valid, "metadata": meta}, load()
 
 
 def load_checkpoint(path, system_name: str | None = None):
-    """Rebuild the agent from a checkpoint. ``system_name`` (if given) must match the checkpoint's system."""
-    from .agent import Agent
-    from .config import TrainConfig
+    """``(agent, metadata)`` rebuilt from a checkpoint; ``system_name`` (if given) must match its system."""
+    import torch
 
-    meta, state = read_checkpoint(path)
-    name = meta["system"]["name"]
-    if system_name is not None and system_name != name:
-        raise CheckpointError(f"{path}: checkpoint is for system {name!r}, not {system_name!r}")
-    cfg_d = dict(meta["config"])
-    cfg_d["hidden"] = tuple(cfg_d["hidden"])
-    cfg = TrainConfig(**cfg_d)
-    arch = meta["architecture"]
-    obs_dim = len(meta["observation"]["names"])
-    agent = Agent(obs_dim, int(meta["n_actions"]), cfg, arch["obs_scale"], arch["margin_scale"])
-    try:
-        agent.policy.load_state_dict(state["policy"])
-        agent.q1.load_state_dict(state["q1"])
-        agent.q2.load_state_dict(state["q2"])
-        agent.safety.load_state_dict(state["safety"])
-        agent.log_alpha.data.copy_(state["log_alpha"])
-    except (KeyError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: weights do not match the recorded architecture ({str(exc)[:200]})") from None
+    from .agent import Agent
+
+    valid, tensors = read_checkpoint(path)
+    system, cfg = valid["system"], valid["config"]
+    if system_name is not None and system_name != system.name:
+        raise CheckpointError(f"{path}: checkpoint is for system {system.name!r}, not {system_name!r}",
+                              param="system")
+    for name, t in tensors.items():
+        if not torch.all(torch.isfinite(t)):
+            raise CheckpointError(f"{path}: tensor {name!r} holds NaN or infinite values", param="model")
+    agent = Agent(system.state_dim, system.n_actions, cfg, valid["obs_scale"], valid["margin_scale"])
+    for part in ("policy", "q1", "q2", "safety"):
+        sd = {k[len(part) + 1:]: v for k, v in tensors.items() if k.startswith(part + ".")}
+        getattr(agent, part).load_state_dict(sd)
+    agent.log_alpha.data.copy_(tensors["log_alpha"].reshape(()))
+    agent.safety_target.load_state_dict(agent.safety.state_dict())
+    agent.q1_target.load_state_dict(agent.q1.state_dict())
+    agent.q2_target.load_state_dict(agent.q2.state_dict())
     agent.eval()
-    return agent, meta
+    return agent, valid["metadata"]

@@ -49,9 +49,32 @@ class TrainConfig:
                 bad(name, "must be in (0, 1)")
         if not (isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold)):
             bad("threshold", "must be a finite number")
-        if self.episodes < 1:
-            bad("episodes", "must be >= 1")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        for name in ("episodes", "seed", "batch_size", "buffer_size", "learning_starts", "updates_per_step",
+                     "safety_updates_per_step", "torch_threads"):
+            if not isinstance(getattr(self, name), int) or isinstance(getattr(self, name), bool):
+                bad(name, "must be an integer")
+        if not 0 <= self.seed <= 2**32 - 1:
+            bad("seed", "must be in [0, 2**32 - 1]")
+        for name in ("episodes", "batch_size", "buffer_size", "torch_threads"):
+            if getattr(self, name) < 1:
+                bad(name, "must be >= 1")
+        for name in ("learning_starts", "updates_per_step", "safety_updates_per_step"):
+            if getattr(self, name) < 0:
+                bad(name, "must be >= 0")
+        for name in ("lr", "safety_lr", "tau", "target_entropy_scale"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, "must be a finite positive number")
+        if self.tau > 1:
+            bad("tau", "must be in (0, 1]")
+        if self.max_episode_steps is not None and not (isinstance(self.max_episode_steps, int)
+                                                       and self.max_episode_steps >= 1):
+            bad("max_episode_steps", "must be a positive integer")
+        hidden = tuple(self.hidden) if isinstance(self.hidden, (tuple, list)) else ()
+        if not 1 <= len(hidden) <= 8 or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096
+                                                for h in hidden):
+            bad("hidden", "must be 1 to 8 layer widths in [1, 4096]")
+        object.__setattr__(self, "hidden", hidden)
 
     def describe(self) -> dict:
         d = asdict(self)

@@ -93,7 +93,7 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
     from matplotlib.figure import Figure
 
     from .._json import dumps
-    from ..artifacts import atomic_path
+    from ..safeio import atomic_path
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ..envs import make_env, true_state
+from ..safeio import check_interrupt
 from .agent import Agent
 from .config import TrainConfig
 from .filter import least_restrictive
@@ -71,6 +72,7 @@ def train(
     t0 = time.perf_counter()
     steps = 0
     for ep in range(cfg.episodes):
+        check_interrupt()
         obs, _ = env.reset(seed=cfg.seed if ep == 0 else None)
         g = float(system.margin(true_state(env)))
         ep_ret, ep_len, overrides = 0.0, 0, 0

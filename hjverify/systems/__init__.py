@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 from ..errors import InputError
@@ -34,10 +35,23 @@ def get_system(name: str, params: dict | None = None) -> System:
     factory = _REGISTRY[name]
     if not params:
         return factory()
-    cls = type(factory().params)
+    defaults = factory().params
+    cls = type(defaults)
+    if not isinstance(params, dict):
+        raise InputError(f"parameters for system {name!r} must be a mapping, got {type(params).__name__}",
+                         param="params")
+    for key, value in params.items():
+        default = getattr(defaults, key, None)
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+                raise InputError(f"parameter {key!r} of system {name!r} must be a finite number, got {value!r}",
+                                 param="params")
+        elif default is not None and type(value) is not type(default):
+            raise InputError(f"parameter {key!r} of system {name!r} must be a {type(default).__name__}, got "
+                             f"{value!r}", param="params")
     try:
         return factory(cls(**params))
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise InputError(f"bad parameters for system {name!r}: {exc}", param="params") from None
 
 
