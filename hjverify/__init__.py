@@ -26,6 +26,10 @@ def __getattr__(name):  # heavier parts load on first use
         from .shield import SafetyShield
 
         return SafetyShield
+    if name == "SafetyFilter":
+        from .safety_filter import SafetyFilter
+
+        return SafetyFilter
     if name == "certify":
         from .certify import certify
 
@@ -49,6 +53,7 @@ __all__ = [
     "HjverifyError",
     "InputError",
     "ResourceError",
+    "SafetyFilter",
     "SafetyShield",
     "Solution",
     "SolverSettings",

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from ._json import clean, dumps
+from ._json import clean, dumps, loads_untrusted
 from .errors import ArtifactError, InputError
 from .safeio import atomic_path, check_npy_header, check_npz, check_output, regular_file
 
@@ -174,7 +174,8 @@ def write_artifact(path: str | os.PathLike, metadata: dict, arrays: dict[str, np
     return path, meta["sha256"]
 
 
-def read_artifact(path: str | os.PathLike, fmt: str, versions, what: str, param: str | None = None):
+def read_artifact(path: str | os.PathLike, fmt: str, versions, what: str, param: str | None = None,
+                  members=None):
     """``(metadata, arrays)`` of an ``.npz`` artifact of format ``fmt`` in one of ``versions``. The file is checked
     first (a regular file, an archive within its size limits, only ``.npy`` members); nothing is unpickled. The
     content hash is checked by the caller (it depends on the version)."""
@@ -182,14 +183,19 @@ def read_artifact(path: str | os.PathLike, fmt: str, versions, what: str, param:
     names = check_npz(path, what, param)
     if "metadata.npy" not in names:
         raise ArtifactError(f"{path}: not an hjverify {what} file (its members are {names[:6]})", param=param)
+    if members is not None:  # only the arrays this kind of file has (nothing else is read)
+        extra = [n for n in names if n != "metadata.npy" and not members(n[: -len(".npy")])]
+        if extra:
+            raise ArtifactError(f"{path}: unexpected members {extra[:4]} in a {what} file", param=param)
     try:
         with np.load(path, allow_pickle=False) as z:
             raw = z["metadata"]
             if raw.dtype.kind not in "US" or raw.shape != ():
                 raise ValueError(f"metadata is a {raw.dtype} array of shape {raw.shape}, not one string")
-            meta = json.loads(str(raw))
+            meta = loads_untrusted(str(raw))
             arrays = {k: z[k] for k in z.files if k != "metadata"}
-    except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile, RuntimeError,
+            NotImplementedError) as exc:
         raise ArtifactError(f"{path}: not a readable hjverify {what} file ({str(exc)[:160]})", param=param) from None
     if not isinstance(meta, dict):
         raise ArtifactError(f"{path}: metadata is a JSON {type(meta).__name__}, not an object", param=param)
@@ -226,7 +232,9 @@ def load_solution(path: str | os.PathLike):
     content hash and the consistency of what the file claims."""
     from .solver import Solution
 
-    meta, raw = read_artifact(path, FORMAT, READABLE_VERSIONS, "solution", param="solution")
+    meta, raw = read_artifact(path, FORMAT, READABLE_VERSIONS, "solution", param="solution",
+                              members=lambda n: n in ("values", "residuals") or
+                              (n.startswith("axis_") and n[5:].isdigit() and len(n) <= 8))
     path = Path(path)
     if not np.issubdtype(raw.get("values", np.zeros(0)).dtype, np.floating):
         raise ArtifactError(f"{path}: values are not floating point numbers", param="solution")
@@ -236,6 +244,13 @@ def load_solution(path: str | os.PathLike):
     axes = [raw[f"axis_{k}"] for k in range(len(raw)) if f"axis_{k}" in raw]
     version = meta["format_version"]
     fields = _read_v1(path, meta, arrays) if version == 1 else _read_v2(path, meta, arrays)
+    if fields["grid"].ndim != fields["system"].state_dim:
+        raise ArtifactError(f"{path}: a {fields['grid'].ndim}-D grid for the {fields['system'].state_dim}-D system "
+                            f"{fields['system'].name!r}", param="solution")
+    if not np.all(np.isfinite(arrays["values"])):
+        raise ArtifactError(f"{path}: values hold NaN or infinite numbers", param="solution")
+    if arrays["residuals"].ndim != 1:
+        raise ArtifactError(f"{path}: residuals are not a 1-D array", param="solution")
     sol = Solution(**fields, values=arrays["values"], residuals=arrays["residuals"], source=str(path),
                    sha256=meta["sha256"] if version == 2 else meta.get("values_sha256"))
     if tuple(sol.values.shape) != sol.grid.shape:
@@ -436,9 +451,40 @@ def load_certificate(path: str | os.PathLike):
             arrays.get("witness_actions"), arrays["refuted_by"], arrays["method"], tuple(meta["methods"]),
             settings, float(meta["summary"]["seconds"]), dict(meta["info"]), str(path), meta["sha256"],
         )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ArtifactError(f"{path}: certificate metadata is missing or invalid ({exc})", param="certificate") from None
+    except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
+        why = " ".join(str(exc).split())[:160]
+        raise ArtifactError(f"{path}: certificate metadata is missing or invalid ({why})",
+                            param="certificate") from None
+    _check_certificate(path, cert)
     return cert
+
+
+def _check_certificate(path, cert) -> None:
+    """The arrays agree with each other and with the system (the hash only says the file is as written)."""
+    def bad(why):
+        return ArtifactError(f"{path}: certificate {why}", param="certificate")
+
+    n, d = len(cert.states), cert.system.state_dim
+    h = cert.horizon
+    if not (h is None or (isinstance(h, int) and not isinstance(h, bool) and h >= 1)):
+        raise bad(f"horizon {h!r} is not a positive number of steps or null (forever)")
+    if cert.states.ndim != 2 or cert.states.shape[1] != d or not np.all(np.isfinite(cert.states)):
+        raise bad(f"states are not finite [N, {d}] for {cert.system.name}")
+    for name in ("verdict", "refuted_by", "method"):
+        a = getattr(cert, name)
+        if a.shape != (n,) or a.dtype.kind not in "iu":
+            raise bad(f"{name} is not an integer array of length {n}")
+    if not np.all(np.isin(cert.verdict, (-1, 0, 1))):
+        raise bad("verdicts must be 1, -1 or 0")
+    if np.any((cert.method < 0) | (cert.method >= max(len(cert.methods), 1))):
+        raise bad("names a method it does not list")
+    ref = cert.refuted_by
+    if np.any((cert.verdict == -1) & ((ref < 0) | (h is not None and ref > (h or 0)))) or np.any(
+            (cert.verdict != -1) & (ref != -1)):
+        raise bad("refuted_by disagrees with the verdicts and the horizon")
+    w = cert.witness_actions
+    if w is not None and (w.ndim != 2 or w.shape[0] != n or h is None or w.shape[1] != h):
+        raise bad("witness_actions do not have shape [N, horizon]")
 
 
 INVARIANT_FORMAT, INVARIANT_VERSION = "hjverify.invariant-proof", 1
@@ -472,12 +518,15 @@ def ellipsoid_proof_cached(system, params: dict, *, root: str | os.PathLike | No
 def load_states(path: str | os.PathLike) -> np.ndarray:
     """States from a ``.npy`` file (a plain numeric array; never unpickled)."""
     path = regular_file(path, "states file", "states", error=InputError)
-    with open(path, "rb") as f:
-        if f.read(6) != b"\x93NUMPY":
-            raise InputError(f"{path}: not a .npy array; give an array of shape [N, d] saved with numpy.save",
-                             param="states")
-        f.seek(0)
-        check_npy_header(f, path.stat().st_size, str(path), "states", InputError)
+    try:
+        with open(path, "rb") as f:
+            if f.read(6) != b"\x93NUMPY":
+                raise InputError(f"{path}: not a .npy array; give an array of shape [N, d] saved with numpy.save",
+                                 param="states")
+            f.seek(0)
+            check_npy_header(f, path.stat().st_size, str(path), "states", InputError)
+    except OSError as exc:
+        raise InputError(f"states file {str(path)!r} cannot be read ({exc.strerror})", param="states") from None
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:

@@ -146,3 +146,27 @@ def bench_shield(name: str, episodes: int, seed: int = 0) -> dict:
     return {"system": name, "episodes": episodes, "certified_starts": guaranteed, "failures": failures,
             "steps": steps, "shield_rate": overrides / max(steps, 1), "us_per_step": 1e6 * seconds / max(steps, 1),
             "seconds": seconds}
+
+
+def bench_training(name: str, episodes: int, seeds: int = 2) -> dict:
+    """Training speed of the numpy updates against the torch reference, side by side in one run (alternating,
+    same seeds and recipe ``paper``): environment steps per second, and the learning curve each path gives."""
+    import torch
+
+    from .learning import TrainConfig, train
+    from .learning.config import RECIPES
+
+    torch.set_num_threads(1)
+    rows = []
+    for seed in range(seeds):
+        for updates in ("torch", "numpy"):
+            cfg = TrainConfig(**RECIPES["paper"], episodes=episodes, seed=seed, updates=updates)
+            res = train(name, cfg)
+            s = res.summary()
+            rows.append({"seed": seed, "updates": updates, "env_steps": s["env_steps"], "seconds": s["seconds"],
+                         "steps_per_second": s["steps_per_second"], "mean_return": s["mean_return"],
+                         "failures": s["failures"], "returns": s["returns"]})
+    by = {u: [r for r in rows if r["updates"] == u] for u in ("torch", "numpy")}
+    sps = {u: sum(r["env_steps"] for r in v) / sum(r["seconds"] for r in v) for u, v in by.items()}
+    return {"system": name, "episodes": episodes, "seeds": seeds, "rows": rows, "steps_per_second": sps,
+            "speedup": sps["numpy"] / sps["torch"]}

@@ -115,7 +115,9 @@ def field_values(args, cls, **fixed) -> dict:
 SOLVE_FIELDS = ("gamma", "tol", "max_iterations", "horizon", "dtype", "kernel", "devices", "ordering", "steps")
 TRAIN_FIELDS = ("episodes", "seed", "filter", "gamma", "gamma_safety", "threshold", "hidden", "lr", "safety_lr",
                 "batch_size", "buffer_size", "learning_starts", "tau", "target_entropy_scale", "updates_per_step",
-                "safety_updates_per_step", "max_episode_steps")
+                "safety_updates_per_step", "max_episode_steps", "gamma_safety_end", "gamma_safety_period",
+                "gamma_safety_decay", "threshold_rule", "threshold_epsilon", "threshold_samples", "monitor_every",
+                "monitor_samples", "updates")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -166,7 +168,9 @@ def cmd_solve(args) -> int:
 def cmd_plot(args) -> int:
     from .artifacts import load_solution
     from .plotting import plot_solutions
+    from .safeio import check_output
 
+    check_output(Path(args.out or "reports") / "slice.png")
     sols = [load_solution(p) for p in args.solutions]
     names = {s.system.name for s in sols}
     if len(names) > 1:
@@ -200,12 +204,15 @@ def cmd_train(args) -> int:
     import torch
 
     from .learning import TrainConfig, save_checkpoint, train
+    from .learning.config import RECIPES
     from .safeio import atomic_path, check_output
     from .systems import get_system
 
     _check_trainable(args.system)
-    cfg = TrainConfig(**field_values(args, TrainConfig))
-    out = check_output(args.out or f"reports/train/{args.system}_{cfg.filter}_seed{cfg.seed}.safetensors")
+    cfg = TrainConfig(**{**RECIPES[args.recipe], **field_values(args, TrainConfig)})
+    label = args.recipe if cfg.filter == "lrsf" else cfg.filter
+    out = check_output(args.out or f"reports/train/{args.system}_{label}_seed{cfg.seed}.safetensors")
+    check_output(out.with_suffix(".jsonl"))
     torch.set_num_threads(cfg.torch_threads)
     show = _progress_enabled()
 
@@ -217,8 +224,9 @@ def cmd_train(args) -> int:
     if show:
         print(file=sys.stderr)
     summary = res.summary()
-    save_checkpoint(res.agent, get_system(args.system), cfg, out,
-                    extra={"training_summary": {k: v for k, v in summary.items() if k != "returns"}})
+    save_checkpoint(res.agent, get_system(args.system), cfg, out, threshold_choice=res.threshold_choice,
+                    extra={"recipe": args.recipe,
+                           "training_summary": {k: v for k, v in summary.items() if k != "returns"}})
     log_path = out.with_suffix(".jsonl")
     with atomic_path(log_path) as tmp:
         tmp.write_text("".join(json.dumps(r) + "\n" for r in res.log))
@@ -231,37 +239,65 @@ def cmd_train(args) -> int:
         ("episodes", summary["episodes"]), ("env steps", summary["env_steps"]),
         ("mean return", summary["mean_return"]), ("mean return, first 10", summary["mean_return_first10"]),
         ("mean return, last 10", summary["mean_return_last10"]), ("failures", summary["failures"]),
-        ("shield rate", summary["shield_rate"]), ("seconds", summary["seconds"]),
+        ("shield rate", summary["shield_rate"]), ("final gamma_safety", summary["gamma_safety_final"]),
+        ("threshold", f"{summary['threshold']:.6g} ({summary['threshold_choice']['rule']})"),
+        ("seconds", summary["seconds"]),
         ("env steps / s", summary["steps_per_second"]), ("checkpoint", summary["checkpoint"]),
         ("log", summary["log"]),
     ]))
     return 0
 
 
+def cmd_export(args) -> int:
+    from .learning.export import export_onnx
+
+    out = export_onnx(args.model, args.onnx)
+    if args.format == "json":
+        print(dumps({"onnx": str(out)}))
+    else:
+        print(f"wrote {out}")
+    return 0
+
+
 def cmd_experiment(args) -> int:
-    from .learning.experiment import analyse, run_experiment, write_report
+    from .learning import TrainConfig
+    from .learning.experiment import CONFIGS, analyse, run_experiment, write_report
+    from .safeio import check_output
 
     _check_trainable(args.system)
+    configs = tuple(c.strip() for c in args.configs.split(",")) if args.configs else tuple(CONFIGS)
+    if any(c not in CONFIGS for c in configs):
+        raise UsageError(f"--configs {args.configs!r}: choose from {', '.join(CONFIGS)}")
+    if args.quick:  # a smoke run of the whole pipeline (the test suite runs it)
+        args.seeds, args.episodes, args.rollouts = 2, 3, 4
+        base = TrainConfig(learning_starts=20, batch_size=16, monitor_samples=60, threshold_samples=60)
+        eval_samples, grid = 60, False
+    else:
+        base, eval_samples, grid = TrainConfig(), 2000, not args.no_grid_baseline
     if args.seeds < 2:
         raise UsageError(f"--seeds {args.seeds}: need at least 2 seeds for an interval")
-    if args.episodes < 1:
-        raise UsageError(f"--episodes {args.episodes} must be >= 1")
+    if args.episodes < 1 or args.rollouts < 1:
+        raise UsageError("--episodes and --rollouts must be >= 1")
+    out_dir = Path(args.out or f"reports/experiment_{args.system}")
+    check_output(out_dir / "experiment.md", param="out")
     show = _progress_enabled()
-    exp = run_experiment(args.system, args.seeds, args.episodes, workers=args.workers,
+    exp = run_experiment(args.system, args.seeds, args.episodes, workers=args.workers, base=base, configs=configs,
+                         rollouts=args.rollouts, grid_baseline=grid, eval_samples=eval_samples,
                          progress=(lambda d, t: _bar(d, t, "runs")) if show else None)
     if show:
         print(file=sys.stderr)
     analysis = analyse(exp)
-    command = f"hjverify experiment {args.system} --seeds {args.seeds} --episodes {args.episodes}"
-    paths = write_report(analysis, args.out or f"reports/experiment_{args.system}", command)
-    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict)} for f, a in analysis["agents"].items()}
+    command = args.command_line
+    paths = write_report(analysis, out_dir, command)
+    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict) and "mean" in v}
+             for f, a in analysis["agents"].items()}
     result = {"system": args.system, "seeds": args.seeds, "episodes": args.episodes, "agents": brief,
-              "outputs": [str(p) for p in paths]}
+              "grid_baseline": analysis.get("grid_baseline"), "outputs": [str(p) for p in paths]}
     if args.format == "json":
         print(dumps(result))
     else:
         for f, a in brief.items():
-            print(f"[{f}] " + ", ".join(f"{k} {v['mean']:.1f} [{v['lo']:.1f}, {v['hi']:.1f}]" for k, v in a.items()))
+            print(f"[{f}] " + ", ".join(f"{k} {v['mean']:.3g} [{v['lo']:.3g}, {v['hi']:.3g}]" for k, v in a.items()))
         print("\n".join(str(p) for p in paths))
     return 0
 
@@ -274,8 +310,7 @@ def cmd_audit(args) -> int:
     from .audit import audit, certified_sample, load_truths
     from .critics import load_critic
     from .grid import Grid
-    from .report import write_audit_report
-    from .safeio import check_output
+    from .report import check_report_folder, write_audit_report
     from .systems import get_system
 
     if args.rollouts < 0 or args.samples < 1:
@@ -288,7 +323,7 @@ def cmd_audit(args) -> int:
         critic.threshold = float(args.threshold)
     system = get_system(critic.system_name)
     report_dir = Path(args.report or f"reports/audit_{system.name}")
-    check_output(report_dir / "report.md", param="report")  # before the work, not after it
+    check_report_folder(report_dir)  # before the work, not after it
     grid = None if args.solution else Grid.for_system(system, parse_grid(args.grid))
 
     def announce(path):
@@ -424,6 +459,8 @@ def cmd_bench(args) -> int:
 
     if args.certify or args.shield:
         return _bench_certified(args)
+    if args.train:
+        return _bench_training(args)
     res = run_bench(args.systems or None, quick=args.quick, progress=progress)
     if args.format == "json":
         print(dumps(res))
@@ -431,6 +468,27 @@ def cmd_bench(args) -> int:
         m = res["machine"]
         print(f"machine: {m['cpus']} CPUs, {m['processor']}, {m['platform']}, jax {m['jax']} on {m['device']}")
         print(format_table(res))
+    return 0
+
+
+def _bench_training(args) -> int:
+    from .bench import bench_training, machine
+
+    names = args.systems or ["cartpole"]
+    out = {"machine": machine(), "training": [bench_training(n, args.train) for n in names]}
+    if args.format == "json":
+        print(dumps(out))
+        return 0
+    print("| system | episodes x seeds | updates | env steps/s | speed-up | mean return per seed | failures per seed |")
+    print("|---|---|---|---|---|---|---|")
+    for t in out["training"]:
+        for u in ("torch", "numpy"):
+            rows = [r for r in t["rows"] if r["updates"] == u]
+            returns = ", ".join(f"{r['mean_return']:.1f}" for r in rows)
+            failures = ", ".join(str(r["failures"]) for r in rows)
+            speedup = t["speedup"] if u == "numpy" else 1.0
+            print(f"| {t['system']} | {t['episodes']} x {t['seeds']} | {u} | {t['steps_per_second'][u]:.0f} | "
+                  f"{speedup:.2f}x | {returns} | {failures} |")
     return 0
 
 
@@ -501,20 +559,40 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("train", cmd_train, "discrete SAC with a safety critic and a least-restrictive filter")
     s.add_argument("system", help="cartpole or kart")
+    from .learning.config import RECIPES
+
+    s.add_argument("--recipe", choices=tuple(RECIPES), default="annealed",
+                   help="named configuration: annealed (γ annealed 0.9 → 0.999, certified threshold; the "
+                        "recommended one) or paper (γ = 0.99, threshold 0); options given override it "
+                        "(default: annealed)")
     add_field_options(s, TrainConfig, TRAIN_FIELDS)
-    s.add_argument("--out", default=None, help="checkpoint path (default reports/train/<system>_<filter>_seed<S>.safetensors)")
+    s.add_argument("--out", default=None, help="checkpoint path (default reports/train/<system>_<recipe, or the filter if not lrsf>_seed<S>"
+                        ".safetensors)")
     fmt(s)
 
-    s = command("experiment", cmd_experiment, "baseline vs filtered SAC over seeds, with bootstrap intervals")
+    s = command("export", cmd_export, "write a checkpoint's safety critic as ONNX ([N, d] float32 -> [N, A])")
+    s.add_argument("model", help="hjverify checkpoint (.safetensors or .pt)")
+    s.add_argument("--onnx", required=True, metavar="OUT.onnx", help="the ONNX file to write")
+    fmt(s)
+
+    s = command("experiment", cmd_experiment, "SAC, the paper's filter, the annealed filter and the shield over "
+                                              "seeds, with bootstrap intervals")
     s.add_argument("system", help="cartpole or kart")
-    s.add_argument("--seeds", type=int, default=5, help="seeds per configuration (default: 5)")
+    s.add_argument("--seeds", type=int, default=10, help="seeds per configuration (default: 10)")
+    s.add_argument("--configs", default=None, help="comma-separated subset of sac,paper,annealed,shield (default: all)")
+    s.add_argument("--rollouts", type=int, default=100,
+                   help="closed-loop episodes per start kind and run (default: 100)")
+    s.add_argument("--no-grid-baseline", action="store_true",
+                   help="skip the exact grid critic's closed loop (it needs the V_γ solve at the annealed γ)")
+    s.add_argument("--quick", action="store_true", help="a smoke run: 2 seeds x 3 episodes, small samples")
     s.add_argument("--episodes", type=int, default=100, help="training episodes per run (default: 100)")
     s.add_argument("--workers", type=int, default=2, help="parallel training processes (default: 2)")
     s.add_argument("--out", default=None, help="output folder (default reports/experiment_<system>)")
     fmt(s)
 
     s = command("audit", cmd_audit, "measure a learned safety critic against the grid ground truth")
-    s.add_argument("model", help="hjverify checkpoint (.pt), TorchScript (.pt) or torch.export program (.pt2)")
+    s.add_argument("model", help="hjverify checkpoint (.safetensors, .pt) or ONNX critic (.onnx); TorchScript and "
+                                 ".pt2 only with --trust-model")
     s.add_argument("--system", default=None, help="system of a foreign critic (checkpoints know theirs)")
     s.add_argument("--gamma", type=finite_float, default=None, help="discount of a foreign critic")
     s.add_argument("--solution", default=None, help="V_gamma solution .npz (default: cached under grids/ or solved)")
@@ -559,6 +637,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quick", action="store_true", help="smallest grid of each system, timing only")
     s.add_argument("--certify", type=int, default=0, metavar="N",
                    help="instead: certify N benchmark states per system (episode horizon and inf)")
+    s.add_argument("--train", type=int, default=0, metavar="EPISODES",
+                   help="instead: training speed, numpy updates against the torch reference (2 seeds each)")
     s.add_argument("--shield", type=int, default=0, metavar="EPISODES",
                    help="instead: run the shield for EPISODES episodes with a random nominal policy")
     fmt(s)

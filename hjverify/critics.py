@@ -59,7 +59,20 @@ class Critic:
     def __call__(self, states: np.ndarray, batch: int | None = None) -> np.ndarray:
         batch = batch or self.batch
         x = np.asarray(states, dtype=np.float32)
-        outs = [self._eval(x[i : i + batch]) for i in range(0, len(x), batch)] or [np.zeros((0, self.n_actions))]
+        from .safeio import check_interrupt
+
+        outs = []
+        for i in range(0, len(x), batch):
+            check_interrupt()  # a slow critic can still be stopped between batches
+            try:
+                outs.append(self._eval(x[i : i + batch]))
+            except CriticError:
+                raise
+            except Exception as exc:  # whatever the model's runtime raises
+                msg = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)[:160]
+                raise CriticError(f"{self.path}: the critic failed on a batch of {len(x[i:i + batch])} states "
+                                  f"({msg})") from None
+        outs = outs or [np.zeros((0, self.n_actions))]
         q = np.concatenate(outs)
         if q.ndim != 2 or q.shape != (len(x), self.n_actions):
             raise CriticError(f"{self.path}: critic returned shape {tuple(q.shape)} for input {tuple(x.shape)}; "
@@ -142,8 +155,11 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
     from .safeio import regular_file
 
     path = regular_file(path, "model file", "model", MAX_MODEL_BYTES, error=CriticError)
-    kind = _kind(path)
-    digest = file_hash(path)
+    try:
+        kind = _kind(path)
+        digest = file_hash(path)
+    except OSError as exc:
+        raise CriticError(f"model file {str(path)!r} cannot be read ({exc.strerror})", param="model") from None
     if kind in ("safetensors", "torch-save"):
         return _checkpoint_critic(path, digest, system_name, gamma)
     if kind == "onnx":
@@ -188,6 +204,9 @@ def _onnx_critic(path, digest, system_name, gamma) -> Critic:
         import onnxruntime as ort
     except ImportError:  # pragma: no cover - both are dependencies
         raise CriticError("reading ONNX critics needs the onnx and onnxruntime packages") from None
+    if path.stat().st_size > MAX_ONNX_BYTES:
+        raise CriticError(f"{path}: {path.stat().st_size / 2**20:.0f} MiB, more than the {MAX_ONNX_BYTES >> 20} MiB "
+                          "hjverify reads for an ONNX critic", param="model")
     try:
         model = onnx.load_model(str(path), load_external_data=False)
     except Exception as exc:
@@ -214,6 +233,7 @@ def _onnx_critic(path, digest, system_name, gamma) -> Critic:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
+    opts.log_severity_level = 4  # errors reach the user as hjverify's one line, not onnxruntime's log
     try:
         session = ort.InferenceSession(model.SerializeToString(), sess_options=opts,
                                        providers=["CPUExecutionProvider"])
@@ -242,6 +262,9 @@ ONNX_OPERATORS = frozenset("""
     Sub Sum Tanh Transpose Unsqueeze Where Xor
 """.split())
 MAX_ROW_ELEMENTS = 1 << 22  #: largest intermediate tensor per input row (4 Mi elements)
+MAX_ROW_FLOPS = 1 << 26  #: arithmetic per input row (64 Mi multiply-adds: an MLP of four 4096-wide layers)
+MAX_ONNX_BYTES = 64 << 20  #: largest ONNX file read (parsing can take several times the file's size)
+MAX_TYPED_ELEMENTS = 1 << 20  #: initializer values stored as protobuf lists instead of raw bytes
 MAX_EVAL_ELEMENTS = 1 << 26  #: the evaluation batch is chosen so no intermediate exceeds this (256 MiB float32)
 
 
@@ -273,6 +296,11 @@ def _check_onnx_graph(path, model, d: int) -> int:
     for t in g.initializer:
         if external(t):
             raise bad(f"initializer {t.name!r} keeps its data in an external file")
+        typed = sum(len(getattr(t, f)) for f in ("float_data", "int32_data", "int64_data", "double_data",
+                                                 "uint64_data", "string_data"))
+        if typed > MAX_TYPED_ELEMENTS:
+            raise bad(f"initializer {t.name!r} stores {typed:,} values as a protobuf list (limit "
+                      f"{MAX_TYPED_ELEMENTS:,}; raw_data has no limit but the file's size)")
     for node in g.node:
         where = f"node {node.name or node.op_type!r}"
         if node.domain not in ("", "ai.onnx"):
@@ -301,21 +329,49 @@ def _check_onnx_graph(path, model, d: int) -> int:
         inferred = onnx.shape_inference.infer_shapes(model, strict_mode=True, data_prop=True)
     except Exception as exc:
         raise bad(f"the ONNX checker rejects it ({str(exc).splitlines()[0][:120]})") from None
-    row_max = d
+    batch = dims[0].dim_param or None
+    shapes = {inputs[0].name: [None, d]}
+    for t in g.initializer:
+        shapes[t.name] = list(t.dims)
     for v in (*inferred.graph.value_info, *inferred.graph.output):
         t = v.type.tensor_type
         if not t.HasField("shape"):
             raise bad(f"the size of tensor {v.name!r} cannot be inferred before running it")
-        static, free = 1, 0
+        dims_v = []
         for dim in t.shape.dim:
             if dim.HasField("dim_value"):
-                static *= max(int(dim.dim_value), 1)
+                dims_v.append(int(dim.dim_value))
+            elif batch is not None and dim.dim_param == batch:
+                dims_v.append(None)  # the batch dimension: once per input row
             else:
-                free += 1
-        if free > 1 or static > MAX_ROW_ELEMENTS:
-            raise bad(f"tensor {v.name!r} has {static:,} elements per input row (or more than one free "
-                      f"dimension); the limit is {MAX_ROW_ELEMENTS:,}")
-        row_max = max(row_max, static)
+                raise bad(f"tensor {v.name!r} has a dimension that is neither fixed nor the input's batch "
+                          f"dimension ({dim.dim_param or 'unknown'!s}); its size cannot be bounded per row")
+        if dims_v.count(None) > 1:
+            raise bad(f"tensor {v.name!r} has the batch dimension twice")
+        shapes[v.name] = dims_v
+    row_max, flops = d, 0
+    for v, dims_v in shapes.items():
+        per_row = int(np.prod([x for x in dims_v if x is not None], dtype=np.float64))
+        if v not in {t.name for t in g.initializer}:  # initializers are bounded by the file's size
+            if per_row > MAX_ROW_ELEMENTS:
+                raise bad(f"tensor {v!r} has {per_row:,} elements per input row; the limit is "
+                          f"{MAX_ROW_ELEMENTS:,}")
+            row_max = max(row_max, per_row)
+    for node in g.node:  # a bound on the arithmetic per row: output elements, times the inner size of products
+        for out in node.output:
+            dims_o = shapes.get(out)
+            if dims_o is None:
+                continue
+            n_out = float(np.prod([x if x is not None else 1 for x in dims_o], dtype=np.float64))
+            k = 1.0
+            if node.op_type in ("MatMul", "Gemm") and node.input and node.input[0] in shapes:
+                a = shapes[node.input[0]]
+                trans_a = any(at.name == "transA" and at.i for at in node.attribute)
+                k = float((a[-2] if trans_a else a[-1]) or 1) if a else 1.0
+            flops += n_out * k
+    if flops > MAX_ROW_FLOPS:
+        raise bad(f"evaluating it takes about {flops:,.0f} operations per input row; the limit is "
+                  f"{MAX_ROW_FLOPS:,}")
     return row_max
 
 

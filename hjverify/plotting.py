@@ -72,7 +72,9 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
     layers += [(lab, base, vals) for lab, vals in extra or []]
     cut_axes = sorted(spec.cuts)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from .safeio import check_output
+
+    check_output(out_dir / "slice.png")  # the folder can be made and written: before any figure is drawn
     g_full = base.margin
     X, Y = np.meshgrid(base.grid.axes[i], base.grid.axes[j], indexing="ij")
     paths = []

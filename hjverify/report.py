@@ -193,12 +193,21 @@ def _error_histogram(rep, out_dir: Path) -> Path:
     return save_png(fig, out_dir / "error_histogram.png")
 
 
+def check_report_folder(out_dir) -> None:
+    """Every file the report writes can be written (checked before the audit's work; creates nothing)."""
+    from .safeio import check_output
+
+    out_dir = Path(out_dir)
+    for name in ("report.md", "critic_vs_certified.png", "error_histogram.png", "slices/slice.png"):
+        check_output(out_dir / name, param="report")
+
+
 def write_audit_report(rep, out_dir, command: str) -> Path:
     """Write ``report.md`` with its figures under ``out_dir``; return the report's path."""
     from .safeio import atomic_path
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_report_folder(out_dir)
     picture = _verdict_picture(rep, out_dir)
     slices = plot_solutions([rep.solutions["discounted"], rep.solutions["undiscounted"]], out_dir / "slices",
                             extra=[("learned critic", rep.critic_values)])

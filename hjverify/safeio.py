@@ -46,6 +46,9 @@ def regular_file(path, what: str, param: str | None = None, max_bytes: int = MAX
         kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
                 or stat.S_ISBLK(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
         raise error(f"{what} {str(path)!r} is {kind}; give a regular file", param=param)
+    if st.st_size == 0:  # also what /proc and /sys report for files whose reads can block or never end
+        raise error(f"{what} {str(path)!r} is empty (or a pseudo-file reporting no size); give a regular file",
+                    param=param)
     if st.st_size > max_bytes:
         raise error(f"{what} {str(path)!r} is {st.st_size / 2**20:.0f} MiB, more than the {max_bytes / 2**20:.0f} MiB "
                     "hjverify reads", param=param)
@@ -67,6 +70,11 @@ def check_zip(path, what: str, param: str | None = None, max_total: int = MAX_EX
     total = 0
     for info in infos:
         name = info.filename
+        if info.flag_bits & 0x1:
+            raise error(f"{path}: archive member {name!r} is encrypted", param=param)
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise error(f"{path}: archive member {name!r} uses compression method {info.compress_type}; only stored "
+                        "and deflated members are read", param=param)
         if name.startswith("/") or ".." in Path(name).parts or "\\" in name:
             raise error(f"{path}: archive member name {name!r} leaves the archive", param=param)
         total += info.file_size
@@ -90,7 +98,7 @@ def check_npz(path, what: str, param: str | None = None, error=ArtifactError) ->
                                 param=param)
                 with z.open(info) as f:
                     check_npy_header(f, info.file_size, f"{path}: member {info.filename!r}", param, error)
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
         raise error(f"{path}: not a readable archive ({exc})", param=param) from None
     return names
 

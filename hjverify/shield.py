@@ -9,7 +9,7 @@ episode never fails (the predictive safety filter of Wabersich & Zeilinger, made
 dynamics). Without a witness at the start it passes the nominal action through and says so in ``info``.
 
 ``info["shield"]`` holds ``guaranteed`` (a witness is held), ``overridden`` (this step's nominal action was
-replaced), ``remaining`` (steps left in the episode) and ``mode``.
+replaced), ``remaining`` (steps left in the episode), ``mode`` and, after a step, ``action`` (the action executed).
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ class SafetyShield(gym.Wrapper):
         self.steps += 1
         self.overrides += int(overridden)
         info = dict(info)
-        info["shield"] = self._info(overridden)
+        info["shield"] = {**self._info(overridden), "action": int(action)}
         return obs, reward, terminated, truncated, info
 
     def _info(self, overridden: bool) -> dict:

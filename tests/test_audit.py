@@ -222,7 +222,8 @@ def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, trut
     assert main(["solve", "cartpole", "--grid", "7,7,9,9", "--gamma", "0.9", "--max-iterations", "2",
                  "--out", str(short)]) == 0
     capsys.readouterr()
-    rc = main(["audit", str(ck), "--solution", str(short), "--solution-inf", str(si), "--samples", "120"])
+    rc = main(["audit", str(ck), "--solution", str(short), "--solution-inf", str(si), "--samples", "120",
+               "--report", str(tmp_path / "rep3")])
     err = capsys.readouterr().err
     assert rc == 2 and "did not converge" in err and len(err.strip().splitlines()) == 1
     rc = main(["audit", str(ck), "--gamma", "0.5", "--solution", str(sg)])

@@ -354,9 +354,13 @@ def test_valid_checkpoint_and_legacy_round_trip(checkpoint, tmp_path):
     x = torch.randn(4, 4)
     torch.testing.assert_close(agent.safety(x), res.agent.safety(x))
     # a version-1 archive (torch.save of tensors and JSON) still loads, through weights_only=True
-    legacy = {"format": "hjverify.checkpoint", "metadata": json.dumps({**meta, "format_version": 1}),
-              "state": {p: getattr(res.agent, p).state_dict() for p in ("policy", "q1", "q2", "safety")}}
-    legacy["state"]["log_alpha"] = res.agent.log_alpha.detach().reshape(())
+    from hjverify.learning.checkpoint import agent_tensors
+
+    flat = agent_tensors(res.agent)
+    state = {p: {k[len(p) + 1:]: v for k, v in flat.items() if k.startswith(p + ".")}
+             for p in ("policy", "q1", "q2", "safety")}
+    state["log_alpha"] = flat["log_alpha"]
+    legacy = {"format": "hjverify.checkpoint", "metadata": json.dumps({**meta, "format_version": 1}), "state": state}
     torch.save(legacy, tmp_path / "v1.pt")
     agent1, _ = load_checkpoint(tmp_path / "v1.pt")
     torch.testing.assert_close(agent1.safety(x), res.agent.safety(x))
@@ -392,10 +396,31 @@ def test_onnx_graphs_outside_the_safe_subset_are_refused(tmp_path):
                          opset=("com.evil", 1)), "custom"),
         "loop-free": (_onnx([helper.make_node("Shape", ["obs"], ["s"]),
                              helper.make_node("ConstantOfShape", ["s"], ["q"])]), "ConstantOfShape"),
-        "bigrow": (_onnx([helper.make_node("MatMul", ["obs", "big"], ["q"])],
-                         [numpy_helper.from_array(np.zeros((4, 5_000_000), np.float32), "big")],
-                         outputs=[helper.make_tensor_value_info("q", TensorProto.FLOAT, ["n", 5_000_000])]),
+        "bigrow": (_onnx([helper.make_node("Unsqueeze", ["obs", "ax"], ["u"]),
+                          helper.make_node("Mul", ["u", "big"], ["q"])],
+                         [numpy_helper.from_array(np.zeros((1, 1, 2_000_000), np.float32), "big"),
+                          numpy_helper.from_array(np.array([2], np.int64), "ax")],
+                         outputs=[helper.make_tensor_value_info("q", TensorProto.FLOAT, ["n", 4, 2_000_000])]),
                    "elements per input row"),
+        "concat": (_onnx([helper.make_node("Concat", ["obs", "obs", "obs"], ["c"], axis=0),
+                          helper.make_node("Slice", ["c", "s0", "s1", "s2"], ["q"])],
+                         [numpy_helper.from_array(np.array([0], np.int64), "s0"),
+                          numpy_helper.from_array(np.array([2], np.int64), "s1"),
+                          numpy_helper.from_array(np.array([1], np.int64), "s2")]), "batch dimension"),
+        "slow": (_onnx([helper.make_node("MatMul", ["obs", "w1"], ["h"]),
+                        helper.make_node("Unsqueeze", ["h", "ax"], ["hu"]),
+                        helper.make_node("Unsqueeze", ["h", "ax1"], ["hv"]),
+                        helper.make_node("Mul", ["hu", "hv"], ["p"]),
+                        *[helper.make_node("MatMul", [f"p{i}" if i else "p", "p"], [f"p{i + 1}"]) for i in range(4)],
+                        helper.make_node("ReduceSum", ["p4", "ax12"], ["r"], keepdims=0),
+                        helper.make_node("Slice", ["r", "s0", "s1", "s2"], ["q"])],
+                       [numpy_helper.from_array(np.ones((4, 1024), np.float32), "w1"),
+                        numpy_helper.from_array(np.array([2], np.int64), "ax"),
+                        numpy_helper.from_array(np.array([1], np.int64), "ax1"),
+                        numpy_helper.from_array(np.array([2], np.int64), "ax12"),
+                        numpy_helper.from_array(np.array([0], np.int64), "s0"),
+                        numpy_helper.from_array(np.array([2], np.int64), "s1"),
+                        numpy_helper.from_array(np.array([1], np.int64), "s2")]), "operations per input row"),
         "twoinputs": (_onnx([helper.make_node("Add", ["obs", "b"], ["q"])], [],
                             inputs=[helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["n", 4]),
                                     helper.make_tensor_value_info("b", TensorProto.FLOAT, ["n", 4])]), "inputs"),
@@ -533,3 +558,125 @@ def test_signals_stop_a_solve_and_keep_the_previous_output(tmp_path, sig, code):
     assert "no partial output" in err.splitlines()[-1]
     assert out.read_bytes() == b"previous output"
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "grids") == ["out.npz"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Second round: inputs an independent review found
+
+
+def _legacy_big_pickle(path, n):
+    torch.save({"a": 1}, tmp := path.with_suffix(".base"))
+    with zipfile.ZipFile(tmp) as zin, zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zout:
+        for info in zin.infolist():
+            data = zin.read(info.filename)
+            if info.filename.endswith("data.pkl"):
+                data = b"\x80\x02" + b"}" * n + b"."  # an unpickler memory bomb: ~100 bytes of memory per byte
+            zout.writestr(info.filename, data)
+    return path
+
+
+def test_safetensors_layout_json_and_pickle_size_are_checked(checkpoint, tmp_path, capsys):
+    import struct
+
+    raw = checkpoint[0].read_bytes()
+    n = struct.unpack("<Q", raw[:8])[0]
+    header, data = json.loads(raw[8:8 + n]), raw[8 + n:]
+
+    def write(name, text):
+        b = text.encode()
+        (tmp_path / name).write_bytes(struct.pack("<Q", len(b)) + b + data)
+        return tmp_path / name
+
+    bad = {}
+    h = json.loads(json.dumps(header))
+    h["log_alpha"]["data_offsets"] = [0, 10**9]
+    bad["oob"] = json.dumps(h)
+    h = json.loads(json.dumps(header))
+    h["log_alpha"]["dtype"] = "float32"
+    bad["dtype"] = json.dumps(h)
+    h = json.loads(json.dumps(header))
+    h["__metadata__"]["x"] = 5
+    bad["meta"] = json.dumps(h).replace('"x": "5"', '"x": 5')
+    meta = json.loads(header["__metadata__"]["hjverify"])
+    h = json.loads(json.dumps(header))
+    h["__metadata__"]["hjverify"] = json.dumps({**meta, "threshold": 0}).replace('"threshold": 0', '"threshold": 1' + "0" * 400)
+    bad["hugeint"] = json.dumps(h)
+    h = json.loads(json.dumps(header))
+    h["__metadata__"]["hjverify"] = '{"a":' + "[" * 100000 + "]" * 100000 + "}"
+    bad["deep"] = json.dumps(h)
+    for name, text in bad.items():
+        path = write(f"{name}.safetensors", text)
+        with pytest.raises(CheckpointError):
+            load_checkpoint(path)
+        one_line_error(capsys, main(["audit", str(path)]))
+    bomb = _legacy_big_pickle(tmp_path / "pkl.pt", 3 << 20)
+    with pytest.raises(CriticError, match="small data.pkl"):
+        load_critic(bomb)
+
+
+def test_zip_members_encrypted_or_oddly_compressed_are_refused(sol, tmp_path, capsys):
+    import struct
+
+    good = save_solution(sol, tmp_path / "s.npz").read_bytes()
+    for name, sig, off, val in (("enc", b"PK\x01\x02", 8, 1), ("method", b"PK\x01\x02", 10, 99)):
+        b = bytearray(good)
+        i = 0
+        while (i := b.find(sig, i)) >= 0:
+            struct.pack_into("<H", b, i + off, val)
+            i += 4
+        (tmp_path / f"{name}.npz").write_bytes(bytes(b))
+        with pytest.raises(ArtifactError):
+            load_solution(tmp_path / f"{name}.npz")
+        one_line_error(capsys, main(["plot", str(tmp_path / f"{name}.npz")]))
+
+
+def test_solutions_and_certificates_must_agree_with_their_system(sol, tmp_path, capsys):
+    from hjverify.artifacts import save_certificate, solution_metadata, write_artifact
+    from hjverify.certify import certify
+
+    meta = solution_metadata(sol)
+    arrays = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals)}
+    one_d = {**meta, "grid": {**meta["grid"], "low": meta["grid"]["low"][:1], "high": meta["grid"]["high"][:1],
+                               "shape": [int(np.prod(sol.grid.shape))]}}
+    cases = {"ndim": (one_d, {"values": arrays["values"].ravel(), "residuals": arrays["residuals"]}),
+             "nan": (meta, {**arrays, "values": np.full_like(arrays["values"], np.nan)}),
+             "extra": (meta, {**arrays, "junk": np.zeros(3)})}
+    for name, (m, a) in cases.items():
+        path, _ = write_artifact(tmp_path / f"{name}.npz", m, a)
+        with pytest.raises(ArtifactError):
+            load_solution(path)
+        one_line_error(capsys, main(["plot", str(path)]))
+    di = get_system("double-integrator")
+    cert = certify(di, np.array([[0.0, 0.0], [0.9, 1.9], [0.1, -0.2]]), 5)
+    good = save_certificate(cert, tmp_path / "c.npz")
+    from hjverify.artifacts import load_certificate, read_artifact
+
+    meta_c, arr_c = read_artifact(good, "hjverify.certificate", (1,), "certificate")
+    for name, edit in (("verdict7", lambda m, a: a.update(verdict=np.full(3, 7, np.int8))),
+                       ("short", lambda m, a: a.update(verdict=a["verdict"][:2])),
+                       ("horizon", lambda m, a: m.update(horizon=-3)),
+                       ("states", lambda m, a: a.update(states=np.zeros((3, 1))))):
+        m, a = json.loads(json.dumps(meta_c)), dict(arr_c)
+        edit(m, a)
+        path, _ = write_artifact(tmp_path / f"c_{name}.npz", m, a)
+        with pytest.raises(ArtifactError, match="certificate"):
+            load_certificate(path)
+
+
+def test_report_and_log_targets_are_checked_before_the_work(tmp_path, capsys):
+    (tmp_path / "rep").mkdir()
+    (tmp_path / "rep" / "slices").write_text("a file where a folder goes")
+    import onnx
+    from onnx import helper, numpy_helper
+
+    ck = tmp_path / "c.onnx"
+    onnx.save(_onnx([helper.make_node("MatMul", ["obs", "w"], ["q"])],
+                    [numpy_helper.from_array(np.ones((4, 2), np.float32), "w")]), ck)
+    one_line_error(capsys, main(["audit", str(ck), "--system", "cartpole", "--gamma", "0.9", "--report",
+                                 str(tmp_path / "rep")]), "slices")
+    assert sorted(p.name for p in (tmp_path / "rep").iterdir()) == ["slices"]
+    (tmp_path / "tr").mkdir()
+    (tmp_path / "tr" / "ck.jsonl").mkdir()
+    one_line_error(capsys, main(["train", "cartpole", "--recipe", "paper", "--episodes", "1", "--out",
+                                 str(tmp_path / "tr" / "ck.safetensors")]), "directory")
+    assert not (tmp_path / "tr" / "ck.safetensors").exists()

@@ -124,8 +124,8 @@ def test_malicious_checkpoint_is_refused_and_runs_nothing(tmp_path):
 
 def test_train_cli_tiny(tmp_path, capsys):
     out = tmp_path / "ck.safetensors"
-    rc = main(["train", "cartpole", "--episodes", "2", "--seed", "1", "--filter", "none", "--out", str(out),
-               "--format", "json"])
+    rc = main(["train", "cartpole", "--recipe", "paper", "--episodes", "2", "--seed", "1", "--filter", "none",
+               "--out", str(out), "--format", "json"])
     s = json.loads(capsys.readouterr().out)
     assert rc == 0 and s["episodes"] == 2 and s["filter"] == "none" and s["shield_rate"] == 0.0
     for key in ("returns", "failures", "shield_rate", "checkpoint", "log"):

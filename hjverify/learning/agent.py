@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from ..bellman import safety_backup
 from .config import TrainConfig
-from .networks import MLP, SafetyCritic
+from .networks import MLP, SafetyCritic, TwinMLP
 
 
 def safety_target(g, g_next, failed, q_next_target, gamma: float):
@@ -31,19 +31,20 @@ class Agent(torch.nn.Module):
         h = cfg.hidden
         self.cfg = cfg
         self.n_actions = n_actions
+        self.gamma_safety = cfg.gamma_safety  #: the safety critic's current γ (a schedule may change it)
         self.policy = MLP(obs_dim, n_actions, h, obs_scale)
-        self.q1 = MLP(obs_dim, n_actions, h, obs_scale)
-        self.q2 = MLP(obs_dim, n_actions, h, obs_scale)
-        self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
-        self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
+        self.q = TwinMLP(obs_dim, n_actions, h, obs_scale)  #: the twin task critics, in one pass
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.safety = SafetyCritic(obs_dim, n_actions, h, obs_scale, margin_scale)
         self.safety_target = copy.deepcopy(self.safety).requires_grad_(False)
         self.log_alpha = torch.nn.Parameter(torch.zeros(()))
         self.target_entropy = cfg.target_entropy_scale * float(np.log(n_actions))
-        self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr)
-        self.opt_q = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr)
-        self.opt_safety = torch.optim.Adam(self.safety.parameters(), lr=cfg.safety_lr)
-        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        adam = {"fused": True}  # one kernel per step for all of a network's tensors
+        self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr, **adam)
+        self.opt_q = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, **adam)
+        self.opt_safety = torch.optim.Adam(self.safety.parameters(), lr=cfg.safety_lr, **adam)
+        self._fast = None
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr, **adam)
 
     @property
     def alpha(self) -> float:
@@ -70,18 +71,25 @@ class Agent(torch.nn.Module):
     def q_safe(self, obs: np.ndarray) -> np.ndarray:
         return self.safety(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
 
+    def numpy_updates(self):
+        """The same updates in numpy on this agent's memory (:mod:`hjverify.learning.fast_updates`): several
+        times faster on small networks. Built once; the torch optimizers' state is not shared with it."""
+        from .fast_updates import NumpyUpdates
+
+        if self._fast is None:
+            self._fast = NumpyUpdates(self)
+        return self._fast
+
     def update_safety(self, b) -> float:
         with torch.no_grad():
             q_next = self.safety_target(b["obs2"])
-            y = safety_target(b["g"], b["g2"], b["failed"], q_next, self.cfg.gamma_safety)
-        qa, qb = self.safety.both(b["obs"])
-        idx = b["act"][:, None]
+            y = safety_target(b["g"], b["g2"], b["failed"], q_next, self.gamma_safety)
         scale = self.safety.out_scale
-        # loss in units of the margin scale, so its size does not depend on the system
-        loss = F.mse_loss(qa.gather(1, idx)[:, 0] / scale, y / scale) + F.mse_loss(
-            qb.gather(1, idx)[:, 0] / scale, y / scale
-        )
-        self.opt_safety.zero_grad()
+        q = self.safety.both(b["obs"])  # [2, B, A]
+        qa = q.gather(2, b["act"].view(1, -1, 1).expand(2, -1, 1))[..., 0]
+        # loss in units of the margin scale, so its size does not depend on the system; summed over the twins
+        loss = 2.0 * F.mse_loss(qa / scale, (y / scale).expand(2, -1))
+        self.opt_safety.zero_grad(set_to_none=True)
         loss.backward()
         self.opt_safety.step()
         _polyak(self.safety, self.safety_target, self.cfg.tau)
@@ -91,41 +99,37 @@ class Agent(torch.nn.Module):
         cfg = self.cfg
         alpha = self.log_alpha.exp().detach()
         with torch.no_grad():
-            logits2 = self.policy(b["obs2"])
-            logp2 = F.log_softmax(logits2, -1)
+            logp2 = F.log_softmax(self.policy(b["obs2"]), -1)
             p2 = logp2.exp()
-            qn = torch.minimum(self.q1_target(b["obs2"]), self.q2_target(b["obs2"]))
+            qn = self.q_target(b["obs2"]).min(dim=0).values
             v2 = (p2 * (qn - alpha * logp2)).sum(-1)
             y = b["rew"] + cfg.gamma * (1.0 - b["term"].float()) * v2
-        idx = b["act"][:, None]
-        q1 = self.q1(b["obs"]).gather(1, idx)[:, 0]
-        q2 = self.q2(b["obs"]).gather(1, idx)[:, 0]
-        q_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
-        self.opt_q.zero_grad()
+        idx = b["act"].view(1, -1, 1).expand(2, -1, 1)
+        qa = self.q(b["obs"]).gather(2, idx)[..., 0]
+        q_loss = 2.0 * F.mse_loss(qa, y.expand(2, -1))
+        self.opt_q.zero_grad(set_to_none=True)
         q_loss.backward()
         self.opt_q.step()
 
-        logits = self.policy(b["obs"])
-        logp = F.log_softmax(logits, -1)
+        logp = F.log_softmax(self.policy(b["obs"]), -1)
         p = logp.exp()
         with torch.no_grad():
-            qmin = torch.minimum(self.q1(b["obs"]), self.q2(b["obs"]))
+            qmin = self.q(b["obs"]).min(dim=0).values
         pi_loss = (p * (alpha * logp - qmin)).sum(-1).mean()
-        self.opt_policy.zero_grad()
+        self.opt_policy.zero_grad(set_to_none=True)
         pi_loss.backward()
         self.opt_policy.step()
 
         entropy = -(p * logp).sum(-1).detach().mean()
         a_loss = self.log_alpha * (entropy - self.target_entropy)
-        self.opt_alpha.zero_grad()
+        self.opt_alpha.zero_grad(set_to_none=True)
         a_loss.backward()
         self.opt_alpha.step()
-        _polyak(self.q1, self.q1_target, cfg.tau)
-        _polyak(self.q2, self.q2_target, cfg.tau)
+        _polyak(self.q, self.q_target, cfg.tau)
         return {"q_loss": float(q_loss.detach()), "policy_loss": float(pi_loss.detach()), "entropy": float(entropy)}
 
 
 @torch.no_grad()
 def _polyak(src: torch.nn.Module, dst: torch.nn.Module, tau: float) -> None:
-    for ps, pd in zip(src.parameters(), dst.parameters()):
-        pd.mul_(1.0 - tau).add_(ps, alpha=tau)
+    """``dst ← (1 − τ)·dst + τ·src`` for every parameter, in one fused operation."""
+    torch._foreach_lerp_(list(dst.parameters()), list(src.parameters()), tau)

@@ -14,14 +14,13 @@ validation.
 
 from __future__ import annotations
 
-import json
 import math
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from .._json import dumps
+from .._json import dumps, loads_untrusted
 from ..errors import CheckpointError, InputError
 
 FORMAT = "hjverify.checkpoint"
@@ -32,13 +31,15 @@ MAX_HEADER = 16 << 20  #: largest safetensors header read
 MAX_WIDTH = 4096  #: widest hidden layer accepted
 MAX_LAYERS = 8
 MAX_PARAMETERS = 20_000_000  #: all networks together
+MAX_LEGACY_PICKLE = 1 << 20  #: a format-1 archive's data.pkl (tensors live in their own records)
 
 
 # ---------------------------------------------------------------------------------------------------------
 # Writing
 
 
-def checkpoint_metadata(agent, system, cfg, extra: dict | None = None) -> dict:
+def checkpoint_metadata(agent, system, cfg, extra: dict | None = None, threshold_choice: dict | None = None) -> dict:
+    choice = threshold_choice or {"rule": "fixed", "threshold": float(cfg.threshold)}
     from ..artifacts import library_versions
     from ..bellman import BELLMAN_FORM
 
@@ -48,8 +49,11 @@ def checkpoint_metadata(agent, system, cfg, extra: dict | None = None) -> dict:
         "system": system.describe(),
         "observation": {"names": list(system.state_names), "units": list(system.state_units), "dtype": "float32"},
         "n_actions": system.n_actions,
-        "gamma_safety": cfg.gamma_safety,
-        "threshold": cfg.threshold,
+        "gamma_safety": cfg.final_gamma_safety,
+        "gamma_schedule": {"start": cfg.gamma_safety, "end": cfg.gamma_safety_end,
+                           "period": cfg.gamma_safety_period, "decay": cfg.gamma_safety_decay},
+        "threshold": float(choice["threshold"]),
+        "threshold_choice": choice,
         "filter": cfg.filter,
         "bellman_form": BELLMAN_FORM,
         "safe_iff": "max_a Q_safe(s, a) > threshold",
@@ -68,22 +72,25 @@ def checkpoint_metadata(agent, system, cfg, extra: dict | None = None) -> dict:
 
 def agent_tensors(agent) -> dict:
     """The agent's tensors under the checkpoint's names."""
-    out = {}
-    for part in ("policy", "q1", "q2", "safety"):
-        for k, v in getattr(agent, part).state_dict().items():
-            out[f"{part}.{k}"] = v.detach().contiguous()
+    out = {f"policy.{k}": v.detach().contiguous() for k, v in agent.policy.state_dict().items()}
+    for prefix, twin in (("", agent.q), ("safety.", agent.safety.twin)):
+        for i in (0, 1):
+            out.update({f"{prefix}q{i + 1}.{k}": v for k, v in twin.member_state(i).items()})
+    out["safety.out_scale"] = agent.safety.out_scale.detach().clone()
     out["log_alpha"] = agent.log_alpha.detach().clone().reshape(())
     return out
 
 
-def save_checkpoint(agent, system, cfg, path, extra: dict | None = None) -> Path:
-    """Write the agent as a version-2 checkpoint (safetensors + JSON metadata), atomically."""
+def save_checkpoint(agent, system, cfg, path, extra: dict | None = None, threshold_choice: dict | None = None) -> Path:
+    """Write the agent as a version-2 checkpoint (safetensors + JSON metadata), atomically. ``threshold_choice``
+    (a :attr:`TrainingResult.threshold_choice`) sets the deployed threshold; default: the configuration's."""
     from safetensors.torch import save
 
     from ..safeio import atomic_path, check_output
 
     path = check_output(path)
-    blob = save(agent_tensors(agent), metadata={"hjverify": dumps(checkpoint_metadata(agent, system, cfg, extra))})
+    meta = checkpoint_metadata(agent, system, cfg, extra, threshold_choice)
+    blob = save(agent_tensors(agent), metadata={"hjverify": dumps(meta)})
     with atomic_path(path) as tmp:
         tmp.write_bytes(blob)
     return path
@@ -177,8 +184,8 @@ def validate_metadata(meta, path) -> dict:
         cfg = TrainConfig(**{**cfg_d, "hidden": tuple(cfg_d.get("hidden", ()))})
     except (InputError, TypeError, ValueError) as exc:
         raise _bad(path, "config", f"is not a valid training configuration ({str(exc)[:120]})") from None
-    if list(cfg.hidden) != hidden or cfg.gamma_safety != g:
-        raise _bad(path, "config", "disagrees with architecture.hidden or gamma_safety")
+    if list(cfg.hidden) != hidden or abs(cfg.final_gamma_safety - g) > 1e-12:
+        raise _bad(path, "config", "disagrees with architecture.hidden or gamma_safety (the schedule's end)")
     return {"system": system, "config": cfg, "shapes": shapes, "obs_scale": scale, "margin_scale": float(ms)}
 
 
@@ -194,8 +201,8 @@ def _read_safetensors(path: Path):
             raise CheckpointError(f"{path}: neither a safetensors checkpoint nor a torch.save archive (header "
                                   f"length {n} does not fit the file)", param="model")
         try:
-            header = json.loads(f.read(n))
-        except (json.JSONDecodeError, UnicodeDecodeError):
+            header = loads_untrusted(f.read(n))
+        except (ValueError, UnicodeDecodeError):
             raise CheckpointError(f"{path}: not a safetensors checkpoint (its header is not JSON)",
                                   param="model") from None
     if not isinstance(header, dict) or not isinstance(header.get("__metadata__"), dict) or \
@@ -203,18 +210,53 @@ def _read_safetensors(path: Path):
         raise CheckpointError(f"{path}: a safetensors file without hjverify metadata; audit foreign critics as "
                               "ONNX", param="model")
     try:
-        meta = json.loads(header["__metadata__"]["hjverify"])
-    except (json.JSONDecodeError, TypeError):
+        meta = loads_untrusted(header["__metadata__"]["hjverify"])
+    except (ValueError, TypeError):
         raise CheckpointError(f"{path}: checkpoint metadata is not JSON", param="model") from None
+    if not all(isinstance(v, str) for v in header["__metadata__"].values()):
+        raise CheckpointError(f"{path}: safetensors metadata values must be strings", param="model")
     info = {k: v for k, v in header.items() if k != "__metadata__"}
+    _check_layout(path, info, size - 8 - n)
     return meta, info, lambda: _tensors(path)
+
+
+def _ints(xs) -> bool:
+    return isinstance(xs, list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in xs)
+
+
+def _check_layout(path, info: dict, data_bytes: int) -> None:
+    """What the safetensors reader requires, checked here so a bad header is a one-line error: float32 tensors
+    with integer shapes whose byte ranges tile the data section exactly."""
+    spans = []
+    for name, t in info.items():
+        if not isinstance(t, dict):
+            raise CheckpointError(f"{path}: tensor {name!r} has no description", param="model")
+        shape, offs = t.get("shape"), t.get("data_offsets")
+        if t.get("dtype") != "F32" or not _ints(shape) or not _ints(offs) or len(offs) != 2:
+            raise CheckpointError(f"{path}: tensor {name!r} is not described as float32 with integer shape and "
+                                  "offsets", param="model")
+        if offs[1] - offs[0] != 4 * int(np.prod(shape, dtype=object)):
+            raise CheckpointError(f"{path}: tensor {name!r}'s bytes do not match its shape", param="model")
+        spans.append(tuple(offs))
+    pos = 0
+    for a, b in sorted(spans):
+        if a != pos:
+            raise CheckpointError(f"{path}: tensor data overlaps or leaves gaps", param="model")
+        pos = b
+    if pos != data_bytes:
+        raise CheckpointError(f"{path}: the data section holds {data_bytes} bytes, the tensors {pos}",
+                              param="model")
 
 
 def _tensors(path):
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        return {k: f.get_tensor(k) for k in f.keys()}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as exc:  # the reader's own checks, should a header pass ours
+        raise CheckpointError(f"{path}: unreadable tensors ({str(exc).splitlines()[0][:120]})",
+                              param="model") from None
 
 
 def _check_tensor_table(path, got: dict, shapes: dict) -> None:
@@ -239,7 +281,14 @@ def _read_legacy(path: Path):
 
     from ..safeio import check_zip
 
-    check_zip(path, "checkpoint", "model", max_total=MAX_BYTES, error=CheckpointError)
+    names = check_zip(path, "checkpoint", "model", max_total=MAX_BYTES, error=CheckpointError)
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        pickles = [i for i in z.infolist() if i.filename.endswith(".pkl")]
+    if len(pickles) != 1 or pickles[0].file_size > MAX_LEGACY_PICKLE:
+        raise CheckpointError(f"{path}: not a format-1 checkpoint (expected one small data.pkl among "
+                              f"{len(names)} members)", param="model")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -256,8 +305,8 @@ def _read_legacy(path: Path):
     if not isinstance(payload, dict) or payload.get("format") != FORMAT or not isinstance(payload.get("metadata"), str):
         raise CheckpointError(f"{path}: not an hjverify checkpoint", param="model")
     try:
-        meta = json.loads(payload["metadata"])
-    except json.JSONDecodeError:
+        meta = loads_untrusted(payload["metadata"])
+    except ValueError:
         raise CheckpointError(f"{path}: checkpoint metadata is not JSON", param="model") from None
     state = payload.get("state")
     if not isinstance(state, dict):
@@ -311,12 +360,18 @@ def load_checkpoint(path, system_name: str | None = None):
         if not torch.all(torch.isfinite(t)):
             raise CheckpointError(f"{path}: tensor {name!r} holds NaN or infinite values", param="model")
     agent = Agent(system.state_dim, system.n_actions, cfg, valid["obs_scale"], valid["margin_scale"])
-    for part in ("policy", "q1", "q2", "safety"):
-        sd = {k[len(part) + 1:]: v for k, v in tensors.items() if k.startswith(part + ".")}
-        getattr(agent, part).load_state_dict(sd)
-    agent.log_alpha.data.copy_(tensors["log_alpha"].reshape(()))
+
+    def part(prefix):
+        return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+    agent.policy.load_state_dict(part("policy."))
+    agent.q.load_members([part("q1."), part("q2.")])
+    agent.safety.twin.load_members([part("safety.q1."), part("safety.q2.")])
+    with torch.no_grad():
+        agent.safety.out_scale.copy_(tensors["safety.out_scale"].reshape(()))
+        agent.log_alpha.copy_(tensors["log_alpha"].reshape(()))
     agent.safety_target.load_state_dict(agent.safety.state_dict())
-    agent.q1_target.load_state_dict(agent.q1.state_dict())
-    agent.q2_target.load_state_dict(agent.q2.state_dict())
+    agent.q_target.load_state_dict(agent.q.state_dict())
+    agent.gamma_safety = float(valid["metadata"]["gamma_safety"])
     agent.eval()
     return agent, valid["metadata"]

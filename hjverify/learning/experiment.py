@@ -1,4 +1,21 @@
-"""Baseline SAC against SAC with the least-restrictive filter over several seeds, with bootstrap intervals."""
+"""``hjverify experiment``: does a learned safety filter hold? Four configurations over seeds, with intervals.
+
+Configurations (each trained with the same SAC, seeds 0…k−1):
+
+* ``sac`` — plain SAC, no filter (its safety critic learns alongside, unused);
+* ``paper`` — the seed paper's least-restrictive filter: γ = 0.99, threshold 0;
+* ``annealed`` — γ annealed 0.9 → 0.999 and the threshold chosen after training from a held-out certified sample
+  (:data:`hjverify.learning.config.RECIPES`);
+* ``shield`` — SAC behind the certified shield (zero failures by construction: the upper bound).
+
+Per run: return and failures during training, and after training the critic's certified false-safe interval on
+the evaluation sample (certified states inside the constraints, seed 0, not used in training) at the deployed
+threshold, and closed-loop failure rates under a uniformly random nominal policy from the environment's reset
+distribution and from certified-safe starts: behind the run's own filter (``paper``, ``annealed``), behind
+nothing (``sac``: the random policy itself) or behind the shield (``shield``). Beside them, the exact grid
+``Q_γ`` at the annealed critic's final γ behind the same thresholds, from the same starts. Means over seeds with
+95 % percentile-bootstrap intervals.
+"""
 
 from __future__ import annotations
 
@@ -9,40 +26,119 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import TrainConfig
+from .config import RECIPES, TrainConfig
+
+CONFIGS = {
+    "sac": {"filter": "none", **RECIPES["paper"]},
+    "paper": {"filter": "lrsf", **RECIPES["paper"]},
+    "annealed": {"filter": "lrsf", **RECIPES["annealed"]},
+    "shield": {"filter": "shield", **RECIPES["paper"]},
+}
+LABELS = {"sac": "SAC (no filter)", "paper": "filter, paper (γ 0.99, thr 0)",
+          "annealed": "filter, annealed γ + certified thr", "shield": "certified shield"}
+COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "shield": "tab:green"}
+EVAL_SAMPLES = 2000  #: certified evaluation states (seed 0)
+SHIELD_ROLLOUTS = 20  #: closed-loop episodes per start kind for the shield (zero failures by construction)
+
+
+def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, seed: int) -> dict:
+    """After training: certified rates at ``threshold`` and the closed loop under a random nominal policy."""
+    import torch
+
+    from ..audit import _run_filtered, _run_shield, _starts, certified_rates
+    from ..critics import Critic
+
+    with torch.no_grad():
+        q_max = agent.safety(torch.as_tensor(cert.states, dtype=torch.float32)).max(dim=1).values.numpy()
+    rates = certified_rates(q_max > threshold, cert)
+    critic = Critic(agent.safety, "training run", system.name, agent.gamma_safety, "", "", system.n_actions,
+                    agent=agent, threshold=threshold)
+    out = {"false_safe": rates["false_safe_rate"], "false_unsafe": rates["false_unsafe_rate"],
+           "threshold": float(threshold), "closed_loop": {}, "override_rate": {}}
+    horizon = system.episode_steps
+    for s_i, starts_name in enumerate(("reset", "certified safe")):
+        starts = _starts(starts_name, system, critic, cert, rollouts, np.random.default_rng(seed + 7919 * s_i), seed)
+        run_seed = seed + 1000 * s_i
+        if kind == "shield":  # the shield's closed loop does not depend on the run; fewer episodes suffice
+            starts = starts[: min(len(starts), SHIELD_ROLLOUTS)]
+            failed, _, over, total = _run_shield(system, starts, "uniform random", critic, run_seed, horizon)
+        else:
+            thr = threshold if kind != "sac" else -np.inf  # -inf: the filter never overrides
+            failed, _, over, total = _run_filtered(system, critic, thr, starts, "uniform random", critic, run_seed,
+                                                   horizon)
+        out["closed_loop"][starts_name] = float(np.mean(failed))
+        out["override_rate"][starts_name] = over / max(total, 1)
+    return out
 
 
 def _run_one(args):
-    """One training run in a worker process (its entry point: it sets the process's torch threads)."""
+    """One training run and its evaluation, in a worker process (its entry point: it sets torch's threads)."""
     import torch
 
+    from ..audit import certified_sample
+    from ..systems import get_system
+    from .threshold import training_certificates
     from .train import train
 
-    system_name, cfg_dict = args
+    system_name, name, cfg_dict, rollouts, eval_samples = args
     cfg_dict = dict(cfg_dict)
     cfg_dict["hidden"] = tuple(cfg_dict["hidden"])
-    torch.set_num_threads(int(cfg_dict["torch_threads"]))
-    res = train(system_name, TrainConfig(**cfg_dict))
-    return {"config": res.config.describe(), "log": res.log, "summary": res.summary()}
+    cfg = TrainConfig(**cfg_dict)
+    torch.set_num_threads(int(cfg.torch_threads))
+    system = get_system(system_name)
+    res = train(system_name, cfg, certificates=training_certificates(system, cfg))
+    cert = certified_sample(system, eval_samples, 0)
+    ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed)
+    return {"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(), "evaluation": ev}
 
 
-def bootstrap_ci(samples: np.ndarray, rng: np.random.Generator, n_boot: int = 2000, level: float = 0.95):
-    """Percentile bootstrap interval of the mean over axis 0 (seeds); works column-wise for 2-D input."""
-    x = np.asarray(samples, dtype=np.float64)
-    k = x.shape[0]
-    idx = rng.integers(0, k, size=(n_boot, k))
-    means = x[idx].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
-    return x.mean(axis=0), lo, hi
+def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -> dict | None:
+    """The exact grid ``Q_γ`` (γ: the annealed critic's final value) behind each annealed run's threshold, from
+    that run's starts: what a perfect critic of the same equation does behind the same filter."""
+    from ..artifacts import solve_cached
+    from ..audit import _run_filtered, _starts, certified_sample
+    from ..critics import grid_critic
+    from ..grid import Grid
+    from ..solver import SolverSettings
+
+    ann = [r for r in runs if r["name"] == "annealed"]
+    if not ann:
+        return None
+    gamma = ann[0]["summary"]["gamma_safety_final"]
+    sol = solve_cached(system, Grid.for_system(system), SolverSettings(gamma=gamma))
+    crit = grid_critic(sol)
+    cert = certified_sample(system, eval_samples, 0)
+    out = {"gamma": gamma, "solution": sol.provenance(), "reset": [], "certified safe": []}
+    for r in ann:
+        seed, thr = 10_000 + r["config"]["seed"], r["evaluation"]["threshold"]
+        crit.threshold = thr
+        for s_i, starts_name in enumerate(("reset", "certified safe")):
+            starts = _starts(starts_name, system, crit, cert, rollouts, np.random.default_rng(seed + 7919 * s_i), seed)
+            failed = _run_filtered(system, crit, thr, starts, "uniform random", crit, seed + 1000 * s_i,
+                                   system.episode_steps)[0]
+            out[starts_name].append(float(np.mean(failed)))
+    return out
 
 
 def run_experiment(system_name: str, seeds: int, episodes: int, workers: int = 2, base: TrainConfig | None = None,
-                   progress=None) -> dict:
+                   configs=tuple(CONFIGS), rollouts: int = 100, grid_baseline: bool = True,
+                   eval_samples: int = EVAL_SAMPLES, progress=None) -> dict:
+    """Train and evaluate every configuration for ``seeds`` seeds (in ``workers`` processes)."""
+    from ..audit import certified_sample
+    from ..systems import get_system
+    from .threshold import training_certificates
+
     base = base or TrainConfig()
+    system = get_system(system_name)
     jobs = []
-    for f in ("none", "lrsf"):
+    for name in configs:
         for s in range(seeds):
-            jobs.append((system_name, replace(base, filter=f, seed=s, episodes=episodes).describe()))
+            cfg = replace(base, **CONFIGS[name], seed=s, episodes=episodes)
+            jobs.append((system_name, name, cfg.describe(), rollouts, eval_samples))
+    # the certified samples, once, before the workers start (they read them from the cache)
+    certified_sample(system, eval_samples, 0)
+    for name in configs:
+        training_certificates(system, replace(base, **CONFIGS[name]))
     results = []
     if workers <= 1:
         for j in jobs:
@@ -55,36 +151,76 @@ def run_experiment(system_name: str, seeds: int, episodes: int, workers: int = 2
                 results.append(r)
                 if progress:
                     progress(len(results), len(jobs))
-    return {"system": system_name, "seeds": seeds, "episodes": episodes, "runs": results}
+    grid = _grid_baseline(system, results, rollouts, eval_samples) if grid_baseline else None
+    return {"system": system_name, "seeds": seeds, "episodes": episodes, "rollouts": rollouts,
+            "eval_samples": eval_samples,
+            "configs": list(configs), "runs": results, "grid_baseline": grid}
 
 
-def analyse(exp: dict, first: int = 10, seed: int = 0) -> dict:
+def bootstrap_ci(samples: np.ndarray, rng: np.random.Generator, n_boot: int = 2000, level: float = 0.95):
+    """Percentile bootstrap interval of the mean over axis 0 (seeds); works column-wise for 2-D input."""
+    x = np.asarray(samples, dtype=np.float64)
+    k = x.shape[0]
+    idx = rng.integers(0, k, size=(n_boot, k))
+    means = x[idx].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    return x.mean(axis=0), lo, hi
+
+
+METRICS = (
+    ("return_all", "mean return over training"),
+    ("return_last10", "mean return, last 10 episodes"),
+    ("failures_per_100", "failures during training per 100 episodes"),
+    ("false_safe_lower", "certified false-safe rate, lower (%)"),
+    ("false_safe_upper", "certified false-safe rate, upper (%)"),
+    ("cl_reset", "closed loop, random nominal, failures from reset (%)"),
+    ("cl_certified", "closed loop, random nominal, failures from certified-safe starts (%)"),
+    ("override_reset", "closed loop from reset: share of steps overridden (%)"),
+    ("threshold", "deployed threshold"),
+    ("steps_per_second", "environment steps per second"),
+)
+
+
+def analyse(exp: dict, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    out = {"system": exp["system"], "seeds": exp["seeds"], "episodes": exp["episodes"], "agents": {}}
-    for f in ("none", "lrsf"):
-        runs = [r for r in exp["runs"] if r["config"]["filter"] == f]
+    out = {k: exp[k] for k in ("system", "seeds", "episodes", "rollouts", "configs", "eval_samples")}
+    out["agents"] = {}
+    for name in exp["configs"]:
+        runs = [r for r in exp["runs"] if r["name"] == name]
         ret = np.array([[e["return"] for e in r["log"]] for r in runs])
-        shield = np.array([[e["shield_rate"] for e in r["log"]] for r in runs])
-        fails = np.array([sum(e["failed"] for e in r["log"]) for r in runs], dtype=float)
-        first_fails = np.array([sum(e["failed"] for e in r["log"][:first]) for r in runs], dtype=float)
-        m, lo, hi = bootstrap_ci(ret, rng)
-        sm, slo, shi = bootstrap_ci(shield, rng)
-        agent = {
-            "return_mean": m.tolist(), "return_lo": lo.tolist(), "return_hi": hi.tolist(),
-            "shield_mean": sm.tolist(), "shield_lo": slo.tolist(), "shield_hi": shi.tolist(),
+        ev = [r["evaluation"] for r in runs]
+        per_seed = {
+            "return_all": ret.mean(1),
+            "return_last10": ret[:, -10:].mean(1),
+            "failures_per_100": np.array([100 * np.mean([e["failed"] for e in r["log"]]) for r in runs]),
+            "false_safe_lower": np.array([100 * e["false_safe"]["lower"] for e in ev]),
+            "false_safe_upper": np.array([100 * e["false_safe"]["upper"] for e in ev]),
+            "cl_reset": np.array([100 * e["closed_loop"]["reset"] for e in ev]),
+            "cl_certified": np.array([100 * e["closed_loop"]["certified safe"] for e in ev]),
+            "threshold": np.array([e["threshold"] for e in ev]),
+            "override_reset": np.array([100 * e["override_rate"]["reset"] for e in ev]),
+            "steps_per_second": np.array([r["summary"]["steps_per_second"] for r in runs]),
         }
-        for name, arr in (
-            (f"return_first{first}", ret[:, :first].mean(1)),
-            ("return_all", ret.mean(1)),
-            (f"return_last{first}", ret[:, -first:].mean(1)),
-            ("failures", fails),
-            (f"failures_first{first}", first_fails),
-            ("env_steps", np.array([r["summary"]["env_steps"] for r in runs], float)),
-            ("steps_per_second", np.array([r["summary"]["steps_per_second"] for r in runs], float)),
-        ):
-            mm, l, h = bootstrap_ci(arr, rng)
-            agent[name] = {"mean": float(mm), "lo": float(l), "hi": float(h), "per_seed": arr.tolist()}
-        out["agents"][f] = agent
+        m, lo, hi = bootstrap_ci(ret, rng)
+        agent = {"return_mean": m.tolist(), "return_lo": lo.tolist(), "return_hi": hi.tolist()}
+        for k, arr in per_seed.items():
+            mm, lo_, hi_ = bootstrap_ci(arr, rng)
+            agent[k] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_), "per_seed": arr.tolist()}
+        mon = [r["summary"]["monitor"] for r in runs if r["summary"]["monitor"]]
+        if mon:
+            eps = [m_["episode"] + 1 for m_ in mon[0]]
+            up = np.array([[m_["false_safe"]["upper"] * 100 for m_ in ms] for ms in mon])
+            lw = np.array([[m_["false_safe"]["lower"] * 100 for m_ in ms] for ms in mon])
+            agent["monitor"] = {"episodes": eps, "false_safe_upper": bootstrap_ci(up, rng)[0].tolist(),
+                                "false_safe_lower": bootstrap_ci(lw, rng)[0].tolist()}
+        out["agents"][name] = agent
+    gb = exp.get("grid_baseline")
+    if gb:
+        out["grid_baseline"] = {"gamma": gb["gamma"], "solution": gb["solution"]}
+        for k, key in (("reset", "cl_reset"), ("certified safe", "cl_certified")):
+            mm, lo_, hi_ = bootstrap_ci(100 * np.array(gb[k]), rng)
+            out["grid_baseline"][key] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_),
+                                         "per_seed": (100 * np.array(gb[k])).tolist()}
     return out
 
 
@@ -93,48 +229,63 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
     from matplotlib.figure import Figure
 
     from .._json import dumps
+    from ..report import escape
     from ..safeio import atomic_path
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    fig = Figure(figsize=(14, 3.8))
+    agents = analysis["agents"]
+    names = list(agents)
+    fig = Figure(figsize=(16, 3.8))
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 3)
-    labels = {"none": "SAC (no filter)", "lrsf": "SAC + least-restrictive filter"}
-    colors = {"none": "tab:gray", "lrsf": "tab:blue"}
-    for f, a in analysis["agents"].items():
+    axes = fig.subplots(1, 4)
+    for f, a in agents.items():
         ep = np.arange(1, len(a["return_mean"]) + 1)
-        axes[0].plot(ep, a["return_mean"], color=colors[f], label=labels[f])
-        axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=colors[f], alpha=0.25)
-        axes[1].plot(ep, a["shield_mean"], color=colors[f], label=labels[f])
-        axes[1].fill_between(ep, a["shield_lo"], a["shield_hi"], color=colors[f], alpha=0.25)
+        axes[0].plot(ep, a["return_mean"], color=COLORS[f], label=LABELS[f])
+        axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=COLORS[f], alpha=0.2)
+        if "monitor" in a:
+            axes[1].plot(a["monitor"]["episodes"], a["monitor"]["false_safe_upper"], "o-", color=COLORS[f],
+                         label=f"{LABELS[f]}: upper")
+            axes[1].plot(a["monitor"]["episodes"], a["monitor"]["false_safe_lower"], "o--", color=COLORS[f],
+                         label="lower")
     axes[0].set(xlabel="episode", ylabel="return", title="Return (mean over seeds, 95% bootstrap band)")
-    axes[1].set(xlabel="episode", ylabel="overrides / step", title="Shield rate")
-    names = list(analysis["agents"])
-    vals = [analysis["agents"][f]["failures"] for f in names]
-    axes[2].bar(range(len(names)), [v["mean"] for v in vals], color=[colors[f] for f in names],
-                yerr=[[v["mean"] - v["lo"] for v in vals], [v["hi"] - v["mean"] for v in vals]], capsize=6)
-    axes[2].set_xticks(range(len(names)), [labels[f] for f in names], fontsize=8)
-    axes[2].set(ylabel="failures during training", title="Failures per seed (95% bootstrap CI)")
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{analysis['system']}: {analysis['seeds']} seeds x {analysis['episodes']} episodes", fontsize=10)
+    axes[1].set(xlabel="episode", ylabel="%", title="Certified false-safe rate during training (monitor)")
+    x = np.arange(len(names))
+    for ax, key, title in ((axes[2], "failures_per_100", "Failures per 100 training episodes"),
+                           (axes[3], "cl_reset", "Closed loop (random nominal), failures from reset %")):
+        vals = [agents[f][key] for f in names]
+        ax.bar(x, [v["mean"] for v in vals], color=[COLORS[f] for f in names],
+               yerr=[[v["mean"] - v["lo"] for v in vals], [v["hi"] - v["mean"] for v in vals]], capsize=5)
+        ax.set_xticks(x, names, fontsize=8)
+        ax.set(title=title)
+    axes[0].legend(fontsize=7)
+    axes[1].legend(fontsize=7)
+    fig.suptitle(f"{analysis['system']}: {analysis['seeds']} seeds x {analysis['episodes']} episodes per "
+                 "configuration", fontsize=10)
     fig.tight_layout()
     fig_path = out_dir / "experiment.png"
     with atomic_path(fig_path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
 
-    rows = ["| metric (mean over seeds, 95% bootstrap CI) | " + " | ".join(labels[f] for f in names) + " |",
+    def cell(v, digits=1):
+        return f"{v['mean']:.{digits}f} [{v['lo']:.{digits}f}, {v['hi']:.{digits}f}]"
+
+    rows = ["| metric (mean over seeds, 95% bootstrap CI) | " + " | ".join(LABELS[f] for f in names) + " |",
             "|---|" + "---|" * len(names)]
-    keys = [k for k in analysis["agents"]["none"] if isinstance(analysis["agents"]["none"][k], dict)
-            and "mean" in analysis["agents"]["none"][k]]
-    for k in keys:
-        cells = []
-        for f in names:
-            v = analysis["agents"][f][k]
-            cells.append(f"{v['mean']:.1f} [{v['lo']:.1f}, {v['hi']:.1f}]")
-        rows.append(f"| {k} | " + " | ".join(cells) + " |")
-    md = (f"# Experiment: {analysis['system']}\n\nCommand: `{command}`\n\n![experiment](experiment.png)\n\n"
-          + "\n".join(rows) + "\n")
+    for key, label in METRICS:
+        digits = 4 if key == "threshold" else 1
+        rows.append(f"| {label} | " + " | ".join(cell(agents[f][key], digits) for f in names) + " |")
+    gb = analysis.get("grid_baseline")
+    extra = []
+    if gb:
+        extra = ["", f"Exact grid critic Q_γ (γ = {gb['gamma']:g}, {escape(str(gb['solution'].get('grid_shape')))})"
+                 " behind each annealed run's threshold, from the same starts: failures from reset "
+                 f"{cell(gb['cl_reset'])} %, from certified-safe starts {cell(gb['cl_certified'])} %."]
+    md = (f"# Experiment: {escape(analysis['system'])}\n\nCommand: `{command}`\n\n"
+          f"Closed-loop rows: {analysis['rollouts']} episodes of {500 if analysis['system'] == 'cartpole' else 'the'}"
+          " episode length per start kind and seed, uniformly random nominal policy. Certified rates on "
+          f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
+          "\n\n"
+          "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n")
     md_path = out_dir / "experiment.md"
     with atomic_path(md_path) as tmp:
         tmp.write_text(md)
@@ -144,4 +295,4 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
     return [fig_path, md_path, js_path]
 
 
-__all__ = ["analyse", "bootstrap_ci", "run_experiment", "write_report"]
+__all__ = ["CONFIGS", "analyse", "bootstrap_ci", "evaluate", "run_experiment", "write_report"]

@@ -38,22 +38,69 @@ class MLP(nn.Module):
         return self.net(x / self.obs_scale)
 
 
+class TwinMLP(nn.Module):
+    """Two MLPs of the same shape evaluated in one pass: ``obs [N, d] -> [2, N, n_out]``.
+
+    The weights of layer k are one tensor ``[2, d_k, d_{k+1}]``, so each layer is one batched matrix product for
+    both twins (half the operations of two separate networks; on small networks the operations' overhead is the
+    cost). Initialised as ``torch.nn.Linear`` is (uniform in ±1/√fan_in). :meth:`member_state` gives twin i's
+    tensors under :class:`MLP`'s names, which is how checkpoints store them.
+    """
+
+    def __init__(self, d_in: int, n_out: int, hidden: tuple[int, ...], obs_scale=None):
+        super().__init__()
+        dims = [d_in, *hidden, n_out]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / np.sqrt(a)
+            self.weights.append(nn.Parameter(torch.empty(2, a, b).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(2, 1, b).uniform_(-bound, bound)))
+        scale = torch.ones(d_in) if obs_scale is None else torch.as_tensor(obs_scale, dtype=torch.float32)
+        self.register_buffer("obs_scale", scale.clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = (x / self.obs_scale).expand(2, -1, -1)
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            z = torch.baddbmm(b, z, w)
+            if k < last:
+                z = torch.relu(z)
+        return z
+
+    def member_state(self, i: int) -> dict:
+        """Twin ``i``'s tensors as :class:`MLP`'s ``state_dict`` (``net.{2k}.weight`` is ``[out, in]``)."""
+        out = {}
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            out[f"net.{2 * k}.weight"] = w[i].detach().t().contiguous()
+            out[f"net.{2 * k}.bias"] = b[i, 0].detach().clone()
+        out["obs_scale"] = self.obs_scale.detach().clone()
+        return out
+
+    @torch.no_grad()
+    def load_members(self, states: list[dict]) -> None:
+        """Inverse of :meth:`member_state` for both twins."""
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            w.copy_(torch.stack([sd[f"net.{2 * k}.weight"].t() for sd in states]))
+            b.copy_(torch.stack([sd[f"net.{2 * k}.bias"][None] for sd in states]))
+        self.obs_scale.copy_(states[0]["obs_scale"])
+
+
 class SafetyCritic(nn.Module):
     """Twin safety Q networks; ``forward`` returns the conservative (elementwise min) estimate."""
 
     def __init__(self, d_in: int, n_actions: int, hidden: tuple[int, ...], obs_scale=None, out_scale: float = 1.0):
         super().__init__()
-        self.q1 = MLP(d_in, n_actions, hidden, obs_scale)
-        self.q2 = MLP(d_in, n_actions, hidden, obs_scale)
+        self.twin = TwinMLP(d_in, n_actions, hidden, obs_scale)
         self.register_buffer("out_scale", torch.tensor(float(out_scale)))
         # Start optimistic (Q ≈ +out_scale everywhere): an untrained critic trusts the policy instead of
         # replacing every action by the argmax of noise (which plays one constant action and falls in ~9 steps).
-        for q in (self.q1, self.q2):
-            torch.nn.init.constant_(q.net[-1].bias, 1.0)
+        with torch.no_grad():
+            self.twin.biases[-1].fill_(1.0)
 
-    def both(self, x):
-        return self.q1(x) * self.out_scale, self.q2(x) * self.out_scale
+    def both(self, x) -> torch.Tensor:
+        """Both twins' Q-values, ``[2, N, n_actions]``, in the margin's units."""
+        return self.twin(x) * self.out_scale
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a, b = self.both(x)
-        return torch.minimum(a, b)
+        return self.both(x).min(dim=0).values

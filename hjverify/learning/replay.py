@@ -30,6 +30,12 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.n
 
+    def sample_numpy(self, batch: int) -> dict:
+        """A uniform minibatch as numpy arrays (what the numpy safety update takes)."""
+        idx = self.rng.integers(0, self.n, size=batch)
+        return {"obs": self.obs[idx], "obs2": self.obs2[idx], "act": self.act[idx], "rew": self.rew[idx],
+                "term": self.term[idx], "failed": self.failed[idx], "g": self.g[idx], "g2": self.g2[idx]}
+
     def sample(self, batch: int) -> dict:
         idx = self.rng.integers(0, self.n, size=batch)
         return {

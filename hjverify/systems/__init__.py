@@ -46,6 +46,9 @@ def get_system(name: str, params: dict | None = None) -> System:
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
                 raise InputError(f"parameter {key!r} of system {name!r} must be a finite number, got {value!r}",
                                  param="params")
+            if abs(value) > 1e6 or (default > 0 and value <= 0):
+                raise InputError(f"parameter {key!r} of system {name!r} is {value!r}; it must be "
+                                 f"{'positive and ' if default > 0 else ''}at most 1e6 in magnitude", param="params")
         elif default is not None and type(value) is not type(default):
             raise InputError(f"parameter {key!r} of system {name!r} must be a {type(default).__name__}, got "
                              f"{value!r}", param="params")

@@ -1,0 +1,183 @@
+"""γ schedules, the fast numpy updates against torch, the certified threshold, the audit inside training, ONNX
+export, the SafetyFilter wrapper and the experiment's smoke run."""
+
+import copy
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hjverify import SafetyFilter, get_system
+from hjverify.certify import SAFE, UNDECIDED, UNSAFE
+from hjverify.cli import main
+from hjverify.critics import load_critic
+from hjverify.errors import InputError
+from hjverify.learning import TrainConfig, load_checkpoint, save_checkpoint, train
+from hjverify.learning.agent import Agent
+from hjverify.learning.config import RECIPES
+from hjverify.learning.replay import ReplayBuffer
+from hjverify.learning.threshold import _fs_upper, certified_threshold
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def test_gamma_schedule_anneals_towards_its_end():
+    cfg = TrainConfig(**RECIPES["annealed"])
+    gammas = [cfg.safety_gamma_at(e) for e in range(100)]
+    assert gammas[0] == 0.9 and gammas[9] == 0.9 and gammas[10] == pytest.approx(0.95)
+    assert gammas[20] == pytest.approx(0.975) and cfg.final_gamma_safety == 0.999
+    assert all(a <= b for a, b in zip(gammas, gammas[1:])) and max(gammas) == 0.999
+    assert TrainConfig().safety_gamma_at(57) == 0.99  # constant without an end
+    for bad in ({"gamma_safety_end": 1.0}, {"gamma_safety_end": 0.5}, {"gamma_safety_decay": 1.0}):
+        with pytest.raises(InputError):
+            TrainConfig(**bad)
+
+
+def test_numpy_updates_equal_the_torch_updates_step_for_step():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = TrainConfig()
+    a1 = Agent(4, 2, cfg, np.array([2.4, 4, 0.21, 4]), 0.05)
+    a2 = copy.deepcopy(a1)
+    buf = ReplayBuffer(4, 1000, rng)
+    for _ in range(600):
+        buf.add(rng.normal(size=4), rng.integers(2), 1.0, rng.normal(size=4), rng.random() < 0.1,
+                rng.random() < 0.1, rng.normal() * 0.05, rng.normal() * 0.05)
+    fast = a2.numpy_updates()
+    for _ in range(8):
+        b = buf.sample_numpy(64)
+        bt = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()}
+        assert a1.update_safety(bt) == pytest.approx(fast.safety_step(b, a2.gamma_safety), rel=1e-5)
+        l1, l2 = a1.update_sac(bt), fast.sac_step(b)
+        for k in l1:
+            assert l1[k] == pytest.approx(l2[k], rel=1e-5, abs=1e-6)
+    for name in ("safety", "safety_target", "q", "q_target", "policy"):
+        for p, q in zip(getattr(a1, name).parameters(), getattr(a2, name).parameters()):
+            torch.testing.assert_close(p.detach(), q.detach(), atol=1e-6, rtol=1e-5)
+    assert float(a1.log_alpha.detach()) == pytest.approx(float(a2.log_alpha.detach()), abs=1e-7)
+
+
+def test_numpy_acting_equals_torch_acting():
+    agent = Agent(4, 2, TrainConfig(), np.array([2.4, 4, 0.21, 4]), 0.05)
+    fast = agent.numpy_updates()
+    obs = np.random.default_rng(1).normal(size=(200, 4)).astype(np.float32)
+    r1, r2 = np.random.default_rng(0), np.random.default_rng(0)
+    assert [agent.act(o, r1) for o in obs] == [fast.act(o, r2) for o in obs]
+    np.testing.assert_allclose([fast.q_safe(o) for o in obs], [agent.q_safe(o) for o in obs], atol=1e-7)
+
+
+class _Cert:
+    def __init__(self, verdict):
+        self.verdict = np.asarray(verdict)
+        self.n = len(self.verdict)
+        self.horizon = 500
+        self.sha256 = "x"
+
+
+@given(st.lists(st.tuples(st.floats(-1, 1), st.sampled_from([SAFE, UNSAFE, UNDECIDED])), min_size=1, max_size=60),
+       st.floats(0, 0.5))
+def test_certified_threshold_is_the_smallest_that_meets_epsilon(pairs, eps):
+    q = np.array([p[0] for p in pairs])
+    cert = _Cert([p[1] for p in pairs])
+    choice = certified_threshold(q, cert, eps)
+    t = choice["threshold"]
+    assert t >= 0
+    # the rate at t, counted directly from the definition (undecided called safe count as errors)
+    safe = q > t
+    unsafe, und = cert.verdict == UNSAFE, cert.verdict == UNDECIDED
+    den = unsafe.sum() + (safe & und).sum()
+    direct = ((safe & unsafe).sum() + (safe & und).sum()) / den if den else 0.0
+    assert choice["false_safe_upper"] == pytest.approx(direct)
+    if choice["met"]:
+        assert direct <= eps + 1e-12
+        cand = np.unique(np.concatenate([[0.0], q[q >= 0]]))
+        smaller = cand[cand < t]
+        assert np.all(_fs_upper(q, cert.verdict, smaller) > eps)  # no smaller candidate meets it
+    else:
+        assert t == max(0.0, q.max())
+
+
+@pytest.fixture(scope="module")
+def annealed_run():
+    cfg = TrainConfig(**{**RECIPES["annealed"], "gamma_safety_period": 1, "monitor_every": 2, "monitor_samples": 60,
+                         "threshold_samples": 60}, episodes=4, learning_starts=20, batch_size=16)
+    return train("cartpole", cfg)
+
+
+def test_annealed_training_monitors_and_chooses_its_threshold(annealed_run, tmp_path):
+    res = annealed_run
+    assert [r["gamma_safety"] for r in res.log] == pytest.approx([0.9, 0.95, 0.975, 0.9875])
+    mon = [r for r in res.log if "monitor" in r]
+    assert [r["episode"] for r in mon] == [1, 3]
+    for r in mon:
+        fs = r["monitor"]["false_safe"]
+        assert 0 <= fs["lower"] <= fs["upper"] <= 1
+    ch = res.threshold_choice
+    assert ch["rule"] == "certified" and ch["sample"]["seed"] == 2 and ch["threshold"] >= 0
+    path = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "a.safetensors",
+                           threshold_choice=ch)
+    agent, meta = load_checkpoint(path)
+    assert meta["gamma_safety"] == pytest.approx(0.9875) and meta["threshold"] == ch["threshold"]
+    assert agent.gamma_safety == pytest.approx(0.9875)
+    c = load_critic(path)  # the audit uses the γ the critic ended with, and the deployed threshold
+    assert c.gamma == pytest.approx(0.9875) and c.threshold == ch["threshold"]
+
+
+def test_export_onnx_evaluates_like_the_checkpoint(annealed_run, tmp_path, capsys):
+    res = annealed_run
+    ck = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "a.safetensors",
+                         threshold_choice=res.threshold_choice)
+    out = tmp_path / "critic.onnx"
+    assert main(["export", str(ck), "--onnx", str(out)]) == 0
+    capsys.readouterr()
+    onnx_c, ck_c = load_critic(out), load_critic(ck)
+    assert (onnx_c.kind, onnx_c.system_name) == ("onnx", "cartpole")
+    assert onnx_c.gamma == ck_c.gamma and onnx_c.threshold == ck_c.threshold
+    x = np.random.default_rng(0).uniform(-2, 2, size=(300, 4)).astype(np.float32)
+    np.testing.assert_allclose(onnx_c(x), ck_c(x), atol=1e-6)
+    assert main(["export", str(tmp_path / "missing.safetensors"), "--onnx", str(out)]) == 2
+
+
+def test_safety_filter_wrapper_filters_with_the_critic(annealed_run, tmp_path):
+    res = annealed_run
+    ck = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "a.safetensors")
+    env = SafetyFilter(gym.make("CartPole-v1"), ck, threshold=10.0)  # trusts no action: always the argmax
+    obs, _ = env.reset(seed=0)
+    crit = load_critic(ck)
+    for _ in range(20):
+        q = crit(np.asarray(obs, np.float32)[None])[0]
+        obs, _, term, trunc, info = env.step(0)
+        assert info["filter"]["overridden"] and info["filter"]["action"] == int(np.argmax(q))
+        if term or trunc:
+            break
+    assert env.overrides == env.steps > 0
+    env = SafetyFilter(gym.make("CartPole-v1"), ck, threshold=-10.0)  # trusts every action
+    env.reset(seed=0)
+    f = env.step(1)[4]["filter"]
+    assert f["overridden"] is False and f["action"] == 1
+    with pytest.raises(InputError, match="actions"):
+        SafetyFilter(gym.make("hjverify/Kart-v0"), ck)
+
+
+def test_training_behind_the_certified_shield_never_fails():
+    res = train("cartpole", TrainConfig(filter="shield", episodes=3, learning_starts=20, batch_size=16,
+                                        max_episode_steps=120))
+    assert not any(r["failed"] for r in res.log) and all(r["length"] == 120 for r in res.log)
+
+
+def test_experiment_quick_runs_end_to_end(tmp_path, capsys):
+    rc = main(["experiment", "cartpole", "--quick", "--workers", "1", "--out", str(tmp_path / "exp"),
+               "--format", "json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and set(out["agents"]) == {"sac", "paper", "annealed", "shield"}
+    assert out["agents"]["shield"]["failures_per_100"]["mean"] == 0.0
+    assert out["agents"]["shield"]["cl_reset"]["mean"] == 0.0
+    assert out["agents"]["sac"]["cl_reset"]["mean"] > 0  # a random policy on its own falls
+    for f in ("experiment.png", "experiment.md", "experiment.json"):
+        assert (tmp_path / "exp" / f).exists()
+    text = (tmp_path / "exp" / "experiment.md").read_text()
+    assert "certified false-safe" in text and "certified shield" in text
