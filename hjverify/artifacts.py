@@ -476,8 +476,9 @@ def _check_certificate(path, cert) -> None:
             raise bad(f"{name} is not an integer array of length {n}")
     if not np.all(np.isin(cert.verdict, (-1, 0, 1))):
         raise bad("verdicts must be 1, -1 or 0")
-    if np.any((cert.method < 0) | (cert.method >= max(len(cert.methods), 1))):
-        raise bad("names a method it does not list")
+    m = cert.method
+    if np.any((m < -1) | (m >= len(cert.methods))) or np.any((m == -1) != (cert.verdict == 0)):
+        raise bad("names a method it does not list (or a decided state without one)")
     ref = cert.refuted_by
     if np.any((cert.verdict == -1) & ((ref < 0) | (h is not None and ref > (h or 0)))) or np.any(
             (cert.verdict != -1) & (ref != -1)):

@@ -221,7 +221,7 @@ def _onnx_critic(path, digest, system_name, gamma) -> Critic:
             raise CriticError(f"{path}: metadata hjverify.gamma {props['hjverify.gamma']!r} is not a number",
                               param="model") from None
     system = _check_foreign_args(path, system_name, gamma)
-    row_max = _check_onnx_graph(path, model, system.state_dim)
+    row_max, row_flops = _check_onnx_graph(path, model, system.state_dim)
     threshold = 0.0
     if "hjverify.threshold" in props:
         try:
@@ -247,7 +247,7 @@ def _onnx_critic(path, digest, system_name, gamma) -> Critic:
 
     crit = Critic(fn, "onnx", system.name, float(gamma), str(path), digest, system.n_actions, threshold=threshold,
                   metadata={"onnx_metadata": props}, torch_input=False,
-                  batch=max(1, min(65536, MAX_EVAL_ELEMENTS // row_max)))
+                  batch=int(max(1, min(65536, MAX_EVAL_ELEMENTS // row_max, MAX_BATCH_FLOPS // row_flops))))
     return _probe(crit, system.state_dim, system.n_actions)
 
 
@@ -266,13 +266,14 @@ MAX_ROW_FLOPS = 1 << 26  #: arithmetic per input row (64 Mi multiply-adds: an ML
 MAX_ONNX_BYTES = 64 << 20  #: largest ONNX file read (parsing can take several times the file's size)
 MAX_TYPED_ELEMENTS = 1 << 20  #: initializer values stored as protobuf lists instead of raw bytes
 MAX_EVAL_ELEMENTS = 1 << 26  #: the evaluation batch is chosen so no intermediate exceeds this (256 MiB float32)
+MAX_BATCH_FLOPS = 1 << 31  #: and so one batch takes about a second at most (Ctrl-C is honoured between batches)
 
 
-def _check_onnx_graph(path, model, d: int) -> int:
+def _check_onnx_graph(path, model, d: int) -> tuple[int, float]:
     """Only what onnxruntime evaluates as plain data: standard feed-forward operators (:data:`ONNX_OPERATORS`),
     no external data, no functions or subgraphs, no sparse tensors, one float32 ``[N, d]`` input and one output,
-    and every intermediate tensor's size known from shape inference and bounded per input row. Returns the largest
-    intermediate tensor's elements per row."""
+    and every intermediate tensor's size known from shape inference and bounded per input row, and the arithmetic
+    per row bounded. Returns the largest intermediate's elements per row and the operations per row."""
     import onnx
     from onnx import AttributeProto, TensorProto
 
@@ -372,7 +373,7 @@ def _check_onnx_graph(path, model, d: int) -> int:
     if flops > MAX_ROW_FLOPS:
         raise bad(f"evaluating it takes about {flops:,.0f} operations per input row; the limit is "
                   f"{MAX_ROW_FLOPS:,}")
-    return row_max
+    return row_max, max(flops, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------------------

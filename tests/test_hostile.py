@@ -652,7 +652,17 @@ def test_solutions_and_certificates_must_agree_with_their_system(sol, tmp_path, 
     from hjverify.artifacts import load_certificate, read_artifact
 
     meta_c, arr_c = read_artifact(good, "hjverify.certificate", (1,), "certificate")
+    # an undecided state (method -1, no witness, not refuted) is a valid certificate entry
+    und = dict(arr_c)
+    und["verdict"], und["method"], und["refuted_by"] = (und["verdict"].copy(), und["method"].copy(),
+                                                         und["refuted_by"].copy())
+    und["verdict"][0], und["method"][0], und["refuted_by"][0] = 0, -1, -1
+    und["witness_actions"] = und["witness_actions"].copy()
+    und["witness_actions"][0] = -1
+    path, _ = write_artifact(tmp_path / "c_und.npz", meta_c, und)
+    assert load_certificate(path).verdict[0] == 0
     for name, edit in (("verdict7", lambda m, a: a.update(verdict=np.full(3, 7, np.int8))),
+                       ("nomethod", lambda m, a: a.update(method=np.full(3, -1, np.int8))),
                        ("short", lambda m, a: a.update(verdict=a["verdict"][:2])),
                        ("horizon", lambda m, a: m.update(horizon=-3)),
                        ("states", lambda m, a: a.update(states=np.zeros((3, 1))))):

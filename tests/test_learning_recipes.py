@@ -104,7 +104,8 @@ def test_certified_threshold_is_the_smallest_that_meets_epsilon(pairs, eps):
 @pytest.fixture(scope="module")
 def annealed_run():
     cfg = TrainConfig(**{**RECIPES["annealed"], "gamma_safety_period": 1, "monitor_every": 2, "monitor_samples": 60,
-                         "threshold_samples": 60}, episodes=4, learning_starts=20, batch_size=16)
+                         "threshold_samples": 60, "threshold_episodes": 3}, episodes=4, learning_starts=20,
+                      batch_size=16)
     return train("cartpole", cfg)
 
 
@@ -117,7 +118,12 @@ def test_annealed_training_monitors_and_chooses_its_threshold(annealed_run, tmp_
         fs = r["monitor"]["false_safe"]
         assert 0 <= fs["lower"] <= fs["upper"] <= 1
     ch = res.threshold_choice
-    assert ch["rule"] == "certified" and ch["sample"]["seed"] == 2 and ch["threshold"] >= 0
+    assert ch["rule"] == "certified+closed-loop" and ch["certified"]["sample"]["seed"] == 2
+    assert ch["threshold"] >= ch["certified"]["threshold"] >= 0
+    tried = ch["tried"]  # raised step by step until a held-out closed loop survived (or the best one)
+    assert [r["threshold"] for r in tried] == sorted(r["threshold"] for r in tried) and tried[0]["threshold"] > 0
+    assert ch["failures"] == min(r["failures"] for r in tried)
+    assert ch["failures"] > 0 or tried[-1]["failures"] == 0
     path = save_checkpoint(res.agent, get_system("cartpole"), res.config, tmp_path / "a.safetensors",
                            threshold_choice=ch)
     agent, meta = load_checkpoint(path)

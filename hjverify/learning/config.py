@@ -29,10 +29,13 @@ class TrainConfig:
     gamma_safety_decay: float = _option(0.5, "each annealing step multiplies 1 - gamma_safety by this, until "
                                         "gamma_safety_end")
     threshold: float = _option(0.0, "the filter keeps the policy's action while Q_safe(s, a) > threshold")
-    threshold_rule: str = _option("fixed", "fixed (the threshold above), or certified: after training, the "
+    threshold_rule: str = _option("fixed", "fixed (the threshold above); certified: after training, the "
                                   "smallest threshold >= 0 whose certified false-safe rate (upper bound) on a "
-                                  "held-out certified sample is <= threshold_epsilon",
-                                  choices=("fixed", "certified"))
+                                  "held-out certified sample is <= threshold_epsilon; certified+closed-loop: "
+                                  "then raised until the filter with a random nominal policy survives "
+                                  "threshold_episodes held-out episodes from reset",
+                                  choices=("fixed", "certified", "certified+closed-loop"))
+    threshold_episodes: int = _option(30, "held-out reset episodes of the closed-loop threshold check")
     threshold_epsilon: float = _option(0.0, "the certified false-safe rate (upper bound) the certified threshold "
                                        "rule allows on its sample (0: no certified-unsafe or undecided state called "
                                        "safe)")
@@ -65,8 +68,8 @@ class TrainConfig:
 
         if self.filter not in ("lrsf", "none", "shield"):
             bad("filter", "must be 'lrsf', 'none' or 'shield'")
-        if self.threshold_rule not in ("fixed", "certified"):
-            bad("threshold_rule", "must be 'fixed' or 'certified'")
+        if self.threshold_rule not in ("fixed", "certified", "certified+closed-loop"):
+            bad("threshold_rule", "must be 'fixed', 'certified' or 'certified+closed-loop'")
         if self.updates not in ("numpy", "torch"):
             bad("updates", "must be 'numpy' or 'torch'")
         end = self.gamma_safety_end
@@ -84,13 +87,13 @@ class TrainConfig:
             bad("threshold", "must be a finite number")
         for name in ("episodes", "seed", "batch_size", "buffer_size", "learning_starts", "updates_per_step",
                      "safety_updates_per_step", "torch_threads", "gamma_safety_period", "threshold_samples",
-                     "monitor_every", "monitor_samples", "adaptive_threshold"):
+                     "monitor_every", "monitor_samples", "adaptive_threshold", "threshold_episodes"):
             if not isinstance(getattr(self, name), int) or isinstance(getattr(self, name), bool):
                 bad(name, "must be an integer")
         if not 0 <= self.seed <= 2**32 - 1:
             bad("seed", "must be in [0, 2**32 - 1]")
         for name in ("episodes", "batch_size", "buffer_size", "torch_threads", "gamma_safety_period",
-                     "threshold_samples", "monitor_samples"):
+                     "threshold_samples", "monitor_samples", "threshold_episodes"):
             if getattr(self, name) < 1:
                 bad(name, "must be >= 1")
         for name in ("learning_starts", "updates_per_step", "safety_updates_per_step", "monitor_every",
@@ -139,6 +142,6 @@ RECIPES: dict[str, dict] = {
     # γ annealed from 0.9 towards 1 (safety_rl's schedule, shortened to fit 100 episodes) and a threshold
     # chosen after training from a held-out certified sample; the critic is audited every 10 episodes
     "annealed": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
-                 "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified",
+                 "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},
 }

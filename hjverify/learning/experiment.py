@@ -35,8 +35,10 @@ CONFIGS = {
     "shield": {"filter": "shield", **RECIPES["paper"]},
 }
 LABELS = {"sac": "SAC (no filter)", "paper": "filter, paper (γ 0.99, thr 0)",
-          "annealed": "filter, annealed γ + certified thr", "shield": "certified shield"}
-COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "shield": "tab:green"}
+          "annealed": "filter, annealed γ, certified + closed-loop thr",
+          "annealed_certified": "filter, annealed γ, certified thr only", "shield": "certified shield"}
+COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "annealed_certified": "tab:purple",
+          "shield": "tab:green"}
 EVAL_SAMPLES = 2000  #: certified evaluation states (seed 0)
 SHIELD_ROLLOUTS = 20  #: closed-loop episodes per start kind for the shield (zero failures by construction)
 
@@ -285,7 +287,8 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
           " episode length per start kind and seed, uniformly random nominal policy. Certified rates on "
           f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
           "\n\n"
-          "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n")
+          "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
+          + "".join(f"\n{n}\n" for n in analysis.get("notes", [])))  # notes: the caller's own text
     md_path = out_dir / "experiment.md"
     with atomic_path(md_path) as tmp:
         tmp.write_text(md)

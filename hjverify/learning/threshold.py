@@ -59,6 +59,40 @@ def training_certificates(system, cfg) -> dict:
     out = {}
     if cfg.monitor_every:
         out["monitor"] = certified_sample(system, cfg.monitor_samples, MONITOR_SEED)
-    if cfg.threshold_rule == "certified":
+    if cfg.threshold_rule in ("certified", "certified+closed-loop"):
         out["threshold"] = certified_sample(system, cfg.threshold_samples, THRESHOLD_SEED)
     return out
+
+
+ROLLOUT_SEED = 50_000  #: reset seeds of the closed-loop check (the experiment's evaluation uses 10,000 + seed)
+
+
+def closed_loop_threshold(agent, system, start: float, q_max: np.ndarray, episodes: int, seed: int) -> dict:
+    """Raise the threshold from ``start`` (the certified rule's) until the filter, with a uniformly random
+    nominal policy, survives ``episodes`` held-out episodes from the environment's reset distribution without a
+    failure; candidates ``start·{1, 1.25, 1.5, 2, 3, 4, 6, 8}`` and finally above every value of ``q_max`` (the
+    filter then always plays the critic's safest action). Returns the choice and every candidate's count. Zero
+    failures in N episodes bounds the failure rate by ``ln(1/β)/N`` with confidence ``1 − β``."""
+    import math
+
+    from ..audit import _run_filtered, _starts
+    from ..critics import Critic
+
+    critic = Critic(agent.safety, "training run", system.name, agent.gamma_safety, "", "", system.n_actions,
+                    agent=agent)
+    base = max(float(start), 1e-4)
+    top = float(np.max(q_max)) * (1 + 1e-6) + 1e-9
+    cands = sorted({min(base * f, top) for f in (1, 1.25, 1.5, 2, 3, 4, 6, 8)} | {top})
+    s0 = ROLLOUT_SEED + 1000 * int(seed)
+    starts = _starts("reset", system, critic, None, episodes, np.random.default_rng(s0), s0)
+    tried = []
+    for t in cands:
+        failed = _run_filtered(system, critic, t, starts, "uniform random", critic, s0, system.episode_steps)[0]
+        tried.append({"threshold": t, "failures": int(np.sum(failed))})
+        if not np.any(failed):
+            break
+    best = min(tried, key=lambda r: (r["failures"], r["threshold"]))
+    return {"rule": "certified+closed-loop", "threshold": best["threshold"], "start": float(start),
+            "episodes": int(episodes), "failures": best["failures"], "tried": tried,
+            "failure_bound_beta_1e-3": math.log(1e3) / episodes if best["failures"] == 0 else None,
+            "reset_seeds": [s0, s0 + episodes - 1]}

@@ -16,7 +16,7 @@ from .config import TrainConfig
 from .filter import least_restrictive
 from .networks import margin_scale, obs_scale
 from .replay import ReplayBuffer
-from .threshold import certified_threshold, monitor_record, training_certificates
+from .threshold import certified_threshold, closed_loop_threshold, monitor_record, training_certificates
 
 
 @dataclass
@@ -151,7 +151,7 @@ def _train(system_name, cfg, progress, certificates) -> TrainingResult:
         if "monitor" in certs and ((ep + 1) % cfg.monitor_every == 0 or ep == cfg.episodes - 1):
             q_mon = _q_max(agent, certs["monitor"].states)
             rec["monitor"] = monitor_record(q_mon, certs["monitor"], threshold)
-            if cfg.adaptive_threshold and cfg.threshold_rule == "certified":
+            if cfg.adaptive_threshold and cfg.threshold_rule != "fixed":
                 threshold = certified_threshold(q_mon, certs["monitor"], cfg.threshold_epsilon)["threshold"]
         res.log.append(rec)
         if progress is not None:
@@ -159,8 +159,12 @@ def _train(system_name, cfg, progress, certificates) -> TrainingResult:
     res.seconds = time.perf_counter() - t0
     res.env_steps = steps
     if "threshold" in certs:
-        res.threshold_choice = certified_threshold(_q_max(agent, certs["threshold"].states), certs["threshold"],
-                                                   cfg.threshold_epsilon)
+        q_thr = _q_max(agent, certs["threshold"].states)
+        res.threshold_choice = certified_threshold(q_thr, certs["threshold"], cfg.threshold_epsilon)
+        if cfg.threshold_rule == "certified+closed-loop":
+            res.threshold_choice = {**closed_loop_threshold(agent, system, res.threshold_choice["threshold"], q_thr,
+                                                            cfg.threshold_episodes, cfg.seed),
+                                    "certified": res.threshold_choice}
     else:
         res.threshold_choice = {"rule": "fixed", "threshold": float(cfg.threshold)}
     env.close()
