@@ -561,7 +561,7 @@ def test_signals_stop_a_solve_and_keep_the_previous_output(tmp_path, sig, code):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Second round: inputs an independent review found
+# Second round: more hostile inputs (sizes that escape the checks, layouts, encodings, consistency)
 
 
 def _legacy_big_pickle(path, n):
