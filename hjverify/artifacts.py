@@ -329,17 +329,24 @@ def solve_cached(system, grid, settings, *, root: str | os.PathLike | None = Non
     from .solver import solve
 
     path = default_solution_path(system.name, settings.gamma, grid.shape, root, settings.horizon)
+    return load_or_compute(path, load_solution, lambda sol: _matches(sol, system, grid, settings),
+                           lambda: solve(system, grid, settings), save_solution, on_solve)
+
+
+def load_or_compute(path: Path, load, accept, compute, save, on_compute=None):
+    """The artifact at ``path`` if it loads and ``accept(artifact)``, else ``compute()``, saved to ``path`` when
+    the folder is writable (``on_compute(path)`` is called first). A damaged cache file is recomputed."""
     if path.exists():
         with contextlib.suppress(ArtifactError):
-            sol = load_solution(path)
-            if _matches(sol, system, grid, settings):
-                return sol
-    if on_solve is not None:
-        on_solve(path)
-    sol = solve(system, grid, settings)
+            found = load(path)
+            if accept(found):
+                return found
+    if on_compute is not None:
+        on_compute(path)
+    result = compute()
     with contextlib.suppress(OSError, InputError):
-        save_solution(sol, path)
-    return sol
+        save(result, path)
+    return result
 
 
 def _matches(sol, system, grid, settings) -> bool:

@@ -232,27 +232,20 @@ def audit_states(system, n: int, seed: int = 0) -> np.ndarray:
 
 def certified_sample(system, n: int, seed: int = 0, horizon="default", *, on_certify=None):
     """The certificate of :func:`audit_states`, from the cache folder when it is there, else certified and cached."""
-    import contextlib
-
-    from .artifacts import grids_folder, load_certificate, save_certificate
+    from .artifacts import grids_folder, load_certificate, load_or_compute, save_certificate
     from .certify import certify
     from .certify.core import resolve_horizon
-    from .errors import ArtifactError
 
     h = resolve_horizon(system, horizon)
     states = audit_states(system, n, seed)
     path = grids_folder() / f"{system.name}_audit_h{'inf' if h is None else h}_n{n}_seed{seed}.npz"
-    if path.exists():
-        with contextlib.suppress(ArtifactError):
-            cert = load_certificate(path)
-            if cert.system.describe() == system.describe() and cert.horizon == h and np.array_equal(cert.states, states):
-                return cert
-    if on_certify is not None:
-        on_certify(path)
-    cert = certify(system, states, h)
-    with contextlib.suppress(OSError, InputError):
-        save_certificate(cert, path)
-    return cert
+
+    def accept(cert):
+        return cert.system.describe() == system.describe() and cert.horizon == h and np.array_equal(cert.states,
+                                                                                                   states)
+
+    return load_or_compute(path, load_certificate, accept, lambda: certify(system, states, h), save_certificate,
+                           on_certify)
 
 
 def _rate_interval(a: int, b: int, u_same: int, u_other: int) -> dict:

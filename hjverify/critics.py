@@ -401,6 +401,12 @@ def _trusted_torch_critic(path, digest, kind, system_name, gamma) -> Critic:
     return _probe(crit, system.state_dim, system.n_actions)
 
 
+def agent_critic(agent, system, threshold: float = 0.0) -> Critic:
+    """An agent being trained (or just trained) as a critic: its safety network at its current γ."""
+    return Critic(agent.safety, "training run", system.name, agent.gamma_safety, "", "", system.n_actions,
+                  agent=agent, threshold=threshold)
+
+
 def grid_critic(solution, path: str = "<grid solution>") -> Critic:
     """A grid solution as a critic (Q from the solution, interpolated between nodes): the audit's baseline."""
     from .interpolation import interpolate

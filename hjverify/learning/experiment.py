@@ -45,16 +45,11 @@ SHIELD_ROLLOUTS = 20  #: closed-loop episodes per start kind for the shield (zer
 
 def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, seed: int) -> dict:
     """After training: certified rates at ``threshold`` and the closed loop under a random nominal policy."""
-    import torch
-
     from ..audit import _run_filtered, _run_shield, _starts, certified_rates
-    from ..critics import Critic
+    from ..critics import agent_critic
 
-    with torch.no_grad():
-        q_max = agent.safety(torch.as_tensor(cert.states, dtype=torch.float32)).max(dim=1).values.numpy()
-    rates = certified_rates(q_max > threshold, cert)
-    critic = Critic(agent.safety, "training run", system.name, agent.gamma_safety, "", "", system.n_actions,
-                    agent=agent, threshold=threshold)
+    critic = agent_critic(agent, system, threshold)
+    rates = certified_rates(critic(cert.states).max(axis=1) > threshold, cert)
     out = {"false_safe": rates["false_safe_rate"], "false_unsafe": rates["false_unsafe_rate"],
            "threshold": float(threshold), "closed_loop": {}, "override_rate": {}}
     horizon = system.episode_steps

@@ -76,10 +76,9 @@ def closed_loop_threshold(agent, system, start: float, q_max: np.ndarray, episod
     import math
 
     from ..audit import _run_filtered, _starts
-    from ..critics import Critic
+    from ..critics import agent_critic
 
-    critic = Critic(agent.safety, "training run", system.name, agent.gamma_safety, "", "", system.n_actions,
-                    agent=agent)
+    critic = agent_critic(agent, system)
     base = max(float(start), 1e-4)
     top = float(np.max(q_max)) * (1 + 1e-6) + 1e-9
     cands = sorted({min(base * f, top) for f in (1, 1.25, 1.5, 2, 3, 4, 6, 8)} | {top})
