@@ -1,48 +1,122 @@
-"""``hjverify bench``: sweep speed of the fast kernels against the straightforward gather, in the same run."""
+"""``hjverify bench``: sweep speed of every kernel family against the straightforward gather, in the same run.
+
+Per grid, side by side: the compiled CPU kernel (``cpu-separable`` / ``cpu-gather``), the JAX kernel
+(``separable`` / ``fused``) and the straightforward JAX gather, with updates per second and the **memory floor**:
+the time one sweep would take if it only streamed the value array in and out at the bandwidth measured in the
+same run (a parallel copy of a 512 MiB buffer). On a machine where JAX sees a GPU the JAX rows run there, so the
+same command gives the GPU table.
+"""
 
 from __future__ import annotations
 
 import platform
 import time
 
+#: kernel families per row: the compiled CPU twin, the JAX fast kernel, the reference gather
+FAMILIES = ("cpu", "jax", "gather")
 
-def time_sweeps(op, repeats: int = 3, sweeps: int = 5) -> float:
+
+def time_sweeps(op, repeats: int = 5, sweeps: int = 5) -> float:
     """Best-of-``repeats`` mean seconds per sweep over ``sweeps`` consecutive sweeps (after a warm-up)."""
     step = op.make_step()
     v = op.initial()
-    v = step(v)[0]
-    v.block_until_ready()
+    v = _ready(step(v)[0])
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(sweeps):
             v = step(v)[0]
-        v.block_until_ready()
+        _ready(v)
         best = min(best, (time.perf_counter() - t0) / sweeps)
     return best
 
 
-def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_tol: bool = True) -> dict:
-    """Time the system's preferred kernel and the reference gather on ``grid``, in the same run."""
+def _ready(v):
+    if hasattr(v, "block_until_ready"):
+        v.block_until_ready()
+    return v
+
+
+def memory_bandwidth(nbytes: int = 512 * 2**20, repeats: int = 5) -> float:
+    """Bytes per second a parallel copy moves (read + write), best of ``repeats``: the bandwidth a sweep that
+    streams its values in and out at best achieves on this machine."""
+    import numpy as np
+
+    from .cpu_kernels import parallel_copy
+
+    src = np.ones(nbytes // 8)
+    dst = np.empty_like(src)
+    parallel_copy(src, dst)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        parallel_copy(src, dst)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * nbytes / best
+
+
+def device_bandwidth(nbytes: int = 512 * 2**20, repeats: int = 5) -> float | None:
+    """Bytes per second JAX's default device moves in a streaming ``x + 1`` (read + write), or None when that
+    device is the CPU (the host figure above applies)."""
+    import jax
+    import jax.numpy as jnp
+
+    if jax.devices()[0].platform == "cpu":
+        return None
+    x = jnp.ones(nbytes // 4, jnp.float32)
+    f = jax.jit(lambda a: a + 1.0)
+    f(x).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f(x).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * nbytes / best
+
+
+def kernels_of(system) -> dict[str, str]:
+    """Family -> kernel name for ``system`` (a family the system has no kernel for is left out)."""
+    from .kernels import CPU_TWINS
+
+    jax_kernel = system.preferred_kernel
+    return {"cpu": CPU_TWINS.get(jax_kernel, "cpu-gather"), "jax": jax_kernel, "gather": "gather"}
+
+
+def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_tol: bool = True,
+               bandwidth: float | None = None, device_bw: float | None = None) -> dict:
+    """Time the three kernel families on ``grid``, in the same run; solve to ``tol`` with the compiled and the
+    JAX kernel (and the compiled one in Gauss–Seidel order). ``x floor`` compares each kernel with the memory
+    floor of the processor it runs on (the host for ``cpu``, JAX's device for the others)."""
     from .kernels import get_kernel, make_operator
     from .solver import solve
 
-    fast = system.preferred_kernel
+    bandwidth = bandwidth or memory_bandwidth()
+    kinds = kernels_of(system)
+    floor = 2 * 4 * grid.size / bandwidth  # float32 values in and out once
+    dev_floor = floor if device_bw is None else 2 * 4 * grid.size / device_bw
     row = {"system": system.name, "grid": list(grid.shape), "nodes": grid.size, "actions": system.n_actions,
-           "fast_kernel": fast}
-    for kind in dict.fromkeys([fast, "gather"]):
+           "kernels": kinds, "floor_ms": 1e3 * floor, "device_floor_ms": 1e3 * dev_floor,
+           "bandwidth_gb_s": bandwidth / 1e9}
+    for fam, kind in kinds.items():
         op = make_operator(system, grid, gamma, "float32", kind)
         t = time_sweeps(op)
-        row[f"{kind}_ms_per_sweep"] = 1e3 * t
-        row[f"{kind}_updates_per_s"] = grid.size * system.n_actions / t
-        row[f"{kind}_bytes_per_node"] = get_kernel(kind).estimate_bytes(system, grid, "float32", transient=False) / grid.size
+        row[f"{fam}_ms_per_sweep"] = 1e3 * t
+        row[f"{fam}_updates_per_s"] = grid.size * system.n_actions / t
+        row[f"{fam}_bytes_per_node"] = get_kernel(kind).estimate_bytes(system, grid, "float32",
+                                                                         transient=False) / grid.size
+        row[f"{fam}_x_floor"] = t / (floor if fam == "cpu" else dev_floor)
         del op
-    row["speedup"] = row["gather_ms_per_sweep"] / row[f"{fast}_ms_per_sweep"]
+    for fam in ("cpu", "jax"):
+        row[f"{fam}_speedup"] = row["gather_ms_per_sweep"] / row[f"{fam}_ms_per_sweep"]
+    row["speedup"] = row["cpu_speedup"]
     if solve_to_tol:
-        for kind in dict.fromkeys([fast, "gather"]):
-            sol = solve(system, grid, gamma=gamma, tol=tol, kernel=kind)
-            row[f"{kind}_sweeps_to_tol"] = sol.iterations
-            row[f"{kind}_seconds_to_tol"] = sol.seconds
+        for fam in ("cpu", "jax"):
+            sol = solve(system, grid, gamma=gamma, tol=tol, kernel=kinds[fam])
+            row[f"{fam}_sweeps_to_tol"] = sol.iterations
+            row[f"{fam}_seconds_to_tol"] = sol.seconds
+        sol = solve(system, grid, gamma=gamma, tol=tol, kernel=kinds["cpu"], ordering="gauss-seidel")
+        row["cpu_gs_sweeps_to_tol"] = sol.iterations
+        row["cpu_gs_seconds_to_tol"] = sol.seconds
     return row
 
 
@@ -50,11 +124,13 @@ def machine() -> dict:
     import os
 
     import jax
+    import numba
 
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
+        "numba_threads": numba.get_num_threads(),
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
     }
@@ -68,34 +144,44 @@ def bench_systems() -> list[str]:
 
 
 def run_bench(systems=None, quick: bool = False, progress=None) -> dict:
-    """One row per (system, grid of ``System.bench_grids``); ``quick``: the first grid of each only."""
+    """One row per (system, grid of ``System.bench_grids``); ``quick``: the first grid of each, timing only."""
     from .grid import Grid
     from .systems import get_system
 
+    bandwidth, device_bw = memory_bandwidth(), device_bandwidth()
     rows = []
     for name in systems or bench_systems():
         system = get_system(name)
         shapes = system.bench_grids[:1] if quick else system.bench_grids
         for shape in shapes:
             grid = Grid.for_system(system, shape)
-            rows.append(bench_case(system, grid, solve_to_tol=not quick))
+            rows.append(bench_case(system, grid, solve_to_tol=not quick, bandwidth=bandwidth, device_bw=device_bw))
             if progress:
                 progress(rows[-1])
-    return {"machine": machine(), "gamma": 0.99, "tol": 1e-4, "dtype": "float32", "rows": rows}
+    return {"machine": machine(), "gamma": 0.99, "tol": 1e-4, "dtype": "float32",
+            "bandwidth_gb_s": bandwidth / 1e9, "device_bandwidth_gb_s": device_bw and device_bw / 1e9,
+            "rows": rows}
 
 
 def format_table(res: dict) -> str:
     lines = [
-        "| system | grid | kernel | ms/sweep | gather ms/sweep | speed-up | updates/s | B/node | sweeps to 1e-4 | s to 1e-4 (gather) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| system | grid | kernels (cpu / jax / gather) | cpu ms | jax ms | gather ms | cpu speed-up | jax speed-up "
+        "| floor ms | cpu × floor | jax × floor | cpu updates/s | B/node (cpu, jax) | sweeps to 1e-4 (cpu, GS) "
+        "| s to 1e-4 (cpu, GS, jax) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    nan = float("nan")
     for r in res["rows"]:
-        k = r["fast_kernel"]
+        k = r["kernels"]
         lines.append(
-            f"| {r['system']} | {'x'.join(map(str, r['grid']))} | {k} | {r[f'{k}_ms_per_sweep']:.2f} | "
-            f"{r['gather_ms_per_sweep']:.2f} | {r['speedup']:.2f}x | {r[f'{k}_updates_per_s']:.3g} | "
-            f"{r[f'{k}_bytes_per_node']:.0f} | {r.get(f'{k}_sweeps_to_tol', '-')} | "
-            f"{r.get(f'{k}_seconds_to_tol', float('nan')):.1f} ({r.get('gather_seconds_to_tol', float('nan')):.1f}) |"
+            f"| {r['system']} | {'x'.join(map(str, r['grid']))} | {k['cpu']} / {k['jax']} / {k['gather']} | "
+            f"{r['cpu_ms_per_sweep']:.2f} | {r['jax_ms_per_sweep']:.2f} | {r['gather_ms_per_sweep']:.2f} | "
+            f"{r['cpu_speedup']:.1f}x | {r['jax_speedup']:.1f}x | {r['floor_ms']:.2f} | {r['cpu_x_floor']:.1f} | "
+            f"{r['jax_x_floor']:.1f} | {r['cpu_updates_per_s']:.3g} | "
+            f"{r['cpu_bytes_per_node']:.0f}, {r['jax_bytes_per_node']:.0f} | "
+            f"{r.get('cpu_sweeps_to_tol', '-')}, {r.get('cpu_gs_sweeps_to_tol', '-')} | "
+            f"{r.get('cpu_seconds_to_tol', nan):.2f}, {r.get('cpu_gs_seconds_to_tol', nan):.2f}, "
+            f"{r.get('jax_seconds_to_tol', nan):.2f} |"
         )
     return "\n".join(lines)
 
@@ -116,6 +202,31 @@ def bench_certify(name: str, n: int, horizon="default", seed: int = 0) -> dict:
     return {"system": name, "horizon": s["horizon"], "n": s["n"], "safe": s["safe"], "unsafe": s["unsafe"],
             "undecided": s["undecided"], "undecided_fraction": s["undecided_fraction"], "seconds": s["seconds"],
             "states_per_second": s["states_per_second"], "rejected_witnesses": cert.info["rejected_witnesses"]}
+
+
+def bench_cells(name: str, shape=None) -> dict:
+    """Build the inner and outer cell kernels of ``name`` from scratch (images, then both iterations to their
+    fixed points) on ``shape`` cells (default ``System.kernel_cells``, for CartPole one cell between the default
+    grid's nodes); nothing is read from or written to the cache."""
+    from .grid import Grid
+    from .systems import get_system
+    from .viability import Cells, cell_images, cell_kernel
+
+    system = get_system(name)
+    if shape is None:
+        shape = system.kernel_cells or tuple(n - 1 for n in Grid.for_system(system).shape)
+    cells = Cells.for_system(system, tuple(shape))
+    cell_kernel(system, Cells.for_system(system, tuple(2 for _ in shape)))  # compile the compiled loops
+    t0 = time.perf_counter()
+    images = cell_images(system, cells)
+    t1 = time.perf_counter()
+    kern = cell_kernel(system, cells, images=images)
+    t2 = time.perf_counter()
+    s = kern.summary()
+    return {"system": name, "cells": list(cells.shape), "n_cells": cells.size, "actions": system.n_actions,
+            "image_seconds": t1 - t0, "kernel_seconds": t2 - t1, "seconds": t2 - t0,
+            "inner_iterations": s["inner_iterations"], "outer_iterations": s["outer_iterations"],
+            "invariant_fraction": s["invariant_fraction"], "outer_removed_fraction": s["outer_removed_fraction"]}
 
 
 def bench_shield(name: str, episodes: int, seed: int = 0) -> dict:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from ._json import dumps
 from .errors import HjverifyError
+from .progress import Bar
 
 
 class UsageError(HjverifyError):
@@ -24,7 +25,9 @@ class UsageError(HjverifyError):
 
 
 def _progress_enabled() -> bool:
-    return sys.stderr.isatty()
+    from .progress import enabled
+
+    return enabled()
 
 
 def parse_grid(text: str | None):
@@ -127,8 +130,9 @@ TRAIN_FIELDS = ("episodes", "seed", "filter", "gamma", "gamma_safety", "threshol
 def cmd_solve(args) -> int:
     from .artifacts import default_solution_path, save_solution
     from .grid import Grid
+    from .progress import SolveProgress
     from .safeio import check_output
-    from .solver import SolverSettings, print_progress, solve
+    from .solver import SolverSettings, solve
     from .systems import get_system
 
     system = get_system(args.system)
@@ -136,10 +140,11 @@ def cmd_solve(args) -> int:
     settings = SolverSettings(**field_values(args, SolverSettings))
     out = check_output(args.out or default_solution_path(system.name, settings.gamma, grid.shape,
                                                             horizon=settings.horizon))
-    progress = print_progress if _progress_enabled() else None
-    sol = solve(system, grid, settings, progress=progress)
-    if progress:
-        print(file=sys.stderr)
+    progress = SolveProgress(settings)
+    try:
+        sol = solve(system, grid, settings, progress=progress if progress.bar.show else None)
+    finally:
+        progress.close()
     save_solution(sol, out)
     summary = {**sol.summary(), "output": str(out)}
     if args.format == "json":
@@ -185,10 +190,6 @@ def cmd_plot(args) -> int:
     return 0
 
 
-def _bar(done: int, total: int, extra: str = "") -> None:
-    w = 30
-    k = int(w * done / max(total, 1))
-    print(f"\r[{'#' * k}{'.' * (w - k)}] {done}/{total} {extra}", end="", file=sys.stderr, flush=True)
 
 
 def _check_trainable(name: str) -> None:
@@ -214,15 +215,15 @@ def cmd_train(args) -> int:
     out = check_output(args.out or f"reports/train/{args.system}_{label}_seed{cfg.seed}.safetensors")
     check_output(out.with_suffix(".jsonl"))
     torch.set_num_threads(cfg.torch_threads)
-    show = _progress_enabled()
+    with Bar("train", total=cfg.episodes, unit="episode") as bar:
+        failures = [0]
 
-    def progress(rec):
-        if show:
-            _bar(rec["episode"] + 1, cfg.episodes, f"return {rec['return']:.0f} shield {rec['shield_rate']:.2f}")
+        def progress(rec):
+            failures[0] += bool(rec["failed"])
+            bar.set(rec["episode"] + 1, **{"return": f"{rec['return']:.0f}", "failures": failures[0],
+                                           "shield": f"{rec['shield_rate']:.2f}"})
 
-    res = train(args.system, cfg, progress=progress)
-    if show:
-        print(file=sys.stderr)
+        res = train(args.system, cfg, progress=progress if bar.show else None)
     summary = res.summary()
     save_checkpoint(res.agent, get_system(args.system), cfg, out, threshold_choice=res.threshold_choice,
                     extra={"recipe": args.recipe,
@@ -280,12 +281,10 @@ def cmd_experiment(args) -> int:
         raise UsageError("--episodes and --rollouts must be >= 1")
     out_dir = Path(args.out or f"reports/experiment_{args.system}")
     check_output(out_dir / "experiment.md", param="out")
-    show = _progress_enabled()
-    exp = run_experiment(args.system, args.seeds, args.episodes, workers=args.workers, base=base, configs=configs,
-                         rollouts=args.rollouts, grid_baseline=grid, eval_samples=eval_samples,
-                         progress=(lambda d, t: _bar(d, t, "runs")) if show else None)
-    if show:
-        print(file=sys.stderr)
+    with Bar("experiment", total=len(configs) * args.seeds, unit="run") as bar:
+        exp = run_experiment(args.system, args.seeds, args.episodes, workers=args.workers, base=base,
+                             configs=configs, rollouts=args.rollouts, grid_baseline=grid, eval_samples=eval_samples,
+                             progress=(lambda d, t: bar.set(d, total=t)) if bar.show else None)
     analysis = analyse(exp)
     command = args.command_line
     paths = write_report(analysis, out_dir, command)
@@ -395,15 +394,11 @@ def cmd_certify(args) -> int:
     from .safeio import check_output
 
     out = check_output(out)
-    show = _progress_enabled()
+    with Bar("certify", total=len(states), unit="state") as bar:
+        def progress(stage, n_open):
+            bar.set(len(states) - n_open, stage=stage, undecided=n_open)
 
-    def progress(stage, n_open):
-        if show:
-            print(f"\r{stage}: {n_open} states undecided" + " " * 10, end="", file=sys.stderr, flush=True)
-
-    cert = certify(system, states, horizon, settings, progress=progress)
-    if show:
-        print(file=sys.stderr)
+        cert = certify(system, states, horizon, settings, progress=progress if bar.show else None)
     save_certificate(cert, out)
     summary = {**cert.summary(), "output": str(out)}
     if args.format == "json":
@@ -457,7 +452,7 @@ def cmd_bench(args) -> int:
         if show:
             print(f"{row['system']} {row['grid']}: {row['speedup']:.2f}x", file=sys.stderr)
 
-    if args.certify or args.shield:
+    if args.certify or args.shield or args.cells:
         return _bench_certified(args)
     if args.train:
         return _bench_training(args)
@@ -466,7 +461,10 @@ def cmd_bench(args) -> int:
         print(dumps(res))
     else:
         m = res["machine"]
-        print(f"machine: {m['cpus']} CPUs, {m['processor']}, {m['platform']}, jax {m['jax']} on {m['device']}")
+        dev = res.get("device_bandwidth_gb_s")
+        print(f"machine: {m['cpus']} CPUs ({m['numba_threads']} threads for the compiled kernels), {m['processor']}, "
+              f"{m['platform']}, jax {m['jax']} on {m['device']}; memory floor at {res['bandwidth_gb_s']:.1f} GB/s "
+              "(host)" + (f", {dev:.0f} GB/s (device)" if dev else ""))
         print(format_table(res))
     return 0
 
@@ -493,11 +491,13 @@ def _bench_training(args) -> int:
 
 
 def _bench_certified(args) -> int:
-    from .bench import bench_certify, bench_shield, machine
+    from .bench import bench_cells, bench_certify, bench_shield, machine
     from .systems import get_system, trainable
 
     names = args.systems or ["cartpole", "kart", "double-integrator"]
-    out = {"machine": machine(), "certify": [], "shield": []}
+    out = {"machine": machine(), "certify": [], "shield": [], "cells": []}
+    for name in names if args.cells else []:
+        out["cells"].append(bench_cells(name))
     for name in names if args.certify else []:
         for horizon in ("default", None) if get_system(name).episode_steps else (None,):
             out["certify"].append(bench_certify(name, args.certify, horizon))
@@ -513,6 +513,13 @@ def _bench_certified(args) -> int:
             print(f"| {r['system']} | {'inf' if r['horizon'] is None else r['horizon']} | {r['n']} | {r['safe']} | "
                   f"{r['unsafe']} | {r['undecided']} ({100 * r['undecided_fraction']:.2f} %) | "
                   f"{r['states_per_second']:.0f} |")
+    if out["cells"]:
+        print("| system | cells | actions | images s | kernels s | inner / outer iterations | invariant | removed |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in out["cells"]:
+            print(f"| {r['system']} | {'x'.join(map(str, r['cells']))} | {r['actions']} | {r['image_seconds']:.1f} | "
+                  f"{r['kernel_seconds']:.1f} | {r['inner_iterations']} / {r['outer_iterations']} | "
+                  f"{100 * r['invariant_fraction']:.1f} % | {100 * r['outer_removed_fraction']:.1f} % |")
     if out["shield"]:
         print("| environment | episodes | certified starts | failures | shield rate | µs / step |")
         print("|---|---|---|---|---|---|")
@@ -641,6 +648,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: training speed, numpy updates against the torch reference (2 seeds each)")
     s.add_argument("--shield", type=int, default=0, metavar="EPISODES",
                    help="instead: run the shield for EPISODES episodes with a random nominal policy")
+    s.add_argument("--cells", action="store_true",
+                   help="instead: build each system's inner and outer cell kernels from scratch, timed")
     fmt(s)
     return p
 

@@ -207,7 +207,9 @@ class Operator:
         """Spread the per-node tables (the bulk of the memory) over ``n_devices`` JAX devices.
 
         The node axis is padded to a multiple of the device count (padded nodes have g = 0, a fixed successor
-        value 0, and stay 0). XLA inserts the collectives the gathers need.
+        value 0, and stay 0). XLA inserts the collectives the gathers need. Where the devices belong to several
+        processes (``jax.distributed``), every process holds the whole table on host and fills only its own
+        shards from it, so the global arrays are the same bytes as on one process.
         """
         import jax
         import jax.numpy as jnp
@@ -223,7 +225,12 @@ class Operator:
         mesh = Mesh(np.array(devs), ("nodes",))
         self.pad = (-self.grid.size) % n_devices
         self._vec_sharding = NamedSharding(mesh, P("nodes"))
-        self._put = jax.device_put
+
+        def put_global(a, sharding):  # a: the same full array in every process; each fills its own shards
+            host = np.asarray(a)
+            return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+        self._put = jax.device_put if self._vec_sharding.is_fully_addressable else put_global
 
         def place(a):
             axis = a.ndim - 1  # the node axis is last in every table
@@ -231,7 +238,7 @@ class Operator:
                 widths = [(0, 0)] * a.ndim
                 widths[axis] = (0, self.pad)
                 a = jnp.pad(a, widths, constant_values=0)
-            return jax.device_put(a, NamedSharding(mesh, P(*([None] * axis), "nodes")))
+            return self._put(a, NamedSharding(mesh, P(*([None] * axis), "nodes")))
 
         self.tables = jax.tree.map(place, self.tables)
         return self
@@ -660,9 +667,29 @@ class MultiStepOperator(GatherOperator):
 # Registry
 
 #: Every sweep kernel by name. The reference is "gather"; ``System.preferred_kernel`` names the fast one.
-KERNELS: dict[str, type[Operator]] = {
-    k.name: k for k in (GatherOperator, FusedGatherOperator, WeightsOperator, SeparableOperator, MultiStepOperator)
-}
+def _registry() -> dict:
+    from .cpu_kernels import CpuGatherOperator, CpuSeparableOperator
+
+    kinds = (GatherOperator, FusedGatherOperator, WeightsOperator, SeparableOperator, MultiStepOperator,
+             CpuSeparableOperator, CpuGatherOperator)
+    return {k.name: k for k in kinds}
+
+
+KERNELS: dict[str, type[Operator]] = _registry()
+
+#: The compiled CPU twin of each JAX kernel: what ``kernel="auto"`` runs when JAX computes on the CPU.
+CPU_TWINS = {"separable": "cpu-separable", "fused": "cpu-gather", "gather": "cpu-gather"}
+
+
+def auto_kernel(system) -> str:
+    """The kernel ``"auto"`` means for ``system``: its preferred JAX kernel on an accelerator, that kernel's
+    compiled CPU twin when JAX runs on the CPU."""
+    import jax
+
+    name = system.preferred_kernel
+    if jax.default_backend() == "cpu" and name in CPU_TWINS:
+        return CPU_TWINS[name]
+    return name
 
 
 def kernel_names() -> list[str]:
@@ -679,11 +706,12 @@ def get_kernel(name: str) -> type[Operator]:
 def make_operator(system, grid: Grid, gamma: float, dtype: str = "float32", kernel: str = "gather",
                   steps: int = 1) -> Operator:
     """Build the operator of ``kernel`` (a registered name, or "auto" for the system's preferred one)."""
-    name = system.preferred_kernel if kernel == "auto" else kernel
+    name = auto_kernel(system) if kernel == "auto" else kernel
     return get_kernel(name)(system, grid, gamma, dtype, steps)
 
 
 __all__ = [
+    "CPU_TWINS",
     "KERNELS",
     "FusedGatherOperator",
     "MultiStepOperator",
@@ -692,6 +720,7 @@ __all__ = [
     "SeparableOperator",
     "Successors",
     "WeightsOperator",
+    "auto_kernel",
     "get_kernel",
     "kernel_names",
     "make_operator",

@@ -25,7 +25,6 @@ matters, and the result is a :class:`Solution`.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -36,7 +35,16 @@ from .bellman import safety_backup
 from .errors import InputError, ResourceError
 from .grid import Grid
 from .interpolation import interpolate
-from .kernels import KERNELS, GatherOperator, get_kernel, kernel_names, make_operator, x64_context
+from .kernels import (
+    KERNELS,
+    GatherOperator,
+    auto_kernel,
+    get_kernel,
+    kernel_names,
+    make_operator,
+    node_margin,
+    x64_context,
+)
 from .safeio import check_interrupt
 from .systems import System
 
@@ -65,7 +73,8 @@ class SolverSettings:
     sign_patience: int = _setting(200, "gamma = 1: stop after this many sweeps without a change of the safe set")
     chunk: int = _setting(25, "sweeps between progress reports")
     horizon: int | None = _setting(None, "gamma = 1 only: the H-step min-over-time value (exactly H sweeps from g)")
-    kernel: str = _setting("auto", "sweep kernel (auto: the system's preferred one)",
+    kernel: str = _setting("auto", "sweep kernel (auto: the system's preferred one; on a CPU its compiled "
+                           "multi-core twin, cpu-separable or cpu-gather)",
                            choices=lambda: ("auto", *kernel_names()))
     memory_limit: int | None = _setting(None, "bytes the solve may use (default: the device's available memory)")
     devices: int = _setting(1, "shard the grid's tables across this many JAX devices")
@@ -307,7 +316,8 @@ def solve(
     verified, polished = np.nan, 0
     if settings.gamma < 1 and len(residuals):
         budget = int(settings.max_iterations) - len(residuals) if done and settings.dtype == "float32" else 0
-        values, extra, verified = verify_and_polish(system, grid, settings, kernel, values, budget)
+        values, extra, verified = verify_and_polish(system, grid, settings, kernel, values, budget,
+                                                    progress=progress, done=len(residuals))
         residuals, polished = np.concatenate([residuals, extra]), len(extra)
     seconds = time.perf_counter() - t0
     status, success, message = _outcome(settings, residuals, done, values, verified, polished)
@@ -331,9 +341,9 @@ def solve(
 
 
 def choose_kernel(system: System, settings: SolverSettings) -> str:
-    """The kernel that will run: the explicit choice, or for "auto" the system's preferred kernel if it can
-    honour the settings (sharding, ordering) and the gather otherwise. An explicit kernel that cannot honour
-    them is refused, never silently replaced."""
+    """The kernel that will run: the explicit choice, or for "auto" the system's preferred kernel (its compiled
+    CPU twin when JAX runs on the CPU) if it can honour the settings (sharding, ordering), the gather otherwise.
+    An explicit kernel that cannot honour them is refused, never silently replaced."""
     needs = []
     if settings.steps > 1:
         needs.append(("multistep", f"steps = {settings.steps}"))
@@ -344,8 +354,10 @@ def choose_kernel(system: System, settings: SolverSettings) -> str:
     if settings.kernel == "auto":
         if settings.steps > 1:
             return "multistep"
-        name = system.preferred_kernel
-        return name if all(getattr(KERNELS[name], cap) for cap, _ in needs) else "gather"
+        for name in dict.fromkeys([auto_kernel(system), system.preferred_kernel]):
+            if all(getattr(KERNELS[name], cap) for cap, _ in needs):
+                return name
+        return "gather"
     cls = get_kernel(settings.kernel)
     for cap, what in needs:
         if not getattr(cls, cap):
@@ -367,8 +379,19 @@ def check_memory(system: System, grid: Grid, settings: SolverSettings, kernel: s
 
 
 def _iterate(op, settings: SolverSettings, initial, progress):
-    """Run sweeps until the stop rule or the cap; return ``(values, residuals, stopped_by_rule)``."""
+    """Run sweeps until the stop rule or the cap; return ``(values, residuals, stopped_by_rule)``.
+
+    With tables sharded over the devices of several processes (``jax.distributed``), every process runs the same
+    sweeps; the scalars of a sweep are replicated, and the values are gathered so that every process returns them.
+    """
     import jax.numpy as jnp
+
+    def host(x):  # x as a numpy array, gathered across processes where it spans several (exact: a copy)
+        if getattr(x, "is_fully_addressable", True):
+            return np.asarray(x)
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
 
     if initial is None:
         v = op.initial()
@@ -380,15 +403,20 @@ def _iterate(op, settings: SolverSettings, initial, progress):
         cap = min(cap, int(settings.horizon) // settings.steps)
     residuals: list[float] = []
     stable, done = 0, False
+    # float32 sweeps cannot settle below their own rounding of the values (|V| <= max |g|); for γ < 1 they stop
+    # there and the float64 verification polishes the rest (a float32 iteration can cycle by an ulp for ever)
+    floor = 0.0
+    if settings.gamma < 1.0 and np.dtype(settings.dtype).itemsize == 4:
+        floor = 4.0 * float(np.finfo(np.float32).eps) * float(np.max(np.abs(host(op.initial()))))
     while len(residuals) < cap and not done:
         check_interrupt()  # Ctrl-C / SIGTERM raise here, in the main thread, between sweeps
         v, change, same = step(v)
         residuals.append(float(change))
         stable = stable + 1 if bool(same) else 0
-        done = _should_stop(settings, residuals[-1], stable)
+        done = _should_stop(settings, residuals[-1], stable) or residuals[-1] <= floor
         if progress is not None and (len(residuals) % settings.chunk == 0 or done):
             progress(len(residuals), residuals[-1])
-    values = np.asarray(op.to_natural(v)).reshape(op.grid.shape)
+    values = host(op.to_natural(v)).reshape(op.grid.shape)
     return values, np.asarray(residuals, dtype=np.float64), done
 
 
@@ -404,9 +432,10 @@ def _should_stop(settings: SolverSettings, change: float, stable: int) -> bool:
 
 
 def verify_and_polish(system: System, grid: Grid, settings: SolverSettings, kernel: str, values: np.ndarray,
-                      polish: int):
+                      polish: int, progress: Callable[[int, float], None] | None = None, done: int = 0):
     """Evaluate ``T`` in float64 at the result; while the bound misses ``tol``, take up to ``polish`` more
-    sweeps in float64 (float32 rounding can stall the sweeps above the tolerance).
+    sweeps in float64 (float32 rounding can stall the sweeps above the tolerance). ``progress(k, change)`` sees
+    each polishing sweep, numbered after the ``done`` sweeps before it.
 
     Returns ``(values, extra_residuals, verified_bound)``, with ``verified_bound = ‖T V − V‖∞ / (1 − γ)`` for the
     returned ``V``: by the contraction, a bound on ``‖V − V*‖∞`` that does not rely on the sweeps' rounding.
@@ -421,9 +450,12 @@ def verify_and_polish(system: System, grid: Grid, settings: SolverSettings, kern
         v = op.to_internal(jnp.asarray(values.reshape(-1).astype(np.float64)))
         vn, change, _ = step(v)
         while float(change) / (1.0 - q) > settings.tol and len(extra) < polish:
+            check_interrupt()
             v = vn
             extra.append(float(change))
             vn, change, _ = step(v)
+            if progress is not None:
+                progress(done + len(extra), float(change))
         out = values if not extra else np.asarray(op.to_natural(v)).reshape(grid.shape)
     return out, np.asarray(extra), float(change) / (1.0 - q)
 
@@ -490,8 +522,8 @@ def box_diagnostics(system: System, grid: Grid, box_exit: np.ndarray, values: np
         for end in (0, grid.shape[k] - 1):
             idx[k] = end
             face[tuple(idx)] = True
-    g = np.asarray(system.margin(grid.states(np.float64), xp=np))
-    on_face = (face & (g > 0)).reshape(-1)
+    g = node_margin(system, grid)  # in chunks: no [N, d] array of states
+    on_face = face.reshape(-1) & (g > 0)
     return float((safe & box_exit).sum() / n_safe), float((safe & on_face).sum() / n_safe)
 
 
@@ -516,7 +548,3 @@ def available_memory() -> int:
         pass
     return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
-
-def print_progress(k: int, change: float) -> None:
-    """Default progress reporter: one overwritten line on stderr."""
-    print(f"\rsweep {k:6d}  change {change:.3e}", end="", file=sys.stderr, flush=True)

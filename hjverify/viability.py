@@ -206,7 +206,10 @@ class _BoxQueries:
         self.sign = np.array([(-1) ** (d - sum(c)) for c in corners], np.int64)[:, None]
 
     def counts(self, sat: np.ndarray) -> np.ndarray:
-        return (sat.reshape(-1)[self.index] * self.sign).sum(axis=0)
+        """Marked cells in every image box: ``Σ_c sign_c · SAT[index_c]`` (exact integers), on every core."""
+        from .cpu_kernels import signed_gather_sum
+
+        return signed_gather_sum(sat.reshape(-1), self.index, self.sign[:, 0])
 
 
 @dataclass

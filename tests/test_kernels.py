@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hjverify import Grid, get_system, solve
-from hjverify.kernels import get_kernel, make_operator
-from hjverify.solver import reference_backup
+from hjverify.kernels import CPU_TWINS, get_kernel, make_operator
+from hjverify.solver import SolverSettings, choose_kernel, reference_backup
 
 from .helpers import SYSTEMS, kernels_for
 
@@ -70,7 +70,7 @@ from hjverify import get_system, Grid, solve
 assert len(jax.devices()) == 2, jax.devices()
 for name, shape in (("kart", (21, 15, 9)), ("double-integrator", (41, 33))):
     s = get_system(name); g = Grid.for_system(s, shape)
-    a = solve(s, g, gamma=0.95); b = solve(s, g, gamma=0.95, devices=2)
+    a = solve(s, g, gamma=0.95, kernel="gather"); b = solve(s, g, gamma=0.95, devices=2)
     assert a.iterations == b.iterations, (a.iterations, b.iterations)
     assert np.array_equal(a.values, b.values), np.abs(a.values - b.values).max()
 print("ok")
@@ -103,3 +103,54 @@ def test_gauss_seidel_same_fixed_point_fewer_sweeps():
     assert a.success and b.success
     np.testing.assert_allclose(a.values, b.values, atol=2e-9)  # both within their 1e-9 bounds of V*
     assert b.iterations < a.iterations
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The compiled CPU kernels (cpu-separable, cpu-gather)
+
+CPU_CASES = [("cartpole", (9, 9, 13, 13), "cpu-separable"), ("cartpole", (7, 7, 9, 9), "cpu-gather"),
+             ("kart", (21, 15, 9), "cpu-gather"), ("double-integrator", (61, 61), "cpu-gather")]
+
+
+@pytest.mark.parametrize("name, shape, kernel", CPU_CASES)
+def test_compiled_kernels_reach_the_reference_fixed_point_in_both_orders(name, shape, kernel):
+    """Jacobi and (parallel, red/black-striped) Gauss–Seidel sweeps of the compiled kernels converge to the
+    reference gather's fixed point within the tolerance, with the float64-verified bound; Gauss–Seidel is
+    deterministic (two runs give the same bits) and takes no more sweeps."""
+    s = get_system(name)
+    grid = Grid.for_system(s, shape)
+    ref = solve(s, grid, gamma=0.95, dtype="float64", tol=1e-9, kernel="gather")
+    jac = solve(s, grid, gamma=0.95, dtype="float64", tol=1e-9, kernel=kernel)
+    gs = solve(s, grid, gamma=0.95, dtype="float64", tol=1e-9, kernel=kernel, ordering="gauss-seidel")
+    gs2 = solve(s, grid, gamma=0.95, dtype="float64", tol=1e-9, kernel=kernel, ordering="gauss-seidel")
+    for sol in (ref, jac, gs):
+        assert sol.success and sol.verified_bound <= 1e-9, sol.message
+    np.testing.assert_allclose(jac.values, ref.values, atol=2e-9)
+    np.testing.assert_allclose(gs.values, ref.values, atol=2e-9)
+    np.testing.assert_array_equal(gs.values, gs2.values)
+    assert gs.iterations <= jac.iterations
+    np.testing.assert_array_equal(jac.box_exit_fraction, ref.box_exit_fraction)
+
+
+def test_auto_runs_the_compiled_twin_on_a_cpu_and_the_jax_kernel_where_it_must():
+    cp = get_system("cartpole")
+    if jax.default_backend() == "cpu":
+        assert choose_kernel(cp, SolverSettings()) == CPU_TWINS[cp.preferred_kernel] == "cpu-separable"
+        assert choose_kernel(get_system("kart"), SolverSettings()) == "cpu-gather"
+    assert choose_kernel(cp, SolverSettings(devices=2)) == "gather"  # sharding: a JAX kernel
+    with pytest.raises(ValueError, match="does not support devices = 2"):
+        choose_kernel(cp, SolverSettings(devices=2, kernel="cpu-separable"))
+
+
+def test_cpu_separable_stores_nothing_per_node_and_fits_81_to_the_fourth():
+    """The fused CartPole kernel keeps no [A, N] table: its tables grow with nx·nv and nθ·nθ̇ only, and its
+    memory estimate at 81⁴ (43 M nodes) is two float32 value arrays and a bool per node during the sweeps."""
+    cp = get_system("cartpole")
+    grid = Grid.for_system(cp, (31, 31, 41, 41))
+    op = make_operator(cp, grid, 0.99, "float32", "cpu-separable")
+    table_bytes = sum(np.asarray(a).nbytes for a in op.tables)
+    assert table_bytes < 0.25 * 4 * grid.size, table_bytes  # under a quarter of one value array
+    big = Grid.for_system(cp, 81)
+    steady = get_kernel("cpu-separable").estimate_bytes(cp, big, "float32", transient=False)
+    assert steady <= (2 * 4 + 1) * big.size * 1.01
+    assert get_kernel("cpu-separable").estimate_bytes(cp, big, "float32") < 2 * 2**30

@@ -1,5 +1,6 @@
 """Solver edge cases: horizons, orderings, float32 rounding, empty undiscounted sets, kernel choice."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -44,7 +45,9 @@ def test_empty_undiscounted_set_is_not_a_success():
 def test_explicit_kernel_is_never_replaced():
     di = get_system("double-integrator")
     assert choose_kernel(di, SolverSettings(devices=2)) == "fused"  # auto: the preferred kernel shards
-    assert choose_kernel(di, SolverSettings(ordering="gauss-seidel")) == "gather"
+    # Gauss–Seidel: the compiled twin on a CPU (in place, striped), else the JAX gather
+    expected = "cpu-gather" if jax.default_backend() == "cpu" else "gather"
+    assert choose_kernel(di, SolverSettings(ordering="gauss-seidel")) == expected
     with pytest.raises(InputError, match="does not support"):
         choose_kernel(di, SolverSettings(kernel="fused", ordering="gauss-seidel"))
     with pytest.raises(InputError, match="does not support"):

@@ -180,7 +180,10 @@ METRICS = (
 
 def analyse(exp: dict, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
+    from ..systems import get_system
+
     out = {k: exp[k] for k in ("system", "seeds", "episodes", "rollouts", "configs", "eval_samples")}
+    out["episode_steps"] = get_system(exp["system"]).episode_steps
     out["agents"] = {}
     for name in exp["configs"]:
         runs = [r for r in exp["runs"] if r["name"] == name]
@@ -278,8 +281,8 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
                  " behind each annealed run's threshold, from the same starts: failures from reset "
                  f"{cell(gb['cl_reset'])} %, from certified-safe starts {cell(gb['cl_certified'])} %."]
     md = (f"# Experiment: {escape(analysis['system'])}\n\nCommand: `{command}`\n\n"
-          f"Closed-loop rows: {analysis['rollouts']} episodes of {500 if analysis['system'] == 'cartpole' else 'the'}"
-          " episode length per start kind and seed, uniformly random nominal policy. Certified rates on "
+          f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
+          " per start kind and seed, uniformly random nominal policy. Certified rates on "
           f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
           "\n\n"
           "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
