@@ -110,6 +110,11 @@ def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_to
         row[f"{fam}_speedup"] = row["gather_ms_per_sweep"] / row[f"{fam}_ms_per_sweep"]
     row["speedup"] = row["cpu_speedup"]
     if solve_to_tol:
+        from .grid import Grid
+
+        tiny = Grid.for_system(system, tuple(3 for _ in grid.shape))
+        for kind, order in ((kinds["cpu"], "jacobi"), (kinds["cpu"], "gauss-seidel"), (kinds["jax"], "jacobi")):
+            solve(system, tiny, gamma=gamma, tol=tol, kernel=kind, ordering=order)  # compile outside the timing
         for fam in ("cpu", "jax"):
             sol = solve(system, grid, gamma=gamma, tol=tol, kernel=kinds[fam])
             row[f"{fam}_sweeps_to_tol"] = sol.iterations

@@ -229,10 +229,11 @@ def _sep_box_exit(out, P, t_dv, t_pin, t_gpn, x_in, g_xn, v_axis, v_low, v_high)
 
 
 @njit(cache=True)
-def _gather_block(first, stop, v, out, base, frac, interp, fixed, g, offsets, gamma, gam, omg, one, bits, in_place):
+def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, one, bits, in_place):
     """Nodes ``[first, stop)``: per action, every node's ``2^d`` corners and the successor rule, the running max
     in a block buffer, then the backup into ``out``; returns (max |change|, signs unchanged). ``in_place``
-    (``out`` is ``v``): nothing of the block is written before all of it is computed."""
+    (``out`` is ``v``): nothing of the block is written before all of it is computed. ``base < 0`` marks a
+    successor that is not interpolated; its value (the successor rule's) is stored in ``frac[a, 0]``."""
     A, d = frac.shape[0], frac.shape[1]
     L = stop - first
     best = np.empty(L, v.dtype)
@@ -241,8 +242,9 @@ def _gather_block(first, stop, v, out, base, frac, interp, fixed, g, offsets, ga
     for a in range(A):
         for m in range(L):
             n = first + m
-            if interp[a, n]:
-                q = np.uint64(base[a, n])  # unsigned: no per-read check for Python's negative wrap-around
+            b0 = base[a, n]
+            if b0 >= 0:
+                q = np.uint64(b0)  # unsigned: no per-read check for Python's negative wrap-around
                 if d == 2:
                     f0, f1 = frac[a, 0, n], frac[a, 1, n]
                     e0, e1 = one - f0, one - f1
@@ -264,7 +266,7 @@ def _gather_block(first, stop, v, out, base, frac, interp, fixed, g, offsets, ga
                             w *= f if (c >> (d - 1 - k)) & 1 else one - f
                         val += w * v[q + offsets[c]]
             else:
-                val = fixed[a, n]
+                val = frac[a, 0, n]
             bb = best[m]
             best[m] = val if val > bb else bb
     row = v[first:stop].copy() if in_place else v[first:stop]
@@ -274,20 +276,19 @@ def _gather_block(first, stop, v, out, base, frac, interp, fixed, g, offsets, ga
 
 
 @njit(parallel=True, cache=True)
-def _gather_jacobi(v, out, block, base, frac, interp, fixed, g, offsets, gamma, gam, omg, one, bits):
+def _gather_jacobi(v, out, block, base, frac, g, offsets, gamma, gam, omg, one, bits):
     N = v.shape[0]
     nb = (N + block - 1) // block
     chg = np.zeros(nb)
     sm = np.ones(nb, np.bool_)
     for b in prange(nb):
-        chg[b], sm[b] = _gather_block(b * block, min(N, (b + 1) * block), v, out, base, frac, interp, fixed, g,
-                                      offsets, gamma, gam, omg, one, bits, False)
+        chg[b], sm[b] = _gather_block(b * block, min(N, (b + 1) * block), v, out, base, frac, g, offsets, gamma,
+                                      gam, omg, one, bits, False)
     return chg.max(), sm.all()
 
 
 @njit(parallel=True, cache=True)
-def _gather_gauss_seidel(v, stripes, row, forward, base, frac, interp, fixed, g, offsets, gamma, gam, omg, one,
-                         bits):
+def _gather_gauss_seidel(v, stripes, row, forward, base, frac, g, offsets, gamma, gam, omg, one, bits):
     """In place, one first-axis slice (``row`` nodes) at a time; stripes of slices coloured red / black."""
     S = stripes.shape[0]
     chg = np.zeros(S)
@@ -298,8 +299,8 @@ def _gather_gauss_seidel(v, stripes, row, forward, base, frac, interp, fixed, g,
             first, stop = stripes[s, 0], stripes[s, 1]
             for k in range(stop - first):
                 r = first + k if forward else stop - 1 - k
-                c, ok = _gather_block(r * row, (r + 1) * row, v, v, base, frac, interp, fixed, g, offsets, gamma,
-                                      gam, omg, one, bits, True)
+                c, ok = _gather_block(r * row, (r + 1) * row, v, v, base, frac, g, offsets, gamma, gam, omg, one,
+                                      bits, True)
                 chg[s] = max(chg[s], c)
                 sm[s] = sm[s] and ok
     return chg.max(), sm.all()
@@ -357,6 +358,7 @@ class _CpuOperator:
     shardable = False
     gauss_seidel = True
     multistep = False
+    host_arrays = True  #: values are numpy arrays on the host (``to_internal`` converts any array it is given)
 
     @classmethod
     def check_applicable(cls, system, grid: Grid) -> None:
@@ -385,6 +387,7 @@ class _CpuOperator:
         return np.asarray(v).reshape(-1)
 
     def apply(self, v, t=None):
+        """``T v`` (a new array; ``t`` is accepted for the JAX operators' signature and ignored)."""
         out = np.empty_like(np.asarray(v, dtype=self.dtype))
         self._jacobi(np.asarray(v, dtype=self.dtype), out)
         return out
@@ -399,11 +402,15 @@ class _CpuOperator:
         return step
 
     def make_gauss_seidel_step(self):
+        """A sweep in place (one value array): the array passed in is updated and returned (copied first only if
+        it cannot be written); the direction alternates forward / backward."""
         count = {"k": 0}
 
         def step(v):
             count["k"] += 1
-            v = np.array(v, dtype=self.dtype)  # the caller's array is left as it was
+            v = np.asarray(v, dtype=self.dtype)
+            if not (v.flags.writeable and v.flags.c_contiguous):
+                v = v.copy()
             change, same = self._gauss_seidel(v, count["k"] % 2 == 1)
             return v, float(change), bool(same)
 
@@ -483,13 +490,10 @@ class CpuSeparableOperator(_CpuOperator):
         P = nt * nw
         ax = grid.axes
         k = _base_kernels()
-        (p_idx, p_w, _, _), _, _ = k._separable_tables(system, grid, dtype)
-        T, W = np.meshgrid(ax[2], ax[3], indexing="ij")
-        plane = np.stack([np.zeros_like(T), np.zeros_like(T), T, W], axis=-1).reshape(-1, 4)
+        plane, p_idx, p_w, nexts = k._plane_stencil(system, grid, dtype)
         low, high = np.asarray(grid.low), np.asarray(grid.high)
         dv, pin, gpn = [], [], []
-        for a in range(system.n_actions):
-            nxt = np.asarray(system.step(plane, a, xp=np), dtype=np.float64)
+        for nxt in nexts:
             dv.append(nxt[:, 1])  # at ẋ = 0 this is exactly τ·ẍ, and ẋ + τ·ẍ is what the step computes
             pin.append(np.all((nxt[:, 2:] >= low[2:]) & (nxt[:, 2:] <= high[2:]), axis=1))
             nz = nxt.copy()
@@ -522,6 +526,9 @@ class CpuSeparableOperator(_CpuOperator):
         self._stripes = _stripes(nt, reach, _threads()) * nw  # in planes
         return box_exit, t
 
+    def margin_bound(self) -> float:
+        return -self.exit_value
+
     def _args(self):
         t = self.tables
         return (t.p_idx, t.p_w, t.dv, t.plane_in, t.g_plane_next, t.x_lo, t.x_f, t.x_run, t.x_live, t.alt_x, t.g_x_next,
@@ -543,8 +550,8 @@ class CpuSeparableOperator(_CpuOperator):
 
     def to_internal(self, v):
         nx, nv, nt, nw = self.grid.shape
-        v = np.asarray(v, dtype=self.dtype)
-        return np.ascontiguousarray(v.reshape(nx, nv, nt, nw).transpose(2, 3, 1, 0)).reshape(-1)
+        v = np.asarray(v).reshape(nx, nv, nt, nw).transpose(2, 3, 1, 0)
+        return np.ascontiguousarray(v, dtype=self.dtype).reshape(-1)  # one copy, converted on the way
 
     def to_natural(self, v):
         nx, nv, nt, nw = self.grid.shape
@@ -572,11 +579,10 @@ def _runs(lo: np.ndarray) -> np.ndarray:
 
 
 class CpuGatherTables(NamedTuple):
-    interp: np.ndarray  #: [A, N] bool
-    fixed: np.ndarray  #: [A, N]
     g: np.ndarray  #: [N]
-    base: np.ndarray  #: [A, N] int32
-    frac: np.ndarray  #: [A, d, N]
+    base: np.ndarray  #: [A, N] int32: flat lower corner of the successor's cell; −1: not interpolated
+    frac: np.ndarray  #: [A, d, N]: the successor's position in its cell; where base is −1, frac[a, 0] holds the
+    #: successor rule's value (failed margin or exit value): 4 + d·b bytes per node and action in all
 
 
 class CpuGatherOperator(_CpuOperator):
@@ -584,13 +590,16 @@ class CpuGatherOperator(_CpuOperator):
     rule with a running max in cache, then the backup. Gauss–Seidel blocks are first-axis slices."""
 
     name = "cpu-gather"
-    _table_bytes = staticmethod(lambda d, b: 4 + d * b)
-    _work_bytes = staticmethod(lambda d, b: 0)
     BLOCK = 2048  #: nodes per block of a Jacobi sweep
 
     @classmethod
     def estimate_bytes(cls, system, grid: Grid, dtype: str, transient: bool = True, steps: int = 1) -> int:
-        return _base_kernels().Operator.estimate_bytes.__func__(cls, system, grid, dtype, transient, steps)
+        """Tables of ``4 + d·b`` bytes per node and action, g, box_exit and two value arrays; ``transient``: the
+        successor scan's ``[A, N]`` rule tables while the tables are built, and the float64 verification."""
+        A, N, d = system.n_actions, grid.size, grid.ndim
+        b = np.dtype(dtype).itemsize
+        per_node = A * (4 + d * b) + b + 1 + 2 * b + ((A * (1 + b) + 16) if transient else 0)
+        return int(N * per_node)
 
     def _build(self, system, grid, dtype):
         k = _base_kernels()
@@ -615,12 +624,16 @@ class CpuGatherOperator(_CpuOperator):
                 r0 = base[a][live] // row - rows[live]
                 reach = max(reach, int(np.abs(r0).max()), int(np.abs(r0 + 1).max()))
         self._stripes = _stripes(grid.shape[0], reach, _threads())
-        t = CpuGatherTables(succ.interp, succ.fixed, succ.g.astype(dtype), base, frac_t)
+        for a in range(A):
+            dead = ~succ.interp[a]
+            base[a, dead] = -1
+            frac_t[a, 0, dead] = succ.fixed[a, dead]
+        t = CpuGatherTables(succ.g.astype(dtype), base, frac_t)
         return succ.box_exit, t
 
     def _args(self):
         t = self.tables
-        return (t.base, t.frac, t.interp, t.fixed, t.g, self._offsets, *self._scalars())
+        return (t.base, t.frac, t.g, self._offsets, *self._scalars())
 
     def _jacobi(self, v, out):
         return _gather_jacobi(v, out, self.BLOCK, *self._args())
@@ -630,6 +643,9 @@ class CpuGatherOperator(_CpuOperator):
 
     def initial(self):
         return self.tables.g.copy()
+
+    def margin_bound(self) -> float:
+        return float(np.abs(self.tables.g).max())
 
 
 __all__ = ["CpuGatherOperator", "CpuSeparableOperator", "parallel_copy", "signed_gather_sum"]

@@ -203,6 +203,12 @@ class Operator:
         """``V_0 = g`` in the internal layout."""
         return self.tables.g
 
+    def margin_bound(self) -> float:
+        """``max |g|`` over the nodes: every iterate of T lies in ``[−max |g|, max |g|]``."""
+        import jax.numpy as jnp
+
+        return float(jnp.max(jnp.abs(self.tables.g)))
+
     def shard(self, n_devices: int):
         """Spread the per-node tables (the bulk of the memory) over ``n_devices`` JAX devices.
 
@@ -504,23 +510,36 @@ def _tau_x(system, a: int) -> float:
     return float((one - zero)[0, 0])
 
 
-def _separable_tables(system, grid: Grid, dtype: str):
-    """``((p_idx, p_w, v_c, x_c), v_shifts, x_shifts)`` of the factorised stencil."""
-    nx, nv, nt, nw = grid.shape
+def _plane_stencil(system, grid: Grid, dtype: str):
+    """``(plane, p_idx [A, 4, P] int32, p_w [A, 4, P], successors)``: the (θ, θ̇) plane's nodes (at x = ẋ = 0),
+    the 4-corner stencil of every plane node's successor under every action, and the successors themselves
+    (``[A][P, 4]``, from the system's own step)."""
+    nw = grid.shape[3]
     ax = grid.axes
-    h = grid.spacing
-    # (θ, θ̇) plane successors and the ẋ increment, from the system's own step at x = ẋ = 0
     T, W = np.meshgrid(ax[2], ax[3], indexing="ij")
     plane = np.stack([np.zeros_like(T), np.zeros_like(T), T, W], axis=-1).reshape(-1, 4)
     sub = Grid(grid.low[2:], grid.high[2:], grid.shape[2:])
-    p_idx, p_w, v_lo, v_f = [], [], [], []
+    p_idx, p_w, nexts = [], [], []
     for a in range(system.n_actions):
-        nxt = np.asarray(system.step(plane, a, xp=np))
+        nxt = np.asarray(system.step(plane, a, xp=np), dtype=np.float64)
         lower, frac, _ = stencil(sub, nxt[:, 2:])  # θ-θ̇ stencil (2-D), 4 corners
         base = lower[:, 0] * nw + lower[:, 1]
         cs = corners(2)
         p_idx.append(np.stack([base + c0 * nw + c1 for c0, c1 in cs]).astype(np.int32))
         p_w.append(np.stack([corner_weight(frac.T, c) for c in cs]).astype(dtype))
+        nexts.append(nxt)
+    return plane, np.stack(p_idx), np.stack(p_w), nexts
+
+
+def _separable_tables(system, grid: Grid, dtype: str):
+    """``((p_idx, p_w, v_c, x_c), v_shifts, x_shifts)`` of the factorised stencil."""
+    nx, nv, nt, nw = grid.shape
+    ax = grid.axes
+    h = grid.spacing
+    plane, p_idx, p_w, nexts = _plane_stencil(system, grid, dtype)
+    v_lo, v_f = [], []
+    for a in range(system.n_actions):
+        nxt = nexts[a]
         # ẋ shift by Δẋ(θ,θ̇)/dẋ cells, per plane point, for every ẋ node
         u = np.arange(nv)[:, None] + (nxt[:, 1] / h[1])[None, :]  # [nv, P] continuous ẋ index of the successor
         lo = np.clip(np.floor(u), 0, nv - 2)
@@ -536,8 +555,8 @@ def _separable_tables(system, grid: Grid, dtype: str):
     v_sh, v_c = _shift_coefficients(np.stack(v_lo) - np.arange(nv)[None, :, None], np.stack(v_f))
     x_sh, x_c = _shift_coefficients(xlo - np.arange(nx)[:, None], xf)
     tables = (
-        np.stack(p_idx),
-        np.stack(p_w),
+        p_idx,
+        p_w,
         np.ascontiguousarray(v_c.transpose(0, 1, 3, 2)[:, :, :, None, :]).astype(dtype),
         x_c[:, None, :, :].astype(dtype),
     )

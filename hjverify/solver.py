@@ -207,7 +207,8 @@ class Solution:
 
     @property
     def margin(self) -> np.ndarray:
-        return np.asarray(self.system.margin(self.grid.states(np.float64), xp=np))
+        """The margin g at every node, grid-shaped float64 (computed in chunks: no ``[N, d]`` state array)."""
+        return node_margin(self.system, self.grid).reshape(self.grid.shape)
 
     @property
     def safe(self) -> np.ndarray:
@@ -252,7 +253,7 @@ class Solution:
             "sweep_bound": (self.settings.contraction / (1.0 - self.settings.contraction) * self.last_change
                             if self.gamma < 1 else float("inf")),
             "safe_fraction": self.safe_fraction,
-            "constraint_fraction": float(np.mean(self.margin >= 0)),
+            "constraint_fraction": float(np.mean(node_margin(self.system, self.grid) >= 0)),
             "box_exit_fraction": self.box_exit_fraction,
             "box_face_fraction": self.box_face_fraction,
             "dtype": str(self.values.dtype),
@@ -407,7 +408,7 @@ def _iterate(op, settings: SolverSettings, initial, progress):
     # there and the float64 verification polishes the rest (a float32 iteration can cycle by an ulp for ever)
     floor = 0.0
     if settings.gamma < 1.0 and np.dtype(settings.dtype).itemsize == 4:
-        floor = 4.0 * float(np.finfo(np.float32).eps) * float(np.max(np.abs(host(op.initial()))))
+        floor = 4.0 * float(np.finfo(np.float32).eps) * op.margin_bound()
     while len(residuals) < cap and not done:
         check_interrupt()  # Ctrl-C / SIGTERM raise here, in the main thread, between sweeps
         v, change, same = step(v)
@@ -447,7 +448,8 @@ def verify_and_polish(system: System, grid: Grid, settings: SolverSettings, kern
     with x64_context("float64"):
         op = make_operator(system, grid, settings.gamma, "float64", kernel, settings.steps)
         step = op.make_step()
-        v = op.to_internal(jnp.asarray(values.reshape(-1).astype(np.float64)))
+        flat = values.reshape(-1)  # host kernels convert while permuting: one float64 copy, not three
+        v = op.to_internal(flat if getattr(op, "host_arrays", False) else jnp.asarray(flat.astype(np.float64)))
         vn, change, _ = step(v)
         while float(change) / (1.0 - q) > settings.tol and len(extra) < polish:
             check_interrupt()
@@ -456,6 +458,7 @@ def verify_and_polish(system: System, grid: Grid, settings: SolverSettings, kern
             vn, change, _ = step(v)
             if progress is not None:
                 progress(done + len(extra), float(change))
+        del vn  # the unaccepted sweep: free it before the result is permuted back
         out = values if not extra else np.asarray(op.to_natural(v)).reshape(grid.shape)
     return out, np.asarray(extra), float(change) / (1.0 - q)
 
@@ -513,18 +516,25 @@ def _outcome(settings: SolverSettings, residuals: np.ndarray, done: bool, values
 
 def box_diagnostics(system: System, grid: Grid, box_exit: np.ndarray, values: np.ndarray) -> tuple[float, float]:
     """``(exit, face)``: shares of the safe nodes with a successor that leaves the box, and on a face of the box
-    where g ≥ 0 (faces that bound the constraint set itself are not artefacts of the box)."""
-    safe = values.reshape(-1) > 0
-    n_safe = max(int(safe.sum()), 1)
-    face = np.zeros(grid.shape, dtype=bool)
-    for k in range(grid.ndim):
-        idx = [slice(None)] * grid.ndim
-        for end in (0, grid.shape[k] - 1):
-            idx[k] = end
-            face[tuple(idx)] = True
-    g = node_margin(system, grid)  # in chunks: no [N, d] array of states
-    on_face = face.reshape(-1) & (g > 0)
-    return float((safe & box_exit).sum() / n_safe), float((safe & on_face).sum() / n_safe)
+    where g ≥ 0 (faces that bound the constraint set itself are not artefacts of the box). Computed in chunks of
+    nodes, so no per-node temporary is larger than a chunk."""
+    from .kernels import CHUNK, _chunk_states
+
+    flat = values.reshape(-1)
+    n_safe = n_exit = n_face = 0
+    for s in range(0, grid.size, CHUNK):
+        e = min(grid.size, s + CHUNK)
+        safe = flat[s:e] > 0
+        idx = np.unravel_index(np.arange(s, e), grid.shape)
+        face = np.zeros(e - s, bool)
+        for k, n in enumerate(grid.shape):
+            face |= (idx[k] == 0) | (idx[k] == n - 1)
+        g = np.asarray(system.margin(_chunk_states(grid, s, e), xp=np))
+        n_safe += int(safe.sum())
+        n_exit += int((safe & box_exit[s:e]).sum())
+        n_face += int((safe & face & (g > 0)).sum())
+    n_safe = max(n_safe, 1)
+    return n_exit / n_safe, n_face / n_safe
 
 
 def available_memory() -> int:

@@ -6,6 +6,7 @@ import pytest
 
 from hjverify import Grid, get_system, load_solution, save_solution, solve
 from hjverify.artifacts import ArtifactError, atomic_path
+from hjverify.kernels import auto_kernel
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,8 @@ def test_round_trip_and_metadata(sol, tmp_path):
     assert meta["system"]["name"] == "double-integrator"
     assert meta["system"]["params"]["tau"] == 0.05
     assert meta["system"]["state_names"] == ["p", "v"]
-    assert meta["gamma"] == 0.95 and meta["success"] is True and meta["kernel"] == "fused"
+    assert meta["gamma"] == 0.95 and meta["success"] is True
+    assert meta["kernel"] == sol.kernel == auto_kernel(sol.system)  # the kernel that ran (auto's choice)
     assert "numpy" in meta["libraries"] and "jax" in meta["libraries"] and len(meta["sha256"]) == 64
     back = load_solution(path)
     np.testing.assert_array_equal(back.values, sol.values)

@@ -541,7 +541,7 @@ def test_signals_stop_a_solve_and_keep_the_previous_output(tmp_path, sig, code):
     out = tmp_path / "out.npz"
     out.write_bytes(b"previous output")
     env = {**os.environ, "HJVERIFY_GRIDS": str(tmp_path / "grids"), "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.Popen([sys.executable, "-m", "hjverify", "solve", "cartpole", "--grid", "21",
+    proc = subprocess.Popen([sys.executable, "-m", "hjverify", "solve", "cartpole", "--grid", "41",  # minutes
                              "--gamma", "0.9999", "--tol", "1e-10", "--dtype", "float64",
                              "--max-iterations", "1000000", "--out", str(out)], env=env, stderr=subprocess.PIPE,
                             text=True)
