@@ -229,7 +229,7 @@ def _sep_box_exit(out, P, t_dv, t_pin, t_gpn, x_in, g_xn, v_axis, v_low, v_high)
 
 
 @njit(cache=True)
-def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, one, bits, in_place):
+def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, one, bits, inf, in_place):
     """Nodes ``[first, stop)``: per action, every node's ``2^d`` corners and the successor rule, the running max
     in a block buffer, then the backup into ``out``; returns (max |change|, signs unchanged). ``in_place``
     (``out`` is ``v``): nothing of the block is written before all of it is computed. ``base < 0`` marks a
@@ -271,24 +271,23 @@ def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, 
             best[m] = val if val > bb else bb
     row = v[first:stop].copy() if in_place else v[first:stop]
     diff = np.empty(L, v.dtype)
-    return _finish(row, out[first:stop], best, g[first:stop], one * np.inf, gamma, gam, omg, diff,
-                   diff.view(bits.dtype))
+    return _finish(row, out[first:stop], best, g[first:stop], inf, gamma, gam, omg, diff, diff.view(bits.dtype))
 
 
 @njit(parallel=True, cache=True)
-def _gather_jacobi(v, out, block, base, frac, g, offsets, gamma, gam, omg, one, bits):
+def _gather_jacobi(v, out, block, base, frac, g, offsets, gamma, gam, omg, one, bits, inf):
     N = v.shape[0]
     nb = (N + block - 1) // block
     chg = np.zeros(nb)
     sm = np.ones(nb, np.bool_)
     for b in prange(nb):
         chg[b], sm[b] = _gather_block(b * block, min(N, (b + 1) * block), v, out, base, frac, g, offsets, gamma,
-                                      gam, omg, one, bits, False)
+                                      gam, omg, one, bits, inf, False)
     return chg.max(), sm.all()
 
 
 @njit(parallel=True, cache=True)
-def _gather_gauss_seidel(v, stripes, row, forward, base, frac, g, offsets, gamma, gam, omg, one, bits):
+def _gather_gauss_seidel(v, stripes, row, forward, base, frac, g, offsets, gamma, gam, omg, one, bits, inf):
     """In place, one first-axis slice (``row`` nodes) at a time; stripes of slices coloured red / black."""
     S = stripes.shape[0]
     chg = np.zeros(S)
@@ -300,7 +299,7 @@ def _gather_gauss_seidel(v, stripes, row, forward, base, frac, g, offsets, gamma
             for k in range(stop - first):
                 r = first + k if forward else stop - 1 - k
                 c, ok = _gather_block(r * row, (r + 1) * row, v, v, base, frac, g, offsets, gamma, gam, omg, one,
-                                      bits, True)
+                                      bits, inf, True)
                 chg[s] = max(chg[s], c)
                 sm[s] = sm[s] and ok
     return chg.max(), sm.all()
@@ -446,6 +445,10 @@ class CpuSeparableTables(NamedTuple):
     v_axis: np.ndarray  #: [nv] float64: the ẋ nodes
 
 
+#: bytes of per-chunk scratch of the chunked scans (successors, box diagnostics): fixed, whatever the grid
+CHUNK_SCRATCH = (1 << 18) * (4 * 8 * 6 + 64 + 8 * 8)
+
+
 def _base_kernels():
     from . import kernels
 
@@ -483,7 +486,7 @@ class CpuSeparableOperator(_CpuOperator):
         tables = A * P * (4 * 8 + 4 * b + 8 + 1 + 8) + M * (8 + b + 2 + 8 * 3) + 8 * (P + nv)
         work = 4 * M * b * 8  # plane buffers of the threads
         per_node = 2 * b + 1 + ((b + 2 * 8) if transient else 0)
-        return int(grid.size * per_node + tables + work)
+        return int(grid.size * per_node + tables + work + (CHUNK_SCRATCH if transient else 0))
 
     def _build(self, system, grid, dtype):
         nx, nv, nt, nw = grid.shape
@@ -594,12 +597,20 @@ class CpuGatherOperator(_CpuOperator):
 
     @classmethod
     def estimate_bytes(cls, system, grid: Grid, dtype: str, transient: bool = True, steps: int = 1) -> int:
-        """Tables of ``4 + d·b`` bytes per node and action, g, box_exit and two value arrays; ``transient``: the
-        successor scan's ``[A, N]`` rule tables while the tables are built, and the float64 verification."""
+        """Tables of ``4 + d·b`` bytes per node and action, g, box_exit and two value arrays. ``transient``: the
+        larger of the two phases of a solve — building (the successor scan's ``[A, N]`` rule tables beside the
+        tables) and the float64 verification (a second, float64 operator and two float64 value arrays, beside the
+        result and the first operator's box_exit) — plus the chunked scans' scratch."""
         A, N, d = system.n_actions, grid.size, grid.ndim
         b = np.dtype(dtype).itemsize
-        per_node = A * (4 + d * b) + b + 1 + 2 * b + ((A * (1 + b) + 16) if transient else 0)
-        return int(N * per_node)
+
+        def phase(bb):  # one operator of value width bb, its build transient and its two value arrays
+            return A * (4 + d * bb) + bb + 1 + 2 * bb + A * (1 + bb)
+
+        if not transient:
+            return int(N * (A * (4 + d * b) + b + 1 + 2 * b))
+        verify = phase(8) + b + 1 if b < 8 else 0
+        return int(N * max(phase(b), verify) + CHUNK_SCRATCH)
 
     def _build(self, system, grid, dtype):
         k = _base_kernels()
@@ -633,7 +644,8 @@ class CpuGatherOperator(_CpuOperator):
 
     def _args(self):
         t = self.tables
-        return (t.base, t.frac, t.g, self._offsets, *self._scalars())
+        # inf in the values' dtype: the node's own margin is the only one (min(g, inf) = g, no promotion)
+        return (t.base, t.frac, t.g, self._offsets, *self._scalars(), self.dtype.type(np.inf))
 
     def _jacobi(self, v, out):
         return _gather_jacobi(v, out, self.BLOCK, *self._args())

@@ -431,6 +431,10 @@ class SeparableOperator(Operator):
             raise InputError(f"kernel 'separable' needs a 4-D CartPole-like system, {system.name} has {grid.ndim} "
                              "axes; use kernel 'fused'", param="kernel")
         probe = np.random.default_rng(0).uniform(np.array(grid.low), np.array(grid.high), size=(512, 4))
+        gains = [_tau_x(system, a) for a in range(system.n_actions)]
+        if not np.allclose(gains, gains[0], rtol=0, atol=1e-12):  # the x shift is shared by every action
+            raise InputError(f"{system.name}'s x' = x + τ·ẋ has a gain τ that depends on the action ({gains}); the "
+                             "separable kernels share one x shift; use kernel 'fused'", param="kernel")
         for a in range(system.n_actions):
             full = np.asarray(system.step(probe, a, xp=np))
             pz = probe.copy()

@@ -78,8 +78,9 @@ class SolverSettings:
                            choices=lambda: ("auto", *kernel_names()))
     memory_limit: int | None = _setting(None, "bytes the solve may use (default: the device's available memory)")
     devices: int = _setting(1, "shard the grid's tables across this many JAX devices")
-    ordering: str = _setting("jacobi", "sweep ordering (gauss-seidel: in place, block by block along the first "
-                             "axis)", choices=("jacobi", "gauss-seidel"))
+    ordering: str = _setting("jacobi", "sweep ordering (gauss-seidel: in place, block by block along the outer "
+                             "axis — the first, or θ for cpu-separable — same fixed point and bound, often fewer "
+                             "sweeps)", choices=("jacobi", "gauss-seidel"))
     steps: int = _setting(1, "back up this many steps over all action sequences before interpolating (kernel "
                           "multistep; fewer interpolations, less numerical diffusion)")
 
@@ -314,6 +315,8 @@ def solve(
         if settings.devices > 1:
             op.shard(settings.devices)
         values, residuals, done = _iterate(op, settings, initial, progress)
+    box_exit = op.box_exit
+    del op  # its tables are not needed by the float64 verification, which builds its own
     verified, polished = np.nan, 0
     if settings.gamma < 1 and len(residuals):
         budget = int(settings.max_iterations) - len(residuals) if done and settings.dtype == "float32" else 0
@@ -322,7 +325,7 @@ def solve(
         residuals, polished = np.concatenate([residuals, extra]), len(extra)
     seconds = time.perf_counter() - t0
     status, success, message = _outcome(settings, residuals, done, values, verified, polished)
-    exit_fraction, face_fraction = box_diagnostics(system, grid, op.box_exit, values)
+    exit_fraction, face_fraction = box_diagnostics(system, grid, box_exit, values)
     return Solution(
         system=system,
         grid=grid,

@@ -154,3 +154,61 @@ def test_cpu_separable_stores_nothing_per_node_and_fits_81_to_the_fourth():
     steady = get_kernel("cpu-separable").estimate_bytes(cp, big, "float32", transient=False)
     assert steady <= (2 * 4 + 1) * big.size * 1.01
     assert get_kernel("cpu-separable").estimate_bytes(cp, big, "float32") < 2 * 2**30
+
+
+@pytest.mark.parametrize("name, shape, kernel", CPU_CASES)
+def test_compiled_sweeps_report_the_change_of_the_stored_values_exactly(name, shape, kernel):
+    """The reported sup-norm change is ‖v_new − v‖∞ of the stored (float32) values, bit for bit, so a sweep that
+    changes nothing reports 0 and the stop rule sees the rounding the values really have."""
+    s = get_system(name)
+    op = make_operator(s, Grid.for_system(s, shape), 0.9, "float32", kernel)
+    step = op.make_step()
+    v = op.initial()
+    for _ in range(30):
+        vn, change, same = step(v)
+        assert vn.dtype == np.float32
+        assert change == float(np.max(np.abs(vn - v)))
+        assert same == bool(np.all((vn > 0) == (v > 0)))
+        v = vn
+
+
+class _ActionGainCartPole(type(get_system("cartpole"))):
+    """CartPole with x' = x + τ_a·ẋ, τ depending on the action: not the separable structure."""
+
+    def step(self, state, action, xp=np):
+        out = super().step(state, action, xp)
+        x = state[..., 0] + (0.02 if int(action) == 0 else 0.04) * state[..., 1]
+        return xp.stack([x, out[..., 1], out[..., 2], out[..., 3]], axis=-1)
+
+
+def test_separable_kernels_refuse_an_action_dependent_x_gain_and_the_gather_computes_it():
+    s = _ActionGainCartPole()
+    grid = Grid.for_system(s, (7, 9, 11, 9))
+    for kernel in ("separable", "cpu-separable"):
+        with pytest.raises(ValueError, match="depends on the action"):
+            make_operator(s, grid, 0.9, "float64", kernel)
+    v = np.random.default_rng(0).normal(size=grid.size)
+    ref = reference_backup(v.reshape(grid.shape), s, grid, 0.9).reshape(-1)
+    with jax.enable_x64(True):
+        op = make_operator(s, grid, 0.9, "float64", "cpu-gather")
+        np.testing.assert_allclose(op.to_natural(op.apply(op.to_internal(v))), ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("name, shape, kernel", [("kart", (77, 49, 29), "cpu-gather"),
+                                                 ("double-integrator", (401, 401), "cpu-gather"),
+                                                 ("cartpole", (21, 21, 25, 25), "cpu-separable")])
+def test_memory_estimate_of_the_compiled_kernels_covers_a_solve(name, shape, kernel):
+    """What ``check_memory`` relies on: the estimate bounds the arrays a solve allocates (float32 sweeps, then
+    the float64 verification), measured with tracemalloc."""
+    import tracemalloc
+
+    s = get_system(name)
+    grid = Grid.for_system(s, shape)
+    solve(s, Grid.for_system(s, tuple(3 for _ in shape)), kernel=kernel)  # compile and import outside the count
+    tracemalloc.start()
+    try:
+        solve(s, grid, gamma=0.99, kernel=kernel, max_iterations=3)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak <= get_kernel(kernel).estimate_bytes(s, grid, "float32"), peak
