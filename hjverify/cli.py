@@ -17,17 +17,11 @@ from pathlib import Path
 
 from ._json import dumps
 from .errors import HjverifyError
-from .progress import Bar
+from .progress import Bar, enabled
 
 
 class UsageError(HjverifyError):
     """Bad command-line input found by the command line itself."""
-
-
-def _progress_enabled() -> bool:
-    from .progress import enabled
-
-    return enabled()
 
 
 def parse_grid(text: str | None):
@@ -446,7 +440,7 @@ def cmd_bench(args) -> int:
     for name in args.systems:
         if name not in bench_systems():
             raise UsageError(f"no benchmark grids for {name!r}; choose from {', '.join(bench_systems())}")
-    show = _progress_enabled()
+    show = enabled()
 
     def progress(row):
         if show:

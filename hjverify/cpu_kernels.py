@@ -373,7 +373,7 @@ class _CpuOperator:
         self.box_exit, self.tables = self._build(system, grid, dtype)
 
     def to_internal(self, v):
-        return np.array(np.asarray(v, dtype=self.dtype).reshape(-1))
+        return np.array(v, dtype=self.dtype).reshape(-1)  # one copy, converted on the way
 
     def _scalars(self):
         """``(γ, γ, 1 − γ, 1)`` as the compiled loops take them (the last three in the values' dtype) and an empty
