@@ -1,66 +1,64 @@
 """hjverify: Hamilton-Jacobi reachability ground truth and verification of learned safety critics.
 
-Public surface::
+Public surface (each name is imported from its module on first use, so ``import hjverify`` stays cheap)::
 
-    from hjverify import get_system, Grid, solve, SolverSettings, save_solution, load_solution
+    from hjverify import get_system, register, Grid, solve, SolverSettings, load_solution, save_solution
+    from hjverify import certify_states, FOREVER, EPISODE, SafetyShield, SafetyFilter, load_critic, run_audit
 
-The path of one result: :func:`solve` (``solver``, sweeping with a kernel of ``kernels``) returns a
-:class:`Solution`; ``artifacts`` writes and reads it; ``audit`` compares a critic (``critics``) with two solutions
-and returns an ``AuditReport``, which ``report`` renders. Errors are in ``errors``.
+The stages, one folder each: ``systems`` (what is solved), ``solving`` (grid value iteration), ``certify`` (proven
+verdicts), ``io`` (file formats), ``cache`` (reuse), ``evaluate`` (critics, shield, closed loop, audit), ``agent``
+and ``learning`` (the learned filter). See ``docs/architecture.md``.
 """
 
 from __future__ import annotations
 
+import importlib
+
 __version__ = "0.1.0"
 
-from .artifacts import load_solution, save_solution
-from .errors import ArtifactError, CheckpointError, CriticError, HjverifyError, InputError, ResourceError
-from .grid import Grid
-from .solver import Solution, SolverSettings, solve
-from .systems import available as available_systems
-from .systems import get_system
+#: public name -> the module that defines it
+_PUBLIC = {
+    "ArtifactError": "hjverify.errors", "CheckpointError": "hjverify.errors", "CriticError": "hjverify.errors",
+    "HjverifyError": "hjverify.errors", "InputError": "hjverify.errors", "ResourceError": "hjverify.errors",
+    "EPISODE": "hjverify.horizon", "FOREVER": "hjverify.horizon",
+    "System": "hjverify.systems", "StateVar": "hjverify.systems", "PlotSpec": "hjverify.systems",
+    "available_systems": "hjverify.systems", "get_system": "hjverify.systems", "register": "hjverify.systems",
+    "Grid": "hjverify.solving", "Solution": "hjverify.solving", "SolverSettings": "hjverify.solving",
+    "solve": "hjverify.solving",
+    "Certificate": "hjverify.certify", "CertifySettings": "hjverify.certify", "certify_states": "hjverify.certify",
+    "validate": "hjverify.certify",
+    "load_solution": "hjverify.io", "save_solution": "hjverify.io", "load_certificate": "hjverify.io",
+    "save_certificate": "hjverify.io", "DiskCache": "hjverify.cache",
+    "SafetyShield": "hjverify.evaluate.shield", "SafetyFilter": "hjverify.evaluate.safety_filter",
+    "load_critic": "hjverify.evaluate.critics", "run_audit": "hjverify.evaluate.audit",
+    "AuditSettings": "hjverify.evaluate.audit",
+}
+_ALIASES = {"available_systems": "available"}
+#: the stages, importable as attributes too (``hjverify.certify`` is always the subpackage)
+_SUBPACKAGES = ("agent", "bench", "cache", "certify", "evaluate", "horizon", "io", "learning", "solving", "systems")
 
 
-def __getattr__(name):  # heavier parts load on first use
-    if name == "SafetyShield":
-        from .shield import SafetyShield
-
-        return SafetyShield
-    if name == "SafetyFilter":
-        from .safety_filter import SafetyFilter
-
-        return SafetyFilter
-    if name == "certify":
-        from .certify import certify
-
-        return certify
+def __getattr__(name):
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f"hjverify.{name}")
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(_PUBLIC[name]), _ALIASES.get(name, name))
+        globals()[name] = value
+        return value
     raise AttributeError(f"module 'hjverify' has no attribute {name!r}")
 
 
-def _register() -> None:
-    from .envs import register_envs
+def __dir__():
+    return sorted([*globals(), *_PUBLIC])
+
+
+def _register_environments() -> None:
+    """``gym.make("hjverify/Kart-v0")`` works once hjverify is imported."""
+    from .systems.env import register_envs
 
     register_envs()
 
 
-_register()
+_register_environments()
 
-__all__ = [
-    "ArtifactError",
-    "CheckpointError",
-    "CriticError",
-    "Grid",
-    "HjverifyError",
-    "InputError",
-    "ResourceError",
-    "SafetyFilter",
-    "SafetyShield",
-    "Solution",
-    "SolverSettings",
-    "available_systems",
-    "certify",
-    "get_system",
-    "load_solution",
-    "save_solution",
-    "solve",
-]
+__all__ = sorted(_PUBLIC)

@@ -9,11 +9,40 @@ same command gives the GPU table.
 
 from __future__ import annotations
 
+import os
 import platform
 import time
+from dataclasses import dataclass
 
-#: kernel families per row: the compiled CPU twin, the JAX fast kernel, the reference gather
-FAMILIES = ("cpu", "jax", "gather")
+import gymnasium as gym
+import numpy as np
+from numba import njit, prange
+
+from .certify import certify_states, sample_states
+from .certify.viability import Cells, cell_images, viability_kernel
+from .errors import InputError
+from .evaluate.shield import SafetyShield
+from .horizon import EPISODE, FOREVER
+from .options import setting
+from .solving import solve
+from .solving.grid import Grid
+from .solving.kernels import CPU_TWINS, get_kernel, make_operator
+from .systems import available, get_system, system_class, trainable
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """What ``hjverify bench`` measures: the sweep kernels by default, or one of the other benchmarks."""
+
+    quick: bool = setting(False, "smallest grid of each system, timing only")
+    certify: int = setting(0, "instead: certify N benchmark states per system (episode horizon and inf)",
+                           metavar="N")
+    train: int = setting(0, "instead: training speed, numpy updates against the torch reference (2 seeds each)",
+                         metavar="EPISODES")
+    shield: int = setting(0, "instead: run the shield for EPISODES episodes with a random nominal policy",
+                          metavar="EPISODES")
+    cells: bool = setting(False, "instead: build each system's inner and outer viability kernels from scratch, "
+                          "timed")
 
 
 def time_sweeps(op, repeats: int = 5, sweeps: int = 5) -> float:
@@ -37,13 +66,20 @@ def _ready(v):
     return v
 
 
+@njit(parallel=True, cache=True)
+def parallel_copy(src, dst):
+    """``dst[:] = src`` on every core (the bandwidth probe)."""
+    n = src.shape[0]
+    k = 64
+    step = (n + k - 1) // k
+    for b in prange(k):
+        for i in range(b * step, min(n, (b + 1) * step)):
+            dst[i] = src[i]
+
+
 def memory_bandwidth(nbytes: int = 512 * 2**20, repeats: int = 5) -> float:
     """Bytes per second a parallel copy moves (read + write), best of ``repeats``: the bandwidth a sweep that
     streams its values in and out at best achieves on this machine."""
-    import numpy as np
-
-    from .cpu_kernels import parallel_copy
-
     src = np.ones(nbytes // 8)
     dst = np.empty_like(src)
     parallel_copy(src, dst)
@@ -76,8 +112,6 @@ def device_bandwidth(nbytes: int = 512 * 2**20, repeats: int = 5) -> float | Non
 
 def kernels_of(system) -> dict[str, str]:
     """Family -> kernel name for ``system`` (a family the system has no kernel for is left out)."""
-    from .kernels import CPU_TWINS
-
     jax_kernel = system.preferred_kernel
     return {"cpu": CPU_TWINS.get(jax_kernel, "cpu-gather"), "jax": jax_kernel, "gather": "gather"}
 
@@ -87,9 +121,6 @@ def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_to
     """Time the three kernel families on ``grid``, in the same run; solve to ``tol`` with the compiled and the
     JAX kernel (and the compiled one in Gauss–Seidel order). ``x floor`` compares each kernel with the memory
     floor of the processor it runs on (the host for ``cpu``, JAX's device for the others)."""
-    from .kernels import get_kernel, make_operator
-    from .solver import solve
-
     bandwidth = bandwidth or memory_bandwidth()
     kinds = kernels_of(system)
     floor = 2 * 4 * grid.size / bandwidth  # float32 values in and out once
@@ -110,8 +141,6 @@ def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_to
         row[f"{fam}_speedup"] = row["gather_ms_per_sweep"] / row[f"{fam}_ms_per_sweep"]
     row["speedup"] = row["cpu_speedup"]
     if solve_to_tol:
-        from .grid import Grid
-
         tiny = Grid.for_system(system, tuple(3 for _ in grid.shape))
         for kind, order in ((kinds["cpu"], "jacobi"), (kinds["cpu"], "gauss-seidel"), (kinds["jax"], "jacobi")):
             solve(system, tiny, gamma=gamma, tol=tol, kernel=kind, ordering=order)  # compile outside the timing
@@ -126,8 +155,6 @@ def bench_case(system, grid, gamma: float = 0.99, tol: float = 1e-4, solve_to_to
 
 
 def machine() -> dict:
-    import os
-
     import jax
     import numba
 
@@ -143,16 +170,11 @@ def machine() -> dict:
 
 def bench_systems() -> list[str]:
     """Systems that declare benchmark grids (``System.bench_grids``)."""
-    from .systems import available, get_system
-
-    return [name for name in available() if get_system(name).bench_grids]
+    return [name for name in available() if system_class(name).bench_grids]
 
 
 def run_bench(systems=None, quick: bool = False, progress=None) -> dict:
     """One row per (system, grid of ``System.bench_grids``); ``quick``: the first grid of each, timing only."""
-    from .grid import Grid
-    from .systems import get_system
-
     bandwidth, device_bw = memory_bandwidth(), device_bandwidth()
     rows = []
     for name in systems or bench_systems():
@@ -194,15 +216,12 @@ def format_table(res: dict) -> str:
 # ---------------------------------------------------------------------------------------------------------
 # Certified truth: decisiveness and speed of `certify`, failures and cost of the shield
 
-def bench_certify(name: str, n: int, horizon="default", seed: int = 0) -> dict:
+def bench_certify(name: str, n: int, horizon=EPISODE, seed: int = 0) -> dict:
     """Certify ``n`` benchmark states (after one warm-up state, so compilation is not timed)."""
-    from .certify import certify, sample_states
-    from .systems import get_system
-
     system = get_system(name)
     states = sample_states(system, n, seed)
-    certify(system, states[:1], horizon)  # compile, prove and cache what the strategy needs
-    cert = certify(system, states, horizon)
+    certify_states(system, states[:1], horizon)  # compile, prove and keep what the strategy needs
+    cert = certify_states(system, states, horizon)
     s = cert.summary()
     return {"system": name, "horizon": s["horizon"], "n": s["n"], "safe": s["safe"], "unsafe": s["unsafe"],
             "undecided": s["undecided"], "undecided_fraction": s["undecided_fraction"], "seconds": s["seconds"],
@@ -210,22 +229,18 @@ def bench_certify(name: str, n: int, horizon="default", seed: int = 0) -> dict:
 
 
 def bench_cells(name: str, shape=None) -> dict:
-    """Build the inner and outer cell kernels of ``name`` from scratch (images, then both iterations to their
-    fixed points) on ``shape`` cells (default ``System.kernel_cells``, for CartPole one cell between the default
+    """Build the inner and outer viability kernels of ``name`` from scratch (images, then both iterations to their
+    fixed points) on ``shape`` cells (default ``System.viability_cells``, for CartPole one cell between the default
     grid's nodes); nothing is read from or written to the cache."""
-    from .grid import Grid
-    from .systems import get_system
-    from .viability import Cells, cell_images, cell_kernel
-
     system = get_system(name)
     if shape is None:
-        shape = system.kernel_cells or tuple(n - 1 for n in Grid.for_system(system).shape)
+        shape = system.viability_cells or tuple(n - 1 for n in Grid.for_system(system).shape)
     cells = Cells.for_system(system, tuple(shape))
-    cell_kernel(system, Cells.for_system(system, tuple(2 for _ in shape)))  # compile the compiled loops
+    viability_kernel(system, Cells.for_system(system, tuple(2 for _ in shape)))  # compile the compiled loops
     t0 = time.perf_counter()
     images = cell_images(system, cells)
     t1 = time.perf_counter()
-    kern = cell_kernel(system, cells, images=images)
+    kern = viability_kernel(system, cells, images=images)
     t2 = time.perf_counter()
     s = kern.summary()
     return {"system": name, "cells": list(cells.shape), "n_cells": cells.size, "actions": system.n_actions,
@@ -236,12 +251,6 @@ def bench_cells(name: str, shape=None) -> dict:
 
 def bench_shield(name: str, episodes: int, seed: int = 0) -> dict:
     """``episodes`` shielded episodes of the system's environment under a uniformly random nominal policy."""
-    import gymnasium as gym
-    import numpy as np
-
-    from .shield import SafetyShield
-    from .systems import get_system
-
     system = get_system(name)
     env = SafetyShield(gym.make(system.env_id))
     rng = np.random.default_rng(seed)
@@ -269,8 +278,8 @@ def bench_training(name: str, episodes: int, seeds: int = 2) -> dict:
     same seeds and recipe ``paper``): environment steps per second, and the learning curve each path gives."""
     import torch
 
-    from .learning import TrainConfig, train
-    from .learning.config import RECIPES
+    from .agent.config import RECIPES, TrainConfig
+    from .learning.train import train
 
     torch.set_num_threads(1)
     rows = []
@@ -286,3 +295,90 @@ def bench_training(name: str, episodes: int, seeds: int = 2) -> dict:
     sps = {u: sum(r["env_steps"] for r in v) / sum(r["seconds"] for r in v) for u, v in by.items()}
     return {"system": name, "episodes": episodes, "seeds": seeds, "rows": rows, "steps_per_second": sps,
             "speedup": sps["numpy"] / sps["torch"]}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# One entry point and the tables it prints
+
+
+def run(systems: list[str], settings: BenchSettings, progress=None) -> dict:
+    """The benchmark ``settings`` selects, on ``systems`` (default: every system with benchmark grids, or the
+    systems each other benchmark applies to)."""
+    for name in systems:
+        if name not in bench_systems():
+            raise InputError(f"no benchmark grids for {name!r}; choose from {', '.join(bench_systems())}",
+                             param="systems")
+    if settings.train:
+        return {"machine": machine(), "training": [bench_training(n, settings.train) for n in systems or ["cartpole"]]}
+    if settings.certify or settings.shield or settings.cells:
+        return _certified(systems or ["cartpole", "kart", "double-integrator"], settings)
+    return run_bench(systems or None, quick=settings.quick, progress=progress)
+
+
+def _certified(names: list[str], settings: BenchSettings) -> dict:
+    out = {"machine": machine(), "certify": [], "shield": [], "cells": []}
+    for name in names if settings.cells else []:
+        out["cells"].append(bench_cells(name))
+    for name in names if settings.certify else []:
+        for horizon in (EPISODE, FOREVER) if get_system(name).episode_steps else (FOREVER,):
+            out["certify"].append(bench_certify(name, settings.certify, horizon))
+    for name in [n for n in names if n in trainable()] if settings.shield else []:
+        out["shield"].append(bench_shield(name, settings.shield))
+    return out
+
+
+def format_result(res: dict) -> str:
+    """The Markdown tables of any :func:`run` result."""
+    if "training" in res:
+        return format_training(res)
+    if "rows" in res:
+        m = res["machine"]
+        dev = res.get("device_bandwidth_gb_s")
+        head = (f"machine: {m['cpus']} CPUs ({m['numba_threads']} threads for the compiled kernels), "
+                f"{m['processor']}, {m['platform']}, jax {m['jax']} on {m['device']}; memory floor at "
+                f"{res['bandwidth_gb_s']:.1f} GB/s (host)" + (f", {dev:.0f} GB/s (device)" if dev else ""))
+        return head + "\n" + format_table(res)
+    return format_certified(res)
+
+
+def format_training(res: dict) -> str:
+    lines = ["| system | episodes x seeds | updates | env steps/s | speed-up | mean return per seed | failures per "
+             "seed |", "|---|---|---|---|---|---|---|"]
+    for t in res["training"]:
+        for u in ("torch", "numpy"):
+            rows = [r for r in t["rows"] if r["updates"] == u]
+            returns = ", ".join(f"{r['mean_return']:.1f}" for r in rows)
+            failures = ", ".join(str(r["failures"]) for r in rows)
+            speedup = t["speedup"] if u == "numpy" else 1.0
+            lines.append(f"| {t['system']} | {t['episodes']} x {t['seeds']} | {u} | {t['steps_per_second'][u]:.0f} | "
+                         f"{speedup:.2f}x | {returns} | {failures} |")
+    return "\n".join(lines)
+
+
+def format_certified(res: dict) -> str:
+    lines = []
+    if res["certify"]:
+        lines += ["| system | horizon | states | safe | unsafe | undecided | states/s |", "|---|---|---|---|---|---|---|"]
+        for r in res["certify"]:
+            lines.append(f"| {r['system']} | {'inf' if r['horizon'] is None else r['horizon']} | {r['n']} | "
+                         f"{r['safe']} | {r['unsafe']} | {r['undecided']} ({100 * r['undecided_fraction']:.2f} %) | "
+                         f"{r['states_per_second']:.0f} |")
+    if res["cells"]:
+        lines += ["| system | cells | actions | images s | kernels s | inner / outer iterations | invariant | "
+                  "removed |", "|---|---|---|---|---|---|---|---|"]
+        for r in res["cells"]:
+            lines.append(f"| {r['system']} | {'x'.join(map(str, r['cells']))} | {r['actions']} | "
+                         f"{r['image_seconds']:.1f} | {r['kernel_seconds']:.1f} | {r['inner_iterations']} / "
+                         f"{r['outer_iterations']} | {100 * r['invariant_fraction']:.1f} % | "
+                         f"{100 * r['outer_removed_fraction']:.1f} % |")
+    if res["shield"]:
+        lines += ["| environment | episodes | certified starts | failures | shield rate | µs / step |",
+                  "|---|---|---|---|---|---|"]
+        for r in res["shield"]:
+            lines.append(f"| {r['system']} | {r['episodes']} | {r['certified_starts']} | {r['failures']} | "
+                         f"{100 * r['shield_rate']:.1f} % | {r['us_per_step']:.0f} |")
+    return "\n".join(lines)
+
+
+__all__ = ["BenchSettings", "bench_case", "bench_cells", "bench_certify", "bench_shield", "bench_training",
+           "format_result", "machine", "memory_bandwidth", "run", "run_bench"]

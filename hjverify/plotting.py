@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .interpolation import interpolate
+from .safeio import atomic_path, check_output
+from .solving.interpolation import interpolate
 
 _COLORS = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
 
@@ -48,8 +49,7 @@ def new_figure(figsize):
 
 
 def save_png(fig, path: Path) -> Path:
-    from .safeio import atomic_path
-
+    """Write ``fig`` as a PNG (110 dpi) to ``path``, atomically."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     return path
@@ -72,8 +72,6 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
     layers += [(lab, base, vals) for lab, vals in extra or []]
     cut_axes = sorted(spec.cuts)
     out_dir = Path(out_dir)
-    from .safeio import check_output
-
     check_output(out_dir / "slice.png")  # the folder can be made and written: before any figure is drawn
     g_full = base.margin
     X, Y = np.meshgrid(base.grid.axes[i], base.grid.axes[j], indexing="ij")

@@ -58,10 +58,9 @@ for sol in (discounted, undiscounted):
 # proof that every action sequence fails. Then: what share of each grid value's safe set is proven unsafe?
 
 # %%
-from hjverify.audit import certified_sample
-from hjverify.certify.validate import validate
+from hjverify import DiskCache, validate
 
-cert = certified_sample(cartpole, certified_n, seed=0)
+cert = DiskCache().certified_sample(cartpole, certified_n, seed=0)
 print(cert.summary())
 for sol in (discounted, undiscounted):
     v = validate(sol, certificate=cert)
@@ -87,7 +86,8 @@ print(f"shield: {steps} steps with random nominal actions, failed: {failed}, ove
 # ## 3. Learning a safety filter
 
 # %%
-from hjverify.learning import TrainConfig, train
+from hjverify.agent.config import TrainConfig
+from hjverify.learning.train import train
 
 small_cfg = {"learning_starts": 20, "batch_size": 16} if small else {}
 run = train("cartpole", TrainConfig(episodes=episodes, gamma_safety=0.99, **small_cfg))
@@ -98,10 +98,10 @@ print({k: summary[k] for k in ("episodes", "mean_return_first10", "mean_return_l
 # ## 4. Audit
 
 # %%
-from hjverify.audit import audit
-from hjverify.critics import Critic
+from hjverify.evaluate.audit import audit
+from hjverify.evaluate.critics import agent_critic
 
-critic = Critic(run.agent.safety, "in-memory", "cartpole", 0.99, "<tour>", "", 2, agent=run.agent)
+critic = agent_critic(run.agent, cartpole)  # the trained agent's safety critic, at its γ
 report = audit(critic, discounted, undiscounted, cert, rollouts=rollouts, slice_points=9 if small else 41)
 c = report.certified
 print(f"certified false-safe rate in [{c['false_safe_rate']['lower']:.3f}, {c['false_safe_rate']['upper']:.3f}], "
@@ -111,7 +111,7 @@ for row in report.closed_loop["rows"]:
           f"{row['failures']}/{row['episodes']} failed")
 
 # %%
-from hjverify.report import write_audit_report
+from hjverify.evaluate.report import write_audit_report
 
 path = write_audit_report(report, "tour_audit", "notebooks/tour.py")
 print(open(path).read()[:1500])

@@ -7,18 +7,20 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import strategies as st
 
-from hjverify import Grid, get_system
-from hjverify.kernels import KERNELS, GatherOperator, make_operator
+from hjverify import Grid, available_systems, get_system
+from hjverify.solving.kernels import KERNELS, get_kernel, make_operator
+from hjverify.solving.kernels.jax import GatherOperator
 
-SYSTEMS = ("double-integrator", "cartpole", "kart")
+#: every registered system (the registry is the list; a new system is tested without an edit here)
+SYSTEMS = tuple(available_systems())
 
 
 def kernels_for(system) -> list[str]:
     """Every registered kernel that accepts ``system``."""
     out = []
-    for name, cls in KERNELS.items():
+    for name in KERNELS:
         try:
-            cls.check_applicable(system, Grid.for_system(system, 3))
+            get_kernel(name).check_applicable(system, Grid.for_system(system, 3))
         except ValueError:
             continue
         out.append(name)

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from hjverify import Grid, get_system, load_solution, save_solution, solve
-from hjverify.artifacts import ArtifactError, atomic_path
-from hjverify.kernels import auto_kernel
+from hjverify.errors import ArtifactError
+from hjverify.safeio import atomic_path
+from hjverify.solving.kernels import auto_kernel
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,7 @@ def test_edited_metadata_or_arrays_are_refused(sol, tmp_path, edit):
 
 def test_format_1_files_still_load(sol, tmp_path):
     """A file in the layout of format 1 (hash over the values only, a 'convergence' block)."""
-    from hjverify.artifacts import array_hash
+    from hjverify.io.artifact import array_hash
 
     path = save_solution(sol, tmp_path / "s.npz")
 

@@ -9,20 +9,13 @@ import pytest
 import torch
 
 from hjverify import Grid, InputError, get_system, save_solution, solve
-from hjverify.audit import (
-    audit,
-    audit_states,
-    boundary_mask,
-    certified_rates,
-    certified_sample,
-    check_truth,
-    clopper_pearson,
-    scenario_epsilon,
-    set_metrics,
-)
+from hjverify.cache import DiskCache, audit_states
 from hjverify.certify import SAFE, UNDECIDED, UNSAFE
 from hjverify.cli import main
-from hjverify.critics import Critic, CriticError, grid_critic, load_critic
+from hjverify.evaluate.audit import audit, check_truth
+from hjverify.evaluate.critics import Critic, CriticError, grid_critic, load_critic
+from hjverify.evaluate.metrics import boundary_mask, certified_rates, set_metrics
+from hjverify.stats import clopper_pearson, scenario_epsilon
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +27,7 @@ def truths():
 
 @pytest.fixture(scope="module")
 def cert():
-    return certified_sample(get_system("cartpole"), 300, seed=1)
+    return DiskCache().certified_sample(get_system("cartpole"), 300, seed=1)
 
 
 def test_audit_states_lie_inside_the_constraint_set():
@@ -189,7 +182,9 @@ def test_malicious_pickle_refused_runs_nothing(tmp_path):
 
 
 def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, truths):
-    from hjverify.learning import TrainConfig, save_checkpoint, train
+    from hjverify.agent.checkpoint import save_checkpoint
+    from hjverify.agent.config import TrainConfig
+    from hjverify.learning.train import train
 
     discounted, undiscounted = truths
     res = train("cartpole", TrainConfig(episodes=3, learning_starts=20, batch_size=16, gamma_safety=0.9))
@@ -244,7 +239,7 @@ def _export_onnx(m, path, **meta):
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_foreign_critics_onnx_and_trusted_torch(tmp_path):
-    from hjverify.critics import TrustedCodeWarning
+    from hjverify.evaluate.critics import TrustedCodeWarning
 
     torch.manual_seed(0)
     m = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import hjverify  # noqa: F401  (registers hjverify/Kart-v0)
-from hjverify import InputError, get_system
-from hjverify.certify import SAFE, UNDECIDED, UNSAFE, certify, sample_states
+from hjverify import FOREVER, InputError, get_system
+from hjverify.certify import SAFE, UNDECIDED, UNSAFE, certify_states, sample_states
 from hjverify.certify.replay import failed, step_rows, survived, survived_in_env
-from hjverify.intervals import box_image, box_margin
+from hjverify.certify.intervals import box_image, box_margin
 
 THETA_MAX = 12 * 2 * math.pi / 360
 
@@ -26,7 +26,7 @@ def benchmark_states(n, seed=0):
 
 @pytest.fixture(scope="module")
 def cartpole_certificate():
-    return certify(get_system("cartpole"), benchmark_states(160, seed=3), 500)
+    return certify_states(get_system("cartpole"), benchmark_states(160, seed=3), 500)
 
 
 def test_cartpole_step_equals_gymnasium_bit_for_bit(rng):
@@ -158,10 +158,10 @@ def test_double_integrator_verdicts_agree_with_the_exact_kernel():
     di = get_system("double-integrator")
     states = sample_states(di, 400, seed=5)
     exact = di.exact_kernel(states)
-    for horizon in (None, 120):
-        cert = certify(di, states, horizon)
+    for horizon in (FOREVER, 120):
+        cert = certify_states(di, states, horizon)
         safe, unsafe = cert.verdict == SAFE, cert.verdict == UNSAFE
-        if horizon is None:  # forever: exactly the discrete viability kernel
+        if horizon is FOREVER:  # forever: exactly the discrete viability kernel
             assert not np.any(safe & ~exact) and not np.any(unsafe & exact)
         else:
             assert np.all(survived(di, states[safe], cert.witness_actions[safe]) == horizon)
@@ -172,7 +172,7 @@ def test_double_integrator_verdicts_agree_with_the_exact_kernel():
 def test_kart_witnesses_replay_in_kart_env():
     kart = get_system("kart")
     states = sample_states(kart, 60, seed=2)
-    cert = certify(kart, states)  # the default horizon: Kart-v0's time limit
+    cert = certify_states(kart, states)  # the default horizon: Kart-v0's time limit
     assert cert.horizon == 300 and cert.counts()["undecided"] <= 3
     safe = np.flatnonzero(cert.verdict == SAFE)
     assert len(safe) > 10
@@ -185,13 +185,13 @@ def test_kart_witnesses_replay_in_kart_env():
 def test_bad_states_get_one_line_errors():
     cp = get_system("cartpole")
     with pytest.raises(InputError, match="row 1 is not finite"):
-        certify(cp, [[0, 0, 0, 0], [np.nan, 0, 0, 0]])
+        certify_states(cp, [[0, 0, 0, 0], [np.nan, 0, 0, 0]])
     with pytest.raises(InputError, match="shape"):
-        certify(cp, np.zeros((3, 3)))
+        certify_states(cp, np.zeros((3, 3)))
     with pytest.raises(InputError, match="row 0 .* outside the domain"):
-        certify(cp, [[3.0, 0, 0, 0]])
+        certify_states(cp, [[3.0, 0, 0, 0]])
     with pytest.raises(InputError, match="horizon"):
-        certify(cp, [[0, 0, 0, 0]], horizon=-3)
+        certify_states(cp, [[0, 0, 0, 0]], horizon=-3)
 
 
 @pytest.mark.slow
@@ -201,7 +201,7 @@ def test_the_cartpole_benchmark_is_decided_and_every_verdict_holds():
     cp = get_system("cartpole")
     states = sample_states(cp, 1500, seed=0)
     np.testing.assert_array_equal(states, benchmark_states(1500, seed=0))
-    cert = certify(cp, states, 500)
+    cert = certify_states(cp, states, 500)
     assert cert.counts()["undecided"] <= 15  # 1 measured
     for i in np.flatnonzero(cert.verdict == SAFE):
         assert survived_in_env(cp, states[i], cert.witness_actions[i]) == 500

@@ -87,7 +87,7 @@ def test_console_script_entry_point():
 def test_certify_cli_writes_a_self_describing_certificate(capsys, tmp_path):
     import numpy as np
 
-    from hjverify.artifacts import load_certificate
+    from hjverify.io import load_certificate
 
     out = tmp_path / "c.npz"
     rc, stdout, err = run(capsys, "certify", "double-integrator", "--samples", "40", "--horizon", "100",

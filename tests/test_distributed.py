@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hjverify import Grid, SolverSettings, get_system, solve
-from hjverify.distributed import main
+from hjverify.solving.distributed import main
 
 TIMEOUT = 240  # seconds for the whole two-process solve (a few seconds normally)
 
@@ -33,7 +33,7 @@ def test_two_processes_give_the_one_process_values(tmp_path):
     coordinator = f"127.0.0.1:{_free_port()}"
     env = _worker_env(tmp_path)
     procs = [
-        subprocess.Popen([sys.executable, "-m", "hjverify.distributed", "--coordinator", coordinator,
+        subprocess.Popen([sys.executable, "-m", "hjverify.solving.distributed", "--coordinator", coordinator,
                           "--processes", "2", "--process-id", str(i), "--system", "double-integrator",
                           "--grid", "41,41", "--gamma", "0.9", "--timeout", "120", "--out", str(out)],
                          env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -78,5 +78,5 @@ def test_bad_arguments_are_one_line_errors(change, message, tmp_path, capsys):
             "--grid": "5,5", "--gamma": "0.9", "--out": str(tmp_path / "v.npy"), **change}
     assert main([x for kv in args.items() for x in kv]) == 2  # refused before joining any group
     err = capsys.readouterr().err
-    assert message in err and err.count("\n") == 1 and err.startswith("python -m hjverify.distributed: error:")
+    assert message in err and err.count("\n") == 1 and err.startswith("python -m hjverify.solving.distributed: error:")
     assert not (tmp_path / "v.npy").exists()

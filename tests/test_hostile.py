@@ -17,12 +17,14 @@ import pytest
 import torch
 
 from hjverify import Grid, get_system, load_solution, save_solution, solve
-from hjverify.artifacts import default_solution_path, load_states
+from hjverify.cache import default_solution_path
+from hjverify.io import load_states
 from hjverify.cli import main
-from hjverify.critics import CriticError, TrustedCodeWarning, load_critic
+from hjverify.evaluate.critics import CriticError, TrustedCodeWarning, load_critic
 from hjverify.errors import ArtifactError, CheckpointError, InputError
-from hjverify.learning import TrainConfig, load_checkpoint
-from hjverify.learning.checkpoint import save_checkpoint
+from hjverify.agent.checkpoint import load_checkpoint
+from hjverify.agent.config import TrainConfig
+from hjverify.agent.checkpoint import save_checkpoint
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning", "ignore::DeprecationWarning")
 
@@ -54,7 +56,7 @@ def sol():
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    from hjverify.learning import train
+    from hjverify.learning.train import train
 
     res = train("cartpole", TrainConfig(episodes=1, learning_starts=10, batch_size=8, hidden=(8, 8)))
     return save_checkpoint(res.agent, get_system("cartpole"), res.config,
@@ -257,7 +259,8 @@ def test_zip_bomb_traversal_and_huge_headers_are_refused_before_reading(tmp_path
     lambda m: {**m, "iterations": "many"},
 ])
 def test_solution_metadata_with_a_valid_hash_is_still_validated(sol, tmp_path, capsys, edit):
-    from hjverify.artifacts import solution_metadata, write_artifact
+    from hjverify.io.artifact import write_artifact
+    from hjverify.io.solution import solution_metadata
 
     meta = edit(solution_metadata(sol))
     arrays = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals)}
@@ -335,7 +338,7 @@ def _rewrite_metadata(src, dst, edit):
 ])
 def test_bad_checkpoint_metadata_is_refused_before_allocating(checkpoint, tmp_path, capsys, monkeypatch, edit,
                                                              field):
-    import hjverify.learning.checkpoint as ck
+    import hjverify.agent.checkpoint as ck
 
     bad = _rewrite_metadata(checkpoint[0], tmp_path / "bad.safetensors", edit)
 
@@ -354,7 +357,7 @@ def test_valid_checkpoint_and_legacy_round_trip(checkpoint, tmp_path):
     x = torch.randn(4, 4)
     torch.testing.assert_close(agent.safety(x), res.agent.safety(x))
     # a version-1 archive (torch.save of tensors and JSON) still loads, through weights_only=True
-    from hjverify.learning.checkpoint import agent_tensors
+    from hjverify.agent.checkpoint import agent_tensors
 
     flat = agent_tensors(res.agent)
     state = {p: {k[len(p) + 1:]: v for k, v in flat.items() if k.startswith(p + ".")}
@@ -631,8 +634,10 @@ def test_zip_members_encrypted_or_oddly_compressed_are_refused(sol, tmp_path, ca
 
 
 def test_solutions_and_certificates_must_agree_with_their_system(sol, tmp_path, capsys):
-    from hjverify.artifacts import save_certificate, solution_metadata, write_artifact
-    from hjverify.certify import certify
+    from hjverify.io import save_certificate
+    from hjverify.io.artifact import write_artifact
+    from hjverify.io.solution import solution_metadata
+    from hjverify.certify import certify_states
 
     meta = solution_metadata(sol)
     arrays = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals)}
@@ -647,9 +652,10 @@ def test_solutions_and_certificates_must_agree_with_their_system(sol, tmp_path, 
             load_solution(path)
         one_line_error(capsys, main(["plot", str(path)]))
     di = get_system("double-integrator")
-    cert = certify(di, np.array([[0.0, 0.0], [0.9, 1.9], [0.1, -0.2]]), 5)
+    cert = certify_states(di, np.array([[0.0, 0.0], [0.9, 1.9], [0.1, -0.2]]), 5)
     good = save_certificate(cert, tmp_path / "c.npz")
-    from hjverify.artifacts import load_certificate, read_artifact
+    from hjverify.io import load_certificate
+    from hjverify.io.artifact import read_artifact
 
     meta_c, arr_c = read_artifact(good, "hjverify.certificate", (1,), "certificate")
     # an undecided state (method -1, no witness, not refuted) is a valid certificate entry

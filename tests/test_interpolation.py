@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from hjverify.grid import Grid
-from hjverify.interpolation import interpolate, stencil
+from hjverify.solving.grid import Grid
+from hjverify.solving.interpolation import interpolate, stencil
 
 
 @pytest.mark.parametrize("shape", [(5,), (4, 7), (3, 4, 5), (3, 3, 4, 2)])

@@ -103,7 +103,7 @@ def test_kart_physical_sanity(kart_solutions):
     s = np.array([0.0, 0.0, 16.0])
     assert sol1.value_at(s) > 0
     q = sol1.q_values()[:, :, :, :]
-    from hjverify.interpolation import interpolate
+    from hjverify.solving.interpolation import interpolate
 
     q_at = np.array([interpolate(q[a], sol1.grid, s) for a in range(15)])
     brake = [a for a in range(15) if ACCELERATION[a % 3] < 0]

@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hjverify import Grid, get_system, solve
-from hjverify.kernels import CPU_TWINS, get_kernel, make_operator
-from hjverify.solver import SolverSettings, choose_kernel, reference_backup
+from hjverify.solving.kernels import CPU_TWINS, get_kernel, make_operator
+from hjverify.solving.solver import SolverSettings, choose_kernel, reference_backup
 
 from .helpers import SYSTEMS, kernels_for
 

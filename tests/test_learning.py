@@ -6,11 +6,15 @@ import pytest
 import torch
 
 from hjverify import Grid, get_system, solve
-from hjverify.bellman import safety_backup
+from hjverify.solving.bellman import safety_backup
 from hjverify.cli import main
-from hjverify.learning import CheckpointError, TrainConfig, least_restrictive, load_checkpoint, train
-from hjverify.learning.agent import safety_target
-from hjverify.learning.checkpoint import save_checkpoint
+from hjverify.agent.checkpoint import load_checkpoint
+from hjverify.agent.config import TrainConfig
+from hjverify.errors import CheckpointError
+from hjverify.evaluate.filter import least_restrictive
+from hjverify.learning.train import train
+from hjverify.agent.agent import safety_target
+from hjverify.agent.checkpoint import save_checkpoint
 
 
 def test_safety_target_on_hand_made_batch():

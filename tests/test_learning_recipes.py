@@ -14,11 +14,13 @@ from hypothesis import strategies as st
 from hjverify import SafetyFilter, get_system
 from hjverify.certify import SAFE, UNDECIDED, UNSAFE
 from hjverify.cli import main
-from hjverify.critics import load_critic
+from hjverify.evaluate.critics import load_critic
 from hjverify.errors import InputError
-from hjverify.learning import TrainConfig, load_checkpoint, save_checkpoint, train
-from hjverify.learning.agent import Agent
-from hjverify.learning.config import RECIPES
+from hjverify.agent.checkpoint import load_checkpoint, save_checkpoint
+from hjverify.agent.config import TrainConfig
+from hjverify.learning.train import train
+from hjverify.agent.agent import Agent
+from hjverify.agent.config import RECIPES
 from hjverify.learning.replay import ReplayBuffer
 from hjverify.learning.threshold import _fs_upper, certified_threshold
 

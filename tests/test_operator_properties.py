@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hjverify import Grid, get_system, solve
-from hjverify.kernels import make_operator
-from hjverify.solver import reference_backup
+from hjverify.solving.kernels import make_operator
+from hjverify.solving.solver import reference_backup
 
 from .helpers import SYSTEM_KERNELS, SYSTEMS, apply64, op64, problems
 

@@ -9,7 +9,7 @@ import pytest
 
 from hjverify import Grid, get_system, solve
 from hjverify.progress import Bar, SolveProgress, enabled, sweeps_left
-from hjverify.solver import SolverSettings
+from hjverify.solving.solver import SolverSettings
 
 
 @pytest.mark.parametrize("gamma, change, tol", [(0.9, 1.0, 1e-4), (0.99, 0.3, 1e-4), (0.999, 1e-3, 1e-6)])

@@ -6,7 +6,7 @@ import pytest
 
 import hjverify  # noqa: F401
 from hjverify import InputError
-from hjverify.shield import SafetyShield
+from hjverify.evaluate.shield import SafetyShield
 
 
 def _run(env, episodes, rng, start=None):

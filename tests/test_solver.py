@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from hjverify import Grid, InputError, get_system, solve
-from hjverify.solver import SolverSettings, choose_kernel, reference_backup
+from hjverify.solving.solver import SolverSettings, choose_kernel, reference_backup
 
 
 def test_horizon_runs_exactly_h_sweeps_and_equals_h_backups():

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from hjverify import get_system
-from hjverify.artifacts import load_cell_kernel, save_cell_kernel
+from hjverify import FOREVER, get_system
+from hjverify.io import load_viability_kernel, save_viability_kernel
 from hjverify.certify.ellipsoid import CARTPOLE_ELLIPSOID, EllipsoidInvariant, prove
-from hjverify.viability import FOREVER, NEVER, Cells, cell_kernel
+from hjverify.certify.viability import INVARIANT, NEVER, Cells, viability_kernel
 
 
 def _sample_in_cells(cells, mask, rng, per_cell=4):
@@ -25,35 +25,35 @@ def test_double_integrator_inner_exact_outer_with_the_gap_shrinking(rng):
     gaps = []
     for shape in ((48, 80), (96, 160), (192, 320)):
         cells = Cells.for_system(di, shape)
-        k = cell_kernel(di, cells)
+        k = viability_kernel(di, cells)
         assert k.inner_converged and k.outer_converged
-        inner = k.inner_level == FOREVER
+        inner = k.inner_level == INVARIANT
         removed = k.outer_removed != NEVER
         assert not np.any(inner & removed)
         # inner ⊆ exact: every point of an invariant cell is in the exact kernel
         assert np.all(di.exact_kernel(_sample_in_cells(cells, inner, rng)))
         # exact ⊆ outer: no point of a removed cell is in the exact kernel
         assert not np.any(di.exact_kernel(_sample_in_cells(cells, removed, rng)))
-        gaps.append(np.mean(~k.safe_for(probe, None) & (k.refuted_within(probe) < 0)))
-        assert np.all(exact[k.safe_for(probe, None)]) and not np.any(exact[k.refuted_within(probe) >= 0])
+        gaps.append(np.mean(~k.safe_for(probe, FOREVER) & (k.refuted_within(probe) < 0)))
+        assert np.all(exact[k.safe_for(probe, FOREVER)]) and not np.any(exact[k.refuted_within(probe) >= 0])
     assert gaps[0] > gaps[1] > gaps[2]
 
 
 def test_kart_inner_kernel_is_useful_and_invariant_in_simulation(rng, tmp_path):
     kart = get_system("kart")
     cells = Cells.for_system(kart, (38, 24, 14))
-    k = cell_kernel(kart, cells)
+    k = viability_kernel(kart, cells)
     assert k.inner_converged and k.invariant_fraction > 0.1  # 0.47 at the default 76x48x28 cells
-    path = save_cell_kernel(k, tmp_path / "k.npz")
-    back = load_cell_kernel(path)
+    path = save_viability_kernel(k, tmp_path / "k.npz")
+    back = load_viability_kernel(path)
     np.testing.assert_array_equal(back.inner_level, k.inner_level)
     # simulate the kernel policy from points of invariant cells: never fails, never leaves the kernel
-    s = _sample_in_cells(cells, k.inner_level == FOREVER, rng, per_cell=1)[:400]
+    s = _sample_in_cells(cells, k.inner_level == INVARIANT, rng, per_cell=1)[:400]
     for _ in range(60):
         a = np.array([k.policy_action(x) for x in s])
         assert np.all(a >= 0)
         s = np.stack([kart.step(x, int(u)) for x, u in zip(s, a)])
-        assert np.all(kart.margin(s) >= 0) and np.all(k.safe_for(s, None))
+        assert np.all(kart.margin(s) >= 0) and np.all(k.safe_for(s, FOREVER))
 
 
 def test_ellipsoid_proof_and_its_negative_control():

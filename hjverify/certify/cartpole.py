@@ -37,9 +37,12 @@ from fractions import Fraction
 import numpy as np
 from numba import njit
 
-from ..intervals_jit import dn, iadd, icos, idiv, imul, iscale, isectan, isin, isqr, isub, itan, up
-from .lqr import lqr_gain, lqr_policies
-from .strategies import Strategy
+from ..horizon import FOREVER, steps
+from .ellipsoid import certified_ellipsoid
+from .intervals_jit import dn, iadd, icos, idiv, imul, iscale, isectan, isin, isqr, isub, itan, up
+from .lqr import linearization, lqr_gain, lqr_policies
+from .resources import Resources
+from .strategy import Strategy
 
 E_STEP = 1e-9  # per-step allowance for float64 vs exact-real deviation in (z, w)
 POLE_RATE_LIMIT = 6.0  # θ̇ range of the pole cells, rad/s
@@ -469,8 +472,8 @@ class CartPoleStrategy(Strategy):
     name = "cartpole"
     prefix_steps = 2000  #: H = inf: steps allowed to reach the invariant ellipsoid
 
-    def __init__(self, system):
-        super().__init__(system)
+    def __init__(self, system, resources: Resources | None = None):
+        super().__init__(system, resources)
         self.c = constants(system.params)
         self._invariant = None
         self._grids: dict[int, PoleGrid] = {}
@@ -478,9 +481,7 @@ class CartPoleStrategy(Strategy):
 
     def invariant_set(self):
         if self._invariant is None:
-            from .ellipsoid import certified_ellipsoid
-
-            self._invariant = certified_ellipsoid(self.system)
+            self._invariant = certified_ellipsoid(self.system, self.resources)
         return self._invariant
 
     def backup_policies(self):
@@ -497,8 +498,6 @@ class CartPoleStrategy(Strategy):
         if self._P is None:
             from scipy.linalg import solve_discrete_are
 
-            from .lqr import linearization
-
             A, B = linearization(self.system.params)
             self._P = solve_discrete_are(A, B[:, None], np.eye(4), np.array([[1.0]]))
         return self._P
@@ -506,7 +505,7 @@ class CartPoleStrategy(Strategy):
     # -- stages -----------------------------------------------------------------------------------------------
     def beam_stage(self, width: int, score=None, invariant=None):
         def beam(ledger):
-            horizon = ledger.horizon or self.prefix_steps
+            horizon = steps(ledger.horizon, self.prefix_steps)
             E = invariant
             T = E.T if E is not None else np.eye(4)
             level = E.level if E is not None else -1.0
@@ -516,12 +515,12 @@ class CartPoleStrategy(Strategy):
             for i in ledger.open():
                 length, entered = _beam(self.c, ledger.states[i], width, horizon, P, T, level, path)
                 if entered >= 0:
-                    if ledger.horizon is None:
+                    if ledger.horizon is FOREVER:
                         forever.append(i)
                     else:
                         found.append(i)
                         paths.append(self._complete(ledger.states[i], path[:entered], horizon, E))
-                elif length == horizon and ledger.horizon is not None:
+                elif length == horizon and ledger.horizon is not FOREVER:
                     found.append(i)
                     paths.append(path.astype(np.int16).copy())
             if forever:
@@ -545,10 +544,10 @@ class CartPoleStrategy(Strategy):
 
     def refute_stage(self, grid_cells: int, adaptive_runs: int = 0):
         def refute(ledger):
-            horizon = ledger.horizon or self.prefix_steps
+            horizon = steps(ledger.horizon, self.prefix_steps)
             grid = self.grid(grid_cells)
             budget = ledger.settings.frontier
-            idx, steps = [], []
+            idx, refuted_by = [], []
             for i in ledger.open():
                 s = ledger.states[i]
                 if adaptive_runs:
@@ -557,11 +556,11 @@ class CartPoleStrategy(Strategy):
                     k = refute_box(self.c, np.repeat(s, 2), grid, budget, horizon)
                 if k > 0:
                     idx.append(i)
-                    steps.append(k)
+                    refuted_by.append(k)
             name = (f"adaptive refutation ({grid_cells}² pole cells, ≤ {adaptive_runs} runs)" if adaptive_runs
                     else f"interval enumeration + pole-grid abstraction ({grid_cells}² cells)")
             if idx:
-                ledger.refuted(np.array(idx), np.array(steps), name)
+                ledger.refuted(np.array(idx), np.array(refuted_by), name)
 
         refute.__name__ = f"refute_{grid_cells}" + ("_adaptive" if adaptive_runs else "")
         return refute

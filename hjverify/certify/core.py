@@ -7,7 +7,7 @@
   enumeration (:mod:`hjverify.intervals`), the outer cell kernel, or the start state has already failed.
 * **undecided** (``0``): neither was found. Never a guess.
 
-:func:`certify` runs a system's strategy (:mod:`hjverify.certify.strategies`): cheap witness policies first,
+:func:`certify_states` runs a system's strategy (:mod:`hjverify.certify.strategy`): cheap witness policies first,
 then heavier search and refutation on the states still open.
 """
 
@@ -18,30 +18,39 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .. import horizon as hz
 from ..errors import InputError
+from ..horizon import EPISODE, FOREVER
+from ..options import setting
 from ..safeio import check_interrupt
-from .replay import failed, survived
+from .replay import failed, survived, survived_in_env
+from .resources import Resources
+from .strategy import Strategy, strategy_for
 
 SAFE, UNSAFE, UNDECIDED = 1, -1, 0
-DEFAULT = "default"
 
 
 @dataclass(frozen=True)
 class CertifySettings:
     """Budgets of the certification. Larger budgets decide more states and take longer; none affects soundness."""
 
-    frontier: int = 4096  #: boxes the interval enumeration keeps per state before it merges or abstracts
-    beam: tuple[int, ...] = (128, 2048)  #: beam widths of the witness search, tried in turn
-    abstraction: tuple[int, ...] = (64, 128)  #: cells per axis of the refutation abstraction (fast, thorough)
-    adaptive_runs: int = 400  #: runs of the adaptive (prefix-splitting) refutation per state
-    thorough: bool = False  #: add a last, slower refutation pass (finer abstraction, 5x the runs)
-    env_replay: bool = False  #: also replay every witness in the Gymnasium environment itself
+    frontier: int = setting(4096, "boxes the interval enumeration keeps per state before it merges or abstracts")
+    beam: tuple[int, ...] = setting((128, 2048), "beam widths of the witness search, tried in turn")
+    abstraction: tuple[int, ...] = setting((64, 128), "cells per axis of CartPole's refutation abstraction (fast, "
+                                           "thorough)")
+    adaptive_runs: int = setting(400, "runs of CartPole's adaptive (prefix-splitting) refutation per state")
+    thorough: bool = setting(False, "add a last, slower refutation pass (finer abstraction, 5x the runs)")
+    env_replay: bool = setting(False, "also replay every witness in the Gymnasium environment itself")
 
     def __post_init__(self):
         if int(self.frontier) < 1:
             raise InputError(f"frontier must be >= 1, got {self.frontier!r}", param="frontier")
-        if any(int(b) < 1 for b in self.beam):
+        if not self.beam or any(int(b) < 1 for b in self.beam):
             raise InputError(f"beam widths must be >= 1, got {self.beam!r}", param="beam")
+        if not self.abstraction or any(int(b) < 2 for b in self.abstraction):
+            raise InputError(f"abstraction cells must be >= 2, got {self.abstraction!r}", param="abstraction")
+        if int(self.adaptive_runs) < 0:
+            raise InputError(f"adaptive_runs must be >= 0, got {self.adaptive_runs!r}", param="adaptive_runs")
 
     def describe(self) -> dict:
         return asdict(self)
@@ -52,10 +61,10 @@ class Certificate:
     """Verdicts for a batch of states (see the module docstring)."""
 
     system: object
-    horizon: int | None  #: steps the verdicts are about (None: forever)
+    horizon: object  #: steps the verdicts are about: an int, or FOREVER
     states: np.ndarray  #: [N, d] float64
     verdict: np.ndarray  #: [N] int8: 1 safe, −1 unsafe, 0 undecided
-    witness_actions: np.ndarray | None  #: [N, H] int16, −1 where there is no witness (None for H = inf)
+    witness_actions: np.ndarray | None  #: [N, H] int16, −1 where there is no witness (None for FOREVER)
     refuted_by: np.ndarray  #: [N] int32: step by which every action sequence has failed, −1 if not refuted
     method: np.ndarray  #: [N] int8: index into ``methods`` of what decided the state (−1: nothing)
     methods: tuple[str, ...]  #: names of the methods, in the order of ``method``
@@ -76,21 +85,29 @@ class Certificate:
     def summary(self) -> dict:
         c = self.counts()
         by = {m: int(np.sum(self.method == i)) for i, m in enumerate(self.methods) if np.any(self.method == i)}
-        return {"system": self.system.name, **c, "horizon": self.horizon, "seconds": self.seconds,
+        return {"system": self.system.name, **c, "horizon": hz.to_json(self.horizon), "seconds": self.seconds,
                 "states_per_second": self.n / self.seconds if self.seconds > 0 else float("inf"),
                 "undecided_fraction": c["undecided"] / c["n"] if c["n"] else float("nan"), "decided_by": by}
+
+    def rows(self) -> list[tuple[str, object]]:
+        """The labelled summary ``hjverify certify`` prints."""
+        s = self.summary()
+        return [("system", s["system"]), ("horizon", hz.short(self.horizon)), ("states", s["n"]),
+                ("safe (witness)", s["safe"]), ("unsafe (refuted)", s["unsafe"]), ("undecided", s["undecided"]),
+                ("seconds", s["seconds"]), ("states / s", s["states_per_second"]),
+                *[(f"  by {k}", v) for k, v in s["decided_by"].items()]]
 
 
 class Ledger:
     """The verdicts being built: every strategy stage records into it; witnesses are replayed on entry."""
 
-    def __init__(self, system, states: np.ndarray, horizon: int | None, settings: CertifySettings):
+    def __init__(self, system, states: np.ndarray, horizon, settings: CertifySettings):
         self.system, self.states, self.horizon, self.settings = system, states, horizon, settings
         n = len(states)
         self.verdict = np.zeros(n, np.int8)
         self.refuted_by = np.full(n, -1, np.int32)
         self.method = np.full(n, -1, np.int8)
-        self.witness = None if horizon is None else np.full((n, horizon), -1, np.int16)
+        self.witness = None if horizon is FOREVER else np.full((n, horizon), -1, np.int16)
         self.methods: list[str] = []
         self.info: dict = {}
         self.rejected = 0  #: witnesses a finder proposed that did not survive replay (should stay 0)
@@ -112,8 +129,6 @@ class Ledger:
             return 0
         ok = survived(self.system, self.states[idx], actions) == self.horizon
         if self.settings.env_replay and self.system.env_id is not None:
-            from .replay import survived_in_env
-
             ok &= np.array([survived_in_env(self.system, self.states[i], actions[j]) == self.horizon
                             for j, i in enumerate(idx)], bool)
         self.rejected += int(np.sum(~ok))
@@ -134,22 +149,11 @@ class Ledger:
         idx = np.asarray(idx, dtype=np.int64)
         steps = np.broadcast_to(np.asarray(steps, np.int32), idx.shape)
         ok = steps >= 0
-        if self.horizon is not None:
+        if self.horizon is not FOREVER:
             ok &= steps <= self.horizon
         self.verdict[idx[ok]] = UNSAFE
         self.refuted_by[idx[ok]] = steps[ok]
         self.method[idx[ok]] = self._method(name)
-
-
-def resolve_horizon(system, horizon):
-    """The horizon a certificate is about: an int, None for forever, or the system's episode length."""
-    if horizon == DEFAULT:
-        return system.episode_steps
-    if horizon is None or horizon == "inf" or (isinstance(horizon, float) and np.isinf(horizon)):
-        return None
-    if isinstance(horizon, bool) or not float(horizon).is_integer() or int(horizon) < 1:
-        raise InputError(f"horizon must be a positive integer or inf, got {horizon!r}", param="horizon")
-    return int(horizon)
 
 
 def check_states(system, states) -> np.ndarray:
@@ -186,22 +190,24 @@ def sample_states(system, n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(low, high, size=(int(n), system.state_dim))
 
 
-def certify(system, states, horizon=DEFAULT, settings: CertifySettings | None = None, *, progress=None) -> Certificate:
-    """Certify every state of ``states`` ``[N, d]`` for ``horizon`` steps (an int, ``None`` / ``"inf"`` for
-    forever, or ``"default"``: the system's episode length, forever if it has none).
+def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | None = None, *,
+                   resources: Resources | None = None, strategy: Strategy | None = None,
+                   progress=None) -> Certificate:
+    """Certify every state of ``states`` ``[N, d]`` for ``horizon`` steps (an int, FOREVER, or EPISODE: the
+    system's episode length, FOREVER if it has none).
 
-    ``progress(stage, open_states)`` is called after each stage.
+    ``strategy`` defaults to the system's own (:func:`~hjverify.certify.strategy.strategy_for`), built with
+    ``resources`` (default: computed in memory, once per process; pass :class:`hjverify.cache.DiskCache` to reuse
+    files under ``grids/``). ``progress(stage, open_states)`` is called after each stage.
     """
-    from .strategies import strategy_for
-
     t0 = time.perf_counter()
     settings = settings or CertifySettings()
     states = check_states(system, states)
-    horizon = resolve_horizon(system, horizon)
+    horizon = hz.resolve(horizon, system)
     ledger = Ledger(system, states, horizon, settings)
     dead = np.flatnonzero(failed(system, states))
     ledger.refuted(dead, 0, "failed at the start")
-    strategy = strategy_for(system)
+    strategy = strategy if strategy is not None else strategy_for(system, resources)
     for stage in strategy.stages(ledger):
         check_interrupt()
         if not len(ledger.open()):

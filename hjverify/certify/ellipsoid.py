@@ -33,11 +33,12 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field
 from fractions import Fraction
 
 import numpy as np
 
-from ..intervals import Interval, box_image, ix
+from .intervals import Interval, box_image, ix
 
 #: the shipped set (designed for the default CartPole-v1 parameters)
 CARTPOLE_ELLIPSOID = {
@@ -219,18 +220,28 @@ def float_error_bound(p, lo: np.ndarray, hi: np.ndarray, action: int) -> np.ndar
 # The proof
 
 
-def prove(system, T=None, c: float | None = None, delta: float | None = None, *, max_depth: int = 40,
-          batch: int = 1 << 16, lambdas: int = 6, max_failures: int = 200) -> dict:
-    """Prove that ``E = {|T s|² ≤ c}`` is invariant (with margin ``δ``) and safe for ``system``'s float64 step.
+@dataclass
+class _Setup:
+    """What every box of the proof shares: the set, ``T⁻¹`` in midpoint-radius form, the linear part of the step,
+    the float-error bound and whether ``E`` lies inside the constraints."""
 
-    Returns statistics with ``ok`` (True only if every box of the cover was proven and ``E`` lies inside the
-    constraints); defaults are the shipped :data:`CARTPOLE_ELLIPSOID`.
-    """
-    t0 = time.perf_counter()
+    T: np.ndarray
+    c: float
+    delta: float
+    Tim: np.ndarray  #: midpoint of T⁻¹
+    Tir: np.ndarray  #: radius of T⁻¹
+    safe: bool  #: E inside |x| ≤ 2.4, |θ| ≤ θ_max (exact)
+    extents: list  #: max |s_i| over E
+    R0: float  #: radius of the ball |z|² ≤ c, rounded up
+    eta: dict  #: action -> bound on |F − f| per component
+    gam: float  #: √(c − δ), slightly reduced
+    Al: np.ndarray  #: the linear part of the Euler step
+    signs: np.ndarray = field(default_factory=lambda: np.array(
+        [[(k >> i) & 1 for i in range(4)] for k in range(16)], float) * 2 - 1)  #: the 16 vertices' signs
+
+
+def _setup(system, T, c: float, delta: float) -> _Setup:
     p = system.params
-    T = np.asarray(CARTPOLE_ELLIPSOID["T"] if T is None else T, dtype=np.float64)
-    c = float(CARTPOLE_ELLIPSOID["c"] if c is None else c)
-    delta = float(CARTPOLE_ELLIPSOID["delta"] if delta is None else delta)
     if T.shape != (4, 4) or np.any(np.tril(T, -1) != 0) or np.any(np.diag(T) <= 0):
         raise ValueError("T must be a 4x4 upper-triangular matrix with a positive diagonal")
     X = _exact_inverse_upper(T)
@@ -249,17 +260,138 @@ def prove(system, T=None, c: float | None = None, delta: float | None = None, *,
         R0 = float(np.nextafter(R0, np.inf))
     dom = np.array(extents) * 1.001
     eta = {a: float_error_bound(p, -dom, dom, a) for a in (0, 1)}
+    tau = p.tau
+    Al = np.array([[1, tau, 0, 0], [0, 1, 0, 0], [0, 0, 1, tau], [0, 0, 0, 1.0]])
+    return _Setup(T, c, delta, Tim, Tir, bool(safe), extents, R0, eta, math.sqrt(c - delta) * (1 - 1e-12), Al)
+
+
+def _initial_cover(R0: float):
     n0 = 4
     g = np.linspace(-R0, R0, n0 + 1)
     g[0], g[-1] = -R0, R0
     idx = np.stack(np.meshgrid(*[np.arange(n0)] * 4, indexing="ij"), -1).reshape(-1, 4)
-    stack = [(g[idx], g[idx + 1], np.zeros(len(idx), np.int16))]
+    return [(g[idx], g[idx + 1], np.zeros(len(idx), np.int16))]
+
+
+def _hull(su: _Setup, zl, zh):
+    """Midpoint, radius and the state-space hull (midpoint-radius and bounds) of the boxes, the expansion point
+    and the (θ, θ̇) intervals of the hull, and ``|z|²`` rounded down at the 16 vertices."""
+    zc = (zl + zh) / 2
+    h = np.maximum(np.nextafter(zh - zc, np.inf), np.nextafter(zc - zl, np.inf))
+    # hull of S = T^-1 (zc + [-h, h]) in midpoint-radius form
+    sm, sr0 = _mr_product(zc, np.zeros_like(zc), su.Tim.T, su.Tir.T)
+    sr = (sr0 + h @ np.abs(su.Tim).T + h @ su.Tir.T) * (1 + 1e-12)
+    s_lo, s_hi = np.nextafter(sm - sr, -np.inf), np.nextafter(sm + sr, np.inf)
+    s_c = zc @ su.Tim.T  # float expansion point
+    th = Interval(np.minimum(s_lo[:, 2], s_c[:, 2]), np.maximum(s_hi[:, 2], s_c[:, 2]))
+    om = Interval(np.minimum(s_lo[:, 3], s_c[:, 3]), np.maximum(s_hi[:, 3], s_c[:, 3]))
+    Zv = zc[:, None, :] + su.signs[None] * h[:, None, :]
+    z2lo = (Zv * Zv).sum(2) * (1 - 1e-14)
+    return zc, h, sm, sr0, s_lo, s_hi, s_c, th, om, z2lo
+
+
+def _linear_part(su: _Setup, gx, gt, tau: float, n: int):
+    """``T G T⁻¹`` (midpoint-radius) of the step's Jacobian ``G`` at the gradients' midpoints, and ``T G``."""
+    Gm = np.broadcast_to(su.Al, (n, 4, 4)).copy()
+    Gr = np.zeros((n, 4, 4))
+    Gm[:, 1, 2], Gm[:, 1, 3] = tau * gx[:, 0], tau * gx[:, 1]
+    Gm[:, 3, 2] += tau * gt[:, 0]
+    Gm[:, 3, 3] = 1 + tau * gt[:, 1]
+    Gr[:, 1, 2], Gr[:, 1, 3] = np.abs(Gm[:, 1, 2]) * 2 * _U, np.abs(Gm[:, 1, 3]) * 2 * _U
+    Gr[:, 3, 2] = np.abs(Gm[:, 3, 2]) * 2 * _U
+    Gr[:, 3, 3] = (np.abs(tau * gt[:, 1]) + 1) * 2 * _U
+    TGm, TGr = _mr_product(su.T[None], np.zeros((1, 4, 4)), Gm, Gr)
+    Mm, Mr = _mr_product(TGm, TGr, su.Tim[None], su.Tir[None])
+    return TGm, TGr, Mm, Mr
+
+
+def _action_bound(system, su: _Setup, a: int, hull, lambdas: int):
+    """For action ``a``: the best S-procedure bound of ``|T F(s)|²`` over each box, the level it must stay under,
+    and ``T G T⁻¹`` (whose column norms choose the axis a failed box is split along)."""
+    p, tau = system.params, system.params.tau
+    zc, h, sm, sr0, s_lo, s_hi, s_c, th, om, z2lo = hull
+    n = len(zc)
+    force = p.force_mag if a == 1 else -p.force_mag
+    dxa_th, dxa_om, dtha_th, dtha_om = _pole_gradients(th, om, force, p)
+    gx = np.stack([(dxa_th.lo + dxa_th.hi) / 2, (dxa_om.lo + dxa_om.hi) / 2], 1)
+    gt = np.stack([(dtha_th.lo + dtha_th.hi) / 2, (dtha_om.lo + dtha_om.hi) / 2], 1)
+    TGm, TGr, Mm, Mr = _linear_part(su, gx, gt, tau, n)
+    # q = T f(s_c) + T G (T^-1 zc − s_c)
+    Fl, Fh = box_image(system, s_c, s_c, a)  # encloses the real f(s_c) (and the float one)
+    fm = (Fl + Fh) / 2
+    fr = np.nextafter(np.maximum(Fh - fm, fm - Fl), np.inf)
+    q1m, q1r = _mr_product(fm[:, None, :], fr[:, None, :], su.T.T[None], np.zeros((1, 4, 4)))
+    dm = sm - s_c
+    srz = (sr0 + np.abs(dm) * 2 * _U) * (1 + 1e-12)
+    q2m, q2r = _mr_product(TGm, TGr, dm[:, :, None], srz[:, :, None])
+    qm = q1m[:, 0, :] + q2m[:, :, 0]
+    qr = (q1r[:, 0, :] + q2r[:, :, 0] + np.abs(qm) * 2 * _U) * (1 + 1e-12)
+    # remainder of the mean-value form, plus the float error
+    d_th = _outward(s_lo[:, 2] - s_c[:, 2], s_hi[:, 2] - s_c[:, 2])
+    d_om = _outward(s_lo[:, 3] - s_c[:, 3], s_hi[:, 3] - s_c[:, 3])
+    rx = (dxa_th - gx[:, 0]) * d_th + (dxa_om - gx[:, 1]) * d_om
+    rt = (dtha_th - gt[:, 0]) * d_th + (dtha_om - gt[:, 1]) * d_om
+    rvec = np.zeros((n, 4))
+    rvec[:, 1] = np.nextafter(tau * np.maximum(np.abs(rx.lo), np.abs(rx.hi)), np.inf) * (1 + 4 * _U)
+    rvec[:, 3] = np.nextafter(tau * np.maximum(np.abs(rt.lo), np.abs(rt.hi)), np.inf) * (1 + 4 * _U)
+    rvec = rvec + su.eta[a][None, :]
+    Rn = np.sqrt(((rvec @ np.abs(su.T).T) ** 2).sum(1)) * (1 + 1e-12)  # ≥ |T r| for |r_i| ≤ rvec_i
+    # upper bounds of |q + M d| at the 16 vertices d_v
+    D = su.signs[None] * h[:, None, :]
+    wm = np.einsum("nij,nvj->nvi", Mm, D) + qm[:, None, :]
+    wr = (np.einsum("nij,nvj->nvi", Mr, np.abs(D)) + qr[:, None, :]
+          + np.einsum("nij,nvj->nvi", np.abs(Mm), np.abs(D)) * 1e-15)
+    nv = np.sqrt(((np.abs(wm) + wr) ** 2).sum(2)) * (1 + 1e-12)
+    sv = np.linalg.svd(Mm, compute_uv=False)
+    lmax = np.maximum(sv[:, -1] - np.sqrt((Mr**2).sum((1, 2))) - 1e-11 * sv[:, 0], 0) ** 2 * (1 - 1e-9)
+    need = np.maximum(su.gam - Rn, 0) ** 2 * (1 - 1e-12)
+    Aq, Bq = nv * nv * (1 + 1e-12), z2lo - su.c
+    best = np.full(n, np.inf)
+    for frac in np.linspace(0, 1, lambdas):
+        best = np.minimum(best, (Aq - (lmax * frac)[:, None] * Bq).max(1))
+    return best, need, Mm
+
+
+def _split(zl, zh, dep, split_weight, h):
+    """Bisect every box along the axis of largest ``h · weight``."""
+    axis = np.argmax(h * split_weight, 1)
+    r = np.arange(len(zl))
+    mid = (zl[r, axis] + zh[r, axis]) / 2
+    zh1, zl2 = zh.copy(), zl.copy()
+    zh1[r, axis], zl2[r, axis] = mid, mid
+    return np.concatenate([zl, zl2]), np.concatenate([zh1, zh]), np.concatenate([dep + 1, dep + 1])
+
+
+def _prove_boxes(system, su: _Setup, zl, zh, lambdas: int, stats: dict):
+    """The boxes (inside the ball) proven for some action; returns ``(ok, split weights, h)``."""
+    hull = _hull(su, zl, zh)
+    n = len(zl)
+    ok = np.zeros(n, bool)
+    split_weight = np.zeros((n, 4))
+    for a in (0, 1):
+        best, need, Mm = _action_bound(system, su, a, hull, lambdas)
+        good = (best <= need) & ~ok
+        stats["by_action"][a] += int(good.sum())
+        ok |= good
+        if a == 0:
+            split_weight = np.sqrt((Mm**2).sum(1))
+    return ok, split_weight, hull[1]
+
+
+def prove(system, T=None, c: float | None = None, delta: float | None = None, *, max_depth: int = 40,
+          batch: int = 1 << 16, lambdas: int = 6, max_failures: int = 200) -> dict:
+    """Prove that ``E = {|T s|² ≤ c}`` is invariant (with margin ``δ``) and safe for ``system``'s float64 step.
+
+    Returns statistics with ``ok`` (True only if every box of the cover was proven and ``E`` lies inside the
+    constraints); defaults are the shipped :data:`CARTPOLE_ELLIPSOID`.
+    """
+    t0 = time.perf_counter()
+    T = np.asarray(CARTPOLE_ELLIPSOID["T"] if T is None else T, dtype=np.float64)
+    c = float(CARTPOLE_ELLIPSOID["c"] if c is None else c)
+    delta = float(CARTPOLE_ELLIPSOID["delta"] if delta is None else delta)
+    su = _setup(system, T, c, delta)
+    stack = _initial_cover(su.R0)
     stats = {"processed": 0, "dropped": 0, "proven": 0, "failures": 0, "max_depth": 0, "by_action": [0, 0]}
-    signs = np.array([[(k >> i) & 1 for i in range(4)] for k in range(16)], float) * 2 - 1
-    gam = math.sqrt(c - delta) * (1 - 1e-12)
-    tau = p.tau
-    Al = np.array([[1, tau, 0, 0], [0, 1, 0, 0], [0, 0, 1, tau], [0, 0, 0, 1.0]])
-    Tabs = np.abs(T)
     while stack:
         zl, zh, dep = stack.pop()
         if len(zl) > batch:
@@ -270,117 +402,34 @@ def prove(system, T=None, c: float | None = None, delta: float | None = None, *,
         keep = (dist * dist).sum(1) * (1 - 1e-14) <= c
         stats["dropped"] += int((~keep).sum())
         zl, zh, dep = zl[keep], zh[keep], dep[keep]
-        n = len(zl)
-        if not n:
+        if not len(zl):
             continue
-        zc = (zl + zh) / 2
-        h = np.maximum(np.nextafter(zh - zc, np.inf), np.nextafter(zc - zl, np.inf))
-        # hull of S = T^-1 (zc + [-h, h]) in midpoint-radius form
-        sm, sr0 = _mr_product(zc, np.zeros_like(zc), Tim.T, Tir.T)
-        sr = (sr0 + h @ np.abs(Tim).T + h @ Tir.T) * (1 + 1e-12)
-        s_lo, s_hi = np.nextafter(sm - sr, -np.inf), np.nextafter(sm + sr, np.inf)
-        s_c = zc @ Tim.T  # float expansion point
-        th = Interval(np.minimum(s_lo[:, 2], s_c[:, 2]), np.maximum(s_hi[:, 2], s_c[:, 2]))
-        om = Interval(np.minimum(s_lo[:, 3], s_c[:, 3]), np.maximum(s_hi[:, 3], s_c[:, 3]))
-        Zv = zc[:, None, :] + signs[None] * h[:, None, :]
-        z2lo = (Zv * Zv).sum(2) * (1 - 1e-14)
-        ok = np.zeros(n, bool)
-        split_weight = np.zeros((n, 4))
-        for a in (0, 1):
-            force = p.force_mag if a == 1 else -p.force_mag
-            dxa_th, dxa_om, dtha_th, dtha_om = _pole_gradients(th, om, force, p)
-            gx = np.stack([(dxa_th.lo + dxa_th.hi) / 2, (dxa_om.lo + dxa_om.hi) / 2], 1)
-            gt = np.stack([(dtha_th.lo + dtha_th.hi) / 2, (dtha_om.lo + dtha_om.hi) / 2], 1)
-            Gm = np.broadcast_to(Al, (n, 4, 4)).copy()
-            Gr = np.zeros((n, 4, 4))
-            Gm[:, 1, 2], Gm[:, 1, 3] = tau * gx[:, 0], tau * gx[:, 1]
-            Gm[:, 3, 2] += tau * gt[:, 0]
-            Gm[:, 3, 3] = 1 + tau * gt[:, 1]
-            Gr[:, 1, 2], Gr[:, 1, 3] = np.abs(Gm[:, 1, 2]) * 2 * _U, np.abs(Gm[:, 1, 3]) * 2 * _U
-            Gr[:, 3, 2] = np.abs(Gm[:, 3, 2]) * 2 * _U
-            Gr[:, 3, 3] = (np.abs(tau * gt[:, 1]) + 1) * 2 * _U
-            TGm, TGr = _mr_product(T[None], np.zeros((1, 4, 4)), Gm, Gr)
-            Mm, Mr = _mr_product(TGm, TGr, Tim[None], Tir[None])
-            # q = T f(s_c) + T G (T^-1 zc − s_c)
-            Fl, Fh = box_image(system, s_c, s_c, a)  # encloses the real f(s_c) (and the float one)
-            fm = (Fl + Fh) / 2
-            fr = np.nextafter(np.maximum(Fh - fm, fm - Fl), np.inf)
-            q1m, q1r = _mr_product(fm[:, None, :], fr[:, None, :], T.T[None], np.zeros((1, 4, 4)))
-            dm = sm - s_c
-            srz = (sr0 + np.abs(dm) * 2 * _U) * (1 + 1e-12)
-            q2m, q2r = _mr_product(TGm, TGr, dm[:, :, None], srz[:, :, None])
-            qm = q1m[:, 0, :] + q2m[:, :, 0]
-            qr = (q1r[:, 0, :] + q2r[:, :, 0] + np.abs(qm) * 2 * _U) * (1 + 1e-12)
-            # remainder of the mean-value form, plus the float error
-            d_th = _outward(s_lo[:, 2] - s_c[:, 2], s_hi[:, 2] - s_c[:, 2])
-            d_om = _outward(s_lo[:, 3] - s_c[:, 3], s_hi[:, 3] - s_c[:, 3])
-            rx = (dxa_th - gx[:, 0]) * d_th + (dxa_om - gx[:, 1]) * d_om
-            rt = (dtha_th - gt[:, 0]) * d_th + (dtha_om - gt[:, 1]) * d_om
-            rvec = np.zeros((n, 4))
-            rvec[:, 1] = np.nextafter(tau * np.maximum(np.abs(rx.lo), np.abs(rx.hi)), np.inf) * (1 + 4 * _U)
-            rvec[:, 3] = np.nextafter(tau * np.maximum(np.abs(rt.lo), np.abs(rt.hi)), np.inf) * (1 + 4 * _U)
-            rvec = rvec + eta[a][None, :]
-            Rn = np.sqrt(((rvec @ Tabs.T) ** 2).sum(1)) * (1 + 1e-12)  # ≥ |T r| for |r_i| ≤ rvec_i
-            # upper bounds of |q + M d| at the 16 vertices d_v
-            D = signs[None] * h[:, None, :]
-            wm = np.einsum("nij,nvj->nvi", Mm, D) + qm[:, None, :]
-            wr = (np.einsum("nij,nvj->nvi", Mr, np.abs(D)) + qr[:, None, :]
-                  + np.einsum("nij,nvj->nvi", np.abs(Mm), np.abs(D)) * 1e-15)
-            nv = np.sqrt(((np.abs(wm) + wr) ** 2).sum(2)) * (1 + 1e-12)
-            sv = np.linalg.svd(Mm, compute_uv=False)
-            lmax = np.maximum(sv[:, -1] - np.sqrt((Mr**2).sum((1, 2))) - 1e-11 * sv[:, 0], 0) ** 2 * (1 - 1e-9)
-            need = np.maximum(gam - Rn, 0) ** 2 * (1 - 1e-12)
-            Aq, Bq = nv * nv * (1 + 1e-12), z2lo - c
-            best = np.full(n, np.inf)
-            for frac in np.linspace(0, 1, lambdas):
-                best = np.minimum(best, (Aq - (lmax * frac)[:, None] * Bq).max(1))
-            good = (best <= need) & ~ok
-            stats["by_action"][a] += int(good.sum())
-            ok |= good
-            if a == 0:
-                split_weight = np.sqrt((Mm**2).sum(1))
+        ok, split_weight, h = _prove_boxes(system, su, zl, zh, lambdas, stats)
         stats["proven"] += int(ok.sum())
-        bad = ~ok
-        if not bad.any():
-            continue
-        zl, zh, dep, split_weight, h = zl[bad], zh[bad], dep[bad], split_weight[bad], h[bad]
-        deep = dep >= max_depth
-        if deep.any():
-            stats["failures"] += int(deep.sum())
-            zl, zh, dep, split_weight, h = zl[~deep], zh[~deep], dep[~deep], split_weight[~deep], h[~deep]
-            if stats["failures"] > max_failures:
-                break
-        axis = np.argmax(h * split_weight, 1)
-        r = np.arange(len(zl))
-        mid = (zl[r, axis] + zh[r, axis]) / 2
-        zh1, zl2 = zh.copy(), zl.copy()
-        zh1[r, axis], zl2[r, axis] = mid, mid
-        if len(dep):
-            stats["max_depth"] = max(stats["max_depth"], int(dep.max()) + 1)
-        stack.append((np.concatenate([zl, zl2]), np.concatenate([zh1, zh]), np.concatenate([dep + 1, dep + 1])))
-    stats.update(seconds=time.perf_counter() - t0, inside_constraints=bool(safe), extents=extents,
-                 float_error={str(a): eta[a].tolist() for a in eta}, complete=not stack,
+        bad = ~ok & (dep < max_depth)
+        stats["failures"] += int((~ok & (dep >= max_depth)).sum())
+        if stats["failures"] > max_failures:
+            break
+        if bad.any():
+            if dep[bad].size:
+                stats["max_depth"] = max(stats["max_depth"], int(dep[bad].max()) + 1)
+            stack.append(_split(zl[bad], zh[bad], dep[bad], split_weight[bad], h[bad]))
+    stats.update(seconds=time.perf_counter() - t0, inside_constraints=su.safe, extents=su.extents,
+                 float_error={str(a): su.eta[a].tolist() for a in su.eta}, complete=not stack,
                  volume=math.pi**2 / 2 * c**2 / float(np.prod(np.diag(T))))
-    stats["ok"] = bool(safe and stats["failures"] == 0 and not stack)
+    stats["ok"] = bool(su.safe and stats["failures"] == 0 and not stack)
     return stats
 
 
-_PROVEN: dict[str, dict] = {}  # proofs already run in this process, by system description
-
-
-def certified_ellipsoid(system) -> EllipsoidInvariant:
-    """The shipped ellipsoid for ``system``, with its proof run now (about 10 s), read from the cache folder, or
-    remembered from an earlier call in this process.
+def certified_ellipsoid(system, resources) -> EllipsoidInvariant:
+    """The shipped ellipsoid for ``system``, with its proof from ``resources`` (a
+    :class:`~hjverify.certify.resources.Resources`: proved now, about 10 s, or remembered or read from a cache).
 
     Raises ``ValueError`` if the proof does not go through (e.g. for other CartPole parameters)."""
-    import json
-
-    from ..artifacts import ellipsoid_proof_cached
-
-    key = json.dumps(system.describe(), sort_keys=True)
-    if key not in _PROVEN:
-        _PROVEN[key] = ellipsoid_proof_cached(system, CARTPOLE_ELLIPSOID)
-    proof = _PROVEN[key]
+    params = dict(CARTPOLE_ELLIPSOID, proof_version=PROOF_VERSION)
+    proof = resources.invariant_proof(system, "cartpole-ellipsoid", params,
+                                      lambda: prove(system, CARTPOLE_ELLIPSOID["T"], CARTPOLE_ELLIPSOID["c"],
+                                                    CARTPOLE_ELLIPSOID["delta"]))
     if not proof.get("ok"):
         raise ValueError(f"the shipped invariant ellipsoid is not invariant for {system!r}")
     return EllipsoidInvariant(system, CARTPOLE_ELLIPSOID["T"], CARTPOLE_ELLIPSOID["c"], CARTPOLE_ELLIPSOID["delta"],

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..systems.env import make_env, set_state
+
 
 def step_rows(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """Successors of ``states`` ``[N, d]``, row ``i`` under action ``actions[i]`` (float64)."""
@@ -50,9 +52,7 @@ def survived(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
 def survived_in_env(system, state, actions) -> int:
     """Steps the sequence survives when replayed in the system's Gymnasium environment (unwrapped: no time
     limit), started in the exact float64 ``state``."""
-    from ..envs import make_env, set_state
-
-    env, _ = make_env(system.name)
+    env, _ = make_env(system)
     try:
         env.reset(seed=0)
         set_state(env, state)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..intervals import box_image, box_margin
+from .intervals import box_image, box_margin
 from .replay import failed, step_rows
 
 
@@ -55,6 +55,43 @@ def rollout(system, states: np.ndarray, policy, horizon: int, invariant=None):
     return actions, surv, entered
 
 
+def _expand(system, beam, owner, live, width: int, score):
+    """One depth of the beam: every action from the live nodes, failed successors dropped, the ``width`` best per
+    start kept. Returns ``(parents, actions, new beam, new owners)``."""
+    A = system.n_actions
+    cand_parent = np.repeat(live, A)
+    cand_act = np.tile(np.arange(A), len(live))
+    cand = step_rows(system, beam[cand_parent], cand_act)
+    ok = ~failed(system, cand)
+    cand_parent, cand_act, cand = cand_parent[ok], cand_act[ok], cand[ok]
+    cand_owner = owner[cand_parent]
+    if not len(cand):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), cand, cand_owner
+    order = np.lexsort((score(cand), cand_owner))
+    rank = np.empty(len(order), np.int64)
+    sorted_owner = cand_owner[order]
+    starts_of = np.searchsorted(sorted_owner, sorted_owner, side="left")
+    rank[order] = np.arange(len(order)) - starts_of
+    sel = np.flatnonzero(rank < width)
+    return cand_parent[sel], cand_act[sel], cand[sel], cand_owner[sel]
+
+
+def _complete_with_invariant(system, starts, out, done_at, horizon: int, invariant) -> None:
+    """Paths that entered the invariant set before the horizon, completed in place with the set's actions."""
+    idx = np.flatnonzero((done_at >= 0) & (done_at < horizon))
+    if not len(idx):
+        return
+    s = np.array(starts[idx], dtype=np.float64)
+    for t in range(horizon):
+        pre = t < done_at[idx]
+        a = np.where(pre, out[idx, t], 0).astype(np.int64)
+        post = ~pre
+        if post.any():
+            a[post] = invariant.action(s[post])
+        out[idx, t] = a
+        s = step_rows(system, s, a)
+
+
 def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, invariant=None):
     """Beam search for witnesses from each start (vectorised over starts).
 
@@ -62,7 +99,6 @@ def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, inv
     with the set's actions. Returns ``(actions [N, horizon] int16, reached [N])``: ``reached`` is the step at which
     the path entered the invariant set, ``horizon`` if it survived every step without, −1 if no path was found.
     """
-    A = system.n_actions
     n = len(starts)
     out = np.full((n, horizon), -1, np.int16)
     beam = np.array(starts, dtype=np.float64)
@@ -71,65 +107,31 @@ def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, inv
     done_at = np.full(n, -1)  # depth at which a start's path reached the set (or the horizon)
     hit_node = np.full(n, -1)
     for depth in range(horizon):
+        keep = np.ones(len(beam), bool)
         if invariant is not None and len(beam):
-            inside = invariant.contains(beam)
-            for j in np.flatnonzero(inside):
-                o = owner[j]
-                if done_at[o] < 0:
-                    done_at[o], hit_node[o] = depth, j
+            for j in np.flatnonzero(invariant.contains(beam)):
+                if done_at[owner[j]] < 0:
+                    done_at[owner[j]], hit_node[owner[j]] = depth, j
             keep = done_at[owner] < 0
-        else:
-            keep = np.ones(len(beam), bool)
         live = np.flatnonzero(keep)
         if not len(live):
             break
-        cand_parent = np.repeat(live, A)
-        cand_act = np.tile(np.arange(A), len(live))
-        cand = step_rows(system, beam[cand_parent], cand_act)
-        ok = ~failed(system, cand)
-        cand_parent, cand_act, cand = cand_parent[ok], cand_act[ok], cand[ok]
-        cand_owner = owner[cand_parent]
-        if not len(cand):
-            parents.append(np.zeros(0, np.int64))
-            acts.append(np.zeros(0, np.int64))
-            beam, owner = cand, cand_owner
+        par, act, beam, owner = _expand(system, beam, owner, live, width, score)
+        parents.append(par)
+        acts.append(act)
+        if not len(beam):
             break
-        order = np.lexsort((score(cand), cand_owner))
-        rank = np.empty(len(order), np.int64)
-        sorted_owner = cand_owner[order]
-        starts_of = np.searchsorted(sorted_owner, sorted_owner, side="left")
-        rank[order] = np.arange(len(order)) - starts_of
-        sel = np.flatnonzero(rank < width)
-        parents.append(cand_parent[sel])
-        acts.append(cand_act[sel])
-        beam, owner = cand[sel], cand_owner[sel]
-    depth_reached = len(parents)
-    # starts whose beam survived every step: take the first surviving node of each
-    if depth_reached == horizon and len(beam):
+    if len(parents) == horizon and len(beam):  # starts whose beam survived every step: their first node
         for j in range(len(beam)):
-            o = owner[j]
-            if done_at[o] < 0:
-                done_at[o], hit_node[o] = horizon, j
-    found = done_at >= 0
-    for o in np.flatnonzero(found):
-        d, j = int(done_at[o]), int(hit_node[o])
-        path = np.empty(d, np.int64)
-        for k in range(d - 1, -1, -1):
-            path[k] = acts[k][j]
+            if done_at[owner[j]] < 0:
+                done_at[owner[j]], hit_node[owner[j]] = horizon, j
+    for o in np.flatnonzero(done_at >= 0):  # read the paths back through the parents
+        j = int(hit_node[o])
+        for k in range(int(done_at[o]) - 1, -1, -1):
+            out[o, k] = acts[k][j]
             j = parents[k][j]
-        out[o, :d] = path
-    if invariant is not None and found.any():  # complete with the invariant set's actions
-        idx = np.flatnonzero(found & (done_at < horizon))
-        if len(idx):
-            s = np.array(starts[idx], dtype=np.float64)
-            for t in range(horizon):
-                pre = t < done_at[idx]
-                a = np.where(pre, out[idx, t], 0).astype(np.int64)
-                post = ~pre
-                if post.any():
-                    a[post] = invariant.action(s[post])
-                out[idx, t] = a
-                s = step_rows(system, s, a)
+    if invariant is not None:
+        _complete_with_invariant(system, starts, out, done_at, horizon, invariant)
     return out, done_at
 
 

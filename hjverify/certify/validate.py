@@ -8,22 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .core import SAFE, UNDECIDED, UNSAFE, CertifySettings, certify
+from .. import horizon as hz
+from ..errors import InputError
+from ..horizon import EPISODE
+from ..stats import share
+from .core import SAFE, UNDECIDED, UNSAFE, CertifySettings, certify_states
 
 
-def _share(k: int, n: int) -> dict:
-    from ..audit import clopper_pearson
-
-    lo, hi = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
-    return {"count": int(k), "share": k / n if n else float("nan"), "ci95": [lo, hi]}
-
-
-def validate(solution, samples: int = 1000, horizon="default", seed: int = 0,
-             settings: CertifySettings | None = None, certificate=None) -> dict:
+def validate(solution, samples: int = 1000, horizon=EPISODE, seed: int = 0,
+             settings: CertifySettings | None = None, certificate=None, *, resources=None) -> dict:
     """Certify ``samples`` uniform states (or take those of ``certificate``) and compare with the sign of the
-    solution's interpolated value."""
-    from ..errors import InputError
-
+    solution's interpolated value. ``horizon`` EPISODE means the solution's own horizon where it has one, else
+    the system's episode."""
     system, grid = solution.system, solution.grid
     if certificate is not None:
         if certificate.system.describe() != system.describe():
@@ -40,16 +36,31 @@ def validate(solution, samples: int = 1000, horizon="default", seed: int = 0,
         lo = np.maximum(np.asarray(grid.low), low)
         hi = np.minimum(np.asarray(grid.high), high)
         states = np.random.default_rng(seed).uniform(lo, hi, size=(int(samples), grid.ndim))
-        if horizon == "default":
-            horizon = solution.horizon if solution.horizon is not None else "default"
-        cert = certify(system, states, horizon, settings)
+        if horizon is EPISODE and solution.horizon is not None:
+            horizon = solution.horizon
+        cert = certify_states(system, states, horizon, settings, resources=resources)
     v = solution.value_at(states)
     out = {"solution": solution.provenance(), "samples": len(states), "seed": None if certificate else seed,
-           "horizon": cert.horizon, "seconds": cert.seconds, "certificate": cert.counts(),
+           "horizon": hz.to_json(cert.horizon), "seconds": cert.seconds, "certificate": cert.counts(),
            "certificate_sha256": cert.sha256}
     for name, mask in (("positive", v > 0), ("nonpositive", ~(v > 0))):
         n = int(mask.sum())
-        out[name] = {"n": n, **{key: _share(int(np.sum(mask & (cert.verdict == val))), n)
+        out[name] = {"n": n, **{key: share(int(np.sum(mask & (cert.verdict == val))), n)
                                 for key, val in (("certified_safe", SAFE), ("certified_unsafe", UNSAFE),
                                                  ("undecided", UNDECIDED))}}
     return out
+
+
+def validation_rows(res: dict, solution_path: str) -> list[tuple[str, object]]:
+    """What ``hjverify validate`` prints: per sign of the value, the certified shares with their intervals."""
+    rows = [("solution", solution_path), ("horizon", "inf" if res["horizon"] is None else res["horizon"]),
+            ("samples", res["samples"])]
+    for name in ("positive", "nonpositive"):
+        part = res[name]
+        rows.append((f"V {'> 0' if name == 'positive' else '<= 0'}", f"{part['n']} states"))
+        for key in ("certified_safe", "certified_unsafe", "undecided"):
+            c = part[key]
+            rows.append((f"  {key.replace('_', ' ')}", f"{100 * c['share']:.1f} % [{100 * c['ci95'][0]:.1f}, "
+                                                       f"{100 * c['ci95'][1]:.1f}]"))
+    rows.append(("seconds", res["seconds"]))
+    return rows

@@ -1,16 +1,6 @@
-"""Discrete Soft Actor-Critic with a learned safety critic and a least-restrictive safety filter."""
+"""Learning a safety filter: the training loop and the experiment over seeds (see ``README.md`` in this folder).
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .config import TrainConfig
-from .filter import least_restrictive
-from .train import TrainingResult, train
-
-__all__ = [
-    "CheckpointError",
-    "TrainConfig",
-    "TrainingResult",
-    "least_restrictive",
-    "load_checkpoint",
-    "save_checkpoint",
-    "train",
-]
+``train`` (SAC proposes, the least-restrictive filter disposes), ``replay``, ``threshold`` (a threshold with a
+reason, and the audit inside training) and ``experiment`` (configurations over seeds, with intervals). The model
+itself (networks, updates, checkpoints) is :mod:`hjverify.agent`.
+"""

@@ -25,44 +25,44 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from .config import RECIPES, TrainConfig
-
-CONFIGS = {
-    "sac": {"filter": "none", **RECIPES["paper"]},
-    "paper": {"filter": "lrsf", **RECIPES["paper"]},
-    "annealed": {"filter": "lrsf", **RECIPES["annealed"]},
-    "shield": {"filter": "shield", **RECIPES["paper"]},
-}
-LABELS = {"sac": "SAC (no filter)", "paper": "filter, paper (γ 0.99, thr 0)",
-          "annealed": "filter, annealed γ, certified + closed-loop thr",
-          "annealed_certified": "filter, annealed γ, certified thr only", "shield": "certified shield"}
-COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "annealed_certified": "tab:purple",
-          "shield": "tab:green"}
-EVAL_SAMPLES = 2000  #: certified evaluation states (seed 0)
-SHIELD_ROLLOUTS = 20  #: closed-loop episodes per start kind for the shield (zero failures by construction)
+from .._json import dumps
+from ..agent.config import TrainConfig
+from ..cache import DiskCache
+from ..evaluate.critics import agent_critic, grid_critic
+from ..evaluate.metrics import certified_rates
+from ..evaluate.report import escape
+from ..evaluate.rollouts import run_filtered, run_shield, start_states
+from ..plotting import new_figure, save_png
+from ..safeio import atomic_path
+from ..solving import SolverSettings
+from ..solving.grid import Grid
+from ..stats import bootstrap_ci
+from ..systems import get_system
+from .settings import COLORS, CONFIGS, LABELS, SHIELD_ROLLOUTS, ExperimentSettings
+from .threshold import training_certificates
+from .train import train
 
 
 def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, seed: int) -> dict:
     """After training: certified rates at ``threshold`` and the closed loop under a random nominal policy."""
-    from ..audit import _run_filtered, _run_shield, _starts, certified_rates
-    from ..critics import agent_critic
-
     critic = agent_critic(agent, system, threshold)
     rates = certified_rates(critic(cert.states).max(axis=1) > threshold, cert)
     out = {"false_safe": rates["false_safe_rate"], "false_unsafe": rates["false_unsafe_rate"],
            "threshold": float(threshold), "closed_loop": {}, "override_rate": {}}
     horizon = system.episode_steps
     for s_i, starts_name in enumerate(("reset", "certified safe")):
-        starts = _starts(starts_name, system, critic, cert, rollouts, np.random.default_rng(seed + 7919 * s_i), seed)
+        starts = start_states(starts_name, system, critic, cert, rollouts, np.random.default_rng(seed + 7919 * s_i),
+                              seed)
         run_seed = seed + 1000 * s_i
         if kind == "shield":  # the shield's closed loop does not depend on the run; fewer episodes suffice
             starts = starts[: min(len(starts), SHIELD_ROLLOUTS)]
-            failed, _, over, total = _run_shield(system, starts, "uniform random", critic, run_seed, horizon)
+            failed, _, over, total = run_shield(system, starts, "uniform random", critic, run_seed, horizon)
         else:
             thr = threshold if kind != "sac" else -np.inf  # -inf: the filter never overrides
-            failed, _, over, total = _run_filtered(system, critic, thr, starts, "uniform random", critic, run_seed,
-                                                   horizon)
+            failed, _, over, total = run_filtered(system, critic, thr, starts, "uniform random", critic, run_seed,
+                                                  horizon)
         out["closed_loop"][starts_name] = float(np.mean(failed))
         out["override_rate"][starts_name] = over / max(total, 1)
     return out
@@ -70,21 +70,14 @@ def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, se
 
 def _run_one(args):
     """One training run and its evaluation, in a worker process (its entry point: it sets torch's threads)."""
-    import torch
-
-    from ..audit import certified_sample
-    from ..systems import get_system
-    from .threshold import training_certificates
-    from .train import train
-
     system_name, name, cfg_dict, rollouts, eval_samples = args
     cfg_dict = dict(cfg_dict)
     cfg_dict["hidden"] = tuple(cfg_dict["hidden"])
     cfg = TrainConfig(**cfg_dict)
     torch.set_num_threads(int(cfg.torch_threads))
     system = get_system(system_name)
-    res = train(system_name, cfg, certificates=training_certificates(system, cfg))
-    cert = certified_sample(system, eval_samples, 0)
+    res = train(system, cfg, certificates=training_certificates(system, cfg))
+    cert = DiskCache().certified_sample(system, eval_samples, 0)
     ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed)
     return {"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(), "evaluation": ev}
 
@@ -92,76 +85,62 @@ def _run_one(args):
 def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -> dict | None:
     """The exact grid ``Q_γ`` (γ: the annealed critic's final value) behind each annealed run's threshold, from
     that run's starts: what a perfect critic of the same equation does behind the same filter."""
-    from ..artifacts import solve_cached
-    from ..audit import _run_filtered, _starts, certified_sample
-    from ..critics import grid_critic
-    from ..grid import Grid
-    from ..solver import SolverSettings
-
     ann = [r for r in runs if r["name"] == "annealed"]
     if not ann:
         return None
     gamma = ann[0]["summary"]["gamma_safety_final"]
-    sol = solve_cached(system, Grid.for_system(system), SolverSettings(gamma=gamma))
+    cache = DiskCache()
+    sol = cache.solution(system, Grid.for_system(system), SolverSettings(gamma=gamma))
     crit = grid_critic(sol)
-    cert = certified_sample(system, eval_samples, 0)
+    cert = cache.certified_sample(system, eval_samples, 0)
     out = {"gamma": gamma, "solution": sol.provenance(), "reset": [], "certified safe": []}
     for r in ann:
         seed, thr = 10_000 + r["config"]["seed"], r["evaluation"]["threshold"]
         crit.threshold = thr
         for s_i, starts_name in enumerate(("reset", "certified safe")):
-            starts = _starts(starts_name, system, crit, cert, rollouts, np.random.default_rng(seed + 7919 * s_i), seed)
-            failed = _run_filtered(system, crit, thr, starts, "uniform random", crit, seed + 1000 * s_i,
-                                   system.episode_steps)[0]
+            starts = start_states(starts_name, system, crit, cert, rollouts,
+                                  np.random.default_rng(seed + 7919 * s_i), seed)
+            failed = run_filtered(system, crit, thr, starts, "uniform random", crit, seed + 1000 * s_i,
+                                  system.episode_steps)[0]
             out[starts_name].append(float(np.mean(failed)))
     return out
 
 
-def run_experiment(system_name: str, seeds: int, episodes: int, workers: int = 2, base: TrainConfig | None = None,
-                   configs=tuple(CONFIGS), rollouts: int = 100, grid_baseline: bool = True,
-                   eval_samples: int = EVAL_SAMPLES, progress=None) -> dict:
-    """Train and evaluate every configuration for ``seeds`` seeds (in ``workers`` processes)."""
-    from ..audit import certified_sample
-    from ..systems import get_system
-    from .threshold import training_certificates
-
-    base = base or TrainConfig()
-    system = get_system(system_name)
-    jobs = []
-    for name in configs:
-        for s in range(seeds):
-            cfg = replace(base, **CONFIGS[name], seed=s, episodes=episodes)
-            jobs.append((system_name, name, cfg.describe(), rollouts, eval_samples))
-    # the certified samples, once, before the workers start (they read them from the cache)
-    certified_sample(system, eval_samples, 0)
-    for name in configs:
-        training_certificates(system, replace(base, **CONFIGS[name]))
+def _run_jobs(jobs: list, workers: int, progress) -> list[dict]:
     results = []
     if workers <= 1:
         for j in jobs:
             results.append(_run_one(j))
             if progress:
                 progress(len(results), len(jobs))
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-            for r in ex.map(_run_one, jobs):
-                results.append(r)
-                if progress:
-                    progress(len(results), len(jobs))
-    grid = _grid_baseline(system, results, rollouts, eval_samples) if grid_baseline else None
-    return {"system": system_name, "seeds": seeds, "episodes": episodes, "rollouts": rollouts,
-            "eval_samples": eval_samples,
-            "configs": list(configs), "runs": results, "grid_baseline": grid}
+        return results
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
+        for r in ex.map(_run_one, jobs):
+            results.append(r)
+            if progress:
+                progress(len(results), len(jobs))
+    return results
 
 
-def bootstrap_ci(samples: np.ndarray, rng: np.random.Generator, n_boot: int = 2000, level: float = 0.95):
-    """Percentile bootstrap interval of the mean over axis 0 (seeds); works column-wise for 2-D input."""
-    x = np.asarray(samples, dtype=np.float64)
-    k = x.shape[0]
-    idx = rng.integers(0, k, size=(n_boot, k))
-    means = x[idx].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
-    return x.mean(axis=0), lo, hi
+def run_experiment(system_name: str, settings: ExperimentSettings | None = None, *, progress=None) -> dict:
+    """Train and evaluate every configuration of ``settings`` for its seeds (in ``settings.workers`` processes)."""
+    settings, base = (settings or ExperimentSettings()).resolved()
+    system = get_system(system_name)
+    jobs = []
+    for name in settings.configs:
+        for s in range(settings.seeds):
+            cfg = replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes)
+            jobs.append((system_name, name, cfg.describe(), settings.rollouts, settings.eval_samples))
+    # the certified samples, once, before the workers start (they read them from the cache)
+    DiskCache().certified_sample(system, settings.eval_samples, 0)
+    for name in settings.configs:
+        training_certificates(system, replace(base, **CONFIGS[name]))
+    results = _run_jobs(jobs, settings.workers, progress)
+    grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
+                                                                   settings.eval_samples)
+    return {"system": system_name, "seeds": settings.seeds, "episodes": settings.episodes,
+            "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
+            "configs": list(settings.configs), "runs": results, "grid_baseline": grid}
 
 
 METRICS = (
@@ -179,9 +158,8 @@ METRICS = (
 
 
 def analyse(exp: dict, seed: int = 0) -> dict:
+    """Means over seeds with 95 % bootstrap intervals of every metric of every configuration."""
     rng = np.random.default_rng(seed)
-    from ..systems import get_system
-
     out = {k: exp[k] for k in ("system", "seeds", "episodes", "rollouts", "configs", "eval_samples")}
     out["episode_steps"] = get_system(exp["system"]).episode_steps
     out["agents"] = {}
@@ -224,19 +202,11 @@ def analyse(exp: dict, seed: int = 0) -> dict:
     return out
 
 
-def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path]:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from .._json import dumps
-    from ..report import escape
-    from ..safeio import atomic_path
-
-    out_dir = Path(out_dir)
+def _figure(analysis: dict, path: Path) -> Path:
+    """Return over training, the monitor's certified false-safe rate, training failures and closed-loop failures."""
     agents = analysis["agents"]
     names = list(agents)
-    fig = Figure(figsize=(16, 3.8))
-    FigureCanvasAgg(fig)
+    fig = new_figure((16, 3.8))
     axes = fig.subplots(1, 4)
     for f, a in agents.items():
         ep = np.arange(1, len(a["return_mean"]) + 1)
@@ -262,38 +232,47 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
     fig.suptitle(f"{analysis['system']}: {analysis['seeds']} seeds x {analysis['episodes']} episodes per "
                  "configuration", fontsize=10)
     fig.tight_layout()
-    fig_path = out_dir / "experiment.png"
-    with atomic_path(fig_path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+    return save_png(fig, path)
 
-    def cell(v, digits=1):
-        return f"{v['mean']:.{digits}f} [{v['lo']:.{digits}f}, {v['hi']:.{digits}f}]"
 
+def _cell(v, digits=1) -> str:
+    return f"{v['mean']:.{digits}f} [{v['lo']:.{digits}f}, {v['hi']:.{digits}f}]"
+
+
+def _markdown(analysis: dict, command: str) -> str:
+    agents = analysis["agents"]
+    names = list(agents)
     rows = ["| metric (mean over seeds, 95% bootstrap CI) | " + " | ".join(LABELS[f] for f in names) + " |",
             "|---|" + "---|" * len(names)]
     for key, label in METRICS:
         digits = 4 if key == "threshold" else 1
-        rows.append(f"| {label} | " + " | ".join(cell(agents[f][key], digits) for f in names) + " |")
+        rows.append(f"| {label} | " + " | ".join(_cell(agents[f][key], digits) for f in names) + " |")
     gb = analysis.get("grid_baseline")
     extra = []
     if gb:
         extra = ["", f"Exact grid critic Q_γ (γ = {gb['gamma']:g}, {escape(str(gb['solution'].get('grid_shape')))})"
                  " behind each annealed run's threshold, from the same starts: failures from reset "
-                 f"{cell(gb['cl_reset'])} %, from certified-safe starts {cell(gb['cl_certified'])} %."]
-    md = (f"# Experiment: {escape(analysis['system'])}\n\nCommand: `{command}`\n\n"
-          f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
-          " per start kind and seed, uniformly random nominal policy. Certified rates on "
-          f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
-          "\n\n"
-          "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
-          + "".join(f"\n{n}\n" for n in analysis.get("notes", [])))  # notes: the caller's own text
+                 f"{_cell(gb['cl_reset'])} %, from certified-safe starts {_cell(gb['cl_certified'])} %."]
+    return (f"# Experiment: {escape(analysis['system'])}\n\nCommand: `{command}`\n\n"
+            f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
+            " per start kind and seed, uniformly random nominal policy. Certified rates on "
+            f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
+            "\n\n"
+            "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
+            + "".join(f"\n{n}\n" for n in analysis.get("notes", [])))  # notes: the caller's own text
+
+
+def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path]:
+    """``experiment.png``, ``experiment.md`` and ``experiment.json`` under ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    fig_path = _figure(analysis, out_dir / "experiment.png")
     md_path = out_dir / "experiment.md"
     with atomic_path(md_path) as tmp:
-        tmp.write_text(md)
+        tmp.write_text(_markdown(analysis, command))
     js_path = out_dir / "experiment.json"
     with atomic_path(js_path) as tmp:
         tmp.write_text(dumps(analysis))
     return [fig_path, md_path, js_path]
 
 
-__all__ = ["CONFIGS", "analyse", "bootstrap_ci", "evaluate", "run_experiment", "write_report"]
+__all__ = ["CONFIGS", "ExperimentSettings", "analyse", "evaluate", "run_experiment", "write_report"]

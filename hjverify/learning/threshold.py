@@ -9,7 +9,15 @@ episodes (the certificate is computed once and cached).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from ..cache import DiskCache
+from ..certify import UNDECIDED, UNSAFE
+from ..evaluate.critics import agent_critic
+from ..evaluate.metrics import certified_rates
+from ..evaluate.rollouts import run_filtered, start_states
 
 #: seeds of the certified samples training uses (the audit's default sample has seed 0, so all three differ)
 MONITOR_SEED = 1
@@ -18,8 +26,6 @@ THRESHOLD_SEED = 2
 
 def _fs_upper(q_max: np.ndarray, verdict: np.ndarray, t: np.ndarray) -> np.ndarray:
     """False-safe upper bound ``(a + u) / (n_unsafe + u)`` at each threshold in ``t`` (vectorised)."""
-    from ..certify import UNDECIDED, UNSAFE
-
     uns = np.sort(q_max[verdict == UNSAFE])
     und = np.sort(q_max[verdict == UNDECIDED])
     a = len(uns) - np.searchsorted(uns, t, side="right")  # critic-safe (q > t) among certified unsafe
@@ -45,22 +51,19 @@ def certified_threshold(q_max: np.ndarray, cert, epsilon: float) -> dict:
 
 def monitor_record(q_max: np.ndarray, cert, threshold: float) -> dict:
     """The critic's certified rates on the monitor sample at ``threshold`` (the audit's definitions)."""
-    from ..audit import certified_rates
-
     r = certified_rates(np.asarray(q_max) > threshold, cert)
     return {"threshold": float(threshold), "false_safe": r["false_safe_rate"], "false_unsafe": r["false_unsafe_rate"],
             "critic_safe_share": r["critic_safe_share"]}
 
 
-def training_certificates(system, cfg) -> dict:
+def training_certificates(system, cfg, cache: DiskCache | None = None) -> dict:
     """The certified samples a configuration needs (computed once, cached like the audit's)."""
-    from ..audit import certified_sample
-
+    cache = cache if cache is not None else DiskCache()
     out = {}
     if cfg.monitor_every:
-        out["monitor"] = certified_sample(system, cfg.monitor_samples, MONITOR_SEED)
+        out["monitor"] = cache.certified_sample(system, cfg.monitor_samples, MONITOR_SEED)
     if cfg.threshold_rule in ("certified", "certified+closed-loop"):
-        out["threshold"] = certified_sample(system, cfg.threshold_samples, THRESHOLD_SEED)
+        out["threshold"] = cache.certified_sample(system, cfg.threshold_samples, THRESHOLD_SEED)
     return out
 
 
@@ -73,20 +76,15 @@ def closed_loop_threshold(agent, system, start: float, q_max: np.ndarray, episod
     failure; candidates ``start·{1, 1.25, 1.5, 2, 3, 4, 6, 8}`` and finally above every value of ``q_max`` (the
     filter then always plays the critic's safest action). Returns the choice and every candidate's count. Zero
     failures in N episodes bounds the failure rate by ``ln(1/β)/N`` with confidence ``1 − β``."""
-    import math
-
-    from ..audit import _run_filtered, _starts
-    from ..critics import agent_critic
-
     critic = agent_critic(agent, system)
     base = max(float(start), 1e-4)
     top = float(np.max(q_max)) * (1 + 1e-6) + 1e-9
     cands = sorted({min(base * f, top) for f in (1, 1.25, 1.5, 2, 3, 4, 6, 8)} | {top})
     s0 = ROLLOUT_SEED + 1000 * int(seed)
-    starts = _starts("reset", system, critic, None, episodes, np.random.default_rng(s0), s0)
+    starts = start_states("reset", system, critic, None, episodes, np.random.default_rng(s0), s0)
     tried = []
     for t in cands:
-        failed = _run_filtered(system, critic, t, starts, "uniform random", critic, s0, system.episode_steps)[0]
+        failed = run_filtered(system, critic, t, starts, "uniform random", critic, s0, system.episode_steps)[0]
         tried.append({"threshold": t, "failures": int(np.sum(failed))})
         if not np.any(failed):
             break

@@ -9,12 +9,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..envs import make_env, true_state
+from ..agent.agent import Agent
+from ..agent.config import TrainConfig
+from ..agent.networks import margin_scale, obs_scale
+from ..evaluate.filter import least_restrictive
+from ..evaluate.shield import SafetyShield
 from ..safeio import check_interrupt
-from .agent import Agent
-from .config import TrainConfig
-from .filter import least_restrictive
-from .networks import margin_scale, obs_scale
+from ..systems.env import make_env, true_state
 from .replay import ReplayBuffer
 from .threshold import certified_threshold, closed_loop_threshold, monitor_record, training_certificates
 
@@ -64,12 +65,25 @@ class TrainingResult:
             "monitor": [{"episode": r["episode"], **r["monitor"]} for r in self.log if "monitor" in r],
         }
 
+    def rows(self) -> list[tuple[str, object]]:
+        """The labelled summary ``hjverify train`` prints."""
+        s = self.summary()
+        return [
+            ("system", s["system"]), ("filter", s["filter"]), ("seed", s["seed"]), ("episodes", s["episodes"]),
+            ("env steps", s["env_steps"]), ("mean return", s["mean_return"]),
+            ("mean return, first 10", s["mean_return_first10"]), ("mean return, last 10", s["mean_return_last10"]),
+            ("failures", s["failures"]), ("shield rate", s["shield_rate"]),
+            ("final gamma_safety", s["gamma_safety_final"]),
+            ("threshold", f"{s['threshold']:.6g} ({s['threshold_choice']['rule']})"), ("seconds", s["seconds"]),
+            ("env steps / s", s["steps_per_second"]),
+        ]
+
 
 def train(
-    system_name: str, config: TrainConfig | None = None, *, progress: Callable[[dict], None] | None = None,
+    system, config: TrainConfig | None = None, *, progress: Callable[[dict], None] | None = None,
     certificates: dict | None = None,
 ) -> TrainingResult:
-    """Train SAC on the system's environment, behind the least-restrictive filter on the learned critic
+    """Train SAC on the environment of ``system`` (a System or a name), behind the least-restrictive filter on the learned critic
     (``filter="lrsf"``), the certified shield (``"shield"``) or nothing (``"none"``). ``progress(record)`` is called
     after each episode with its log record. ``certificates`` (from :func:`training_certificates`) can be passed to
     share them between runs; otherwise they are loaded or computed as the configuration needs."""
@@ -77,97 +91,108 @@ def train(
 
     cfg = config or TrainConfig()
     with threadpool_limits(limits=cfg.torch_threads):  # the numpy updates: BLAS threads only cost here
-        return _train(system_name, cfg, progress, certificates)
+        return _train(system, cfg, progress, certificates)
 
 
-def _train(system_name, cfg, progress, certificates) -> TrainingResult:
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    env, system = make_env(system_name, cfg.max_episode_steps)
-    if cfg.filter == "shield":
-        from ..shield import SafetyShield
+class _Run:
+    """One training run's state: the environment, the agent and its updates, the replay, the filter's threshold."""
 
-        env = SafetyShield(env)
-    certs = certificates if certificates is not None else training_certificates(system, cfg)
-    env.action_space.seed(cfg.seed)
-    n_actions = int(env.action_space.n)
-    obs_dim = int(env.observation_space.shape[0])
-    agent = Agent(obs_dim, n_actions, cfg, obs_scale(system), margin_scale(system))
-    fast = agent.numpy_updates() if cfg.updates == "numpy" else None
-    buf = ReplayBuffer(obs_dim, cfg.buffer_size, rng)
-    res = TrainingResult(system_name, cfg, agent)
-    t0 = time.perf_counter()
-    steps = 0
-    threshold = float(cfg.threshold)  # the filter's threshold now (the adaptive rule moves it)
-    for ep in range(cfg.episodes):
-        check_interrupt()
-        agent.gamma_safety = cfg.safety_gamma_at(ep)
+    def __init__(self, system, cfg: TrainConfig, certificates):
+        torch.manual_seed(cfg.seed)
+        self.cfg, self.rng = cfg, np.random.default_rng(cfg.seed)
+        self.env, self.system = make_env(system, cfg.max_episode_steps)
+        if cfg.filter == "shield":
+            self.env = SafetyShield(self.env)
+        self.certs = certificates if certificates is not None else training_certificates(self.system, cfg)
+        self.env.action_space.seed(cfg.seed)
+        self.n_actions = int(self.env.action_space.n)
+        obs_dim = int(self.env.observation_space.shape[0])
+        self.agent = Agent(obs_dim, self.n_actions, cfg, obs_scale(self.system), margin_scale(self.system))
+        self.fast = self.agent.numpy_updates() if cfg.updates == "numpy" else None
+        self.buf = ReplayBuffer(obs_dim, cfg.buffer_size, self.rng)
+        self.steps = 0
+        self.threshold = float(cfg.threshold)  # the filter's threshold now (the adaptive rule moves it)
+        self.t0 = time.perf_counter()
+
+    def _action(self, obs) -> tuple[int, bool]:
+        """The nominal action, and what the filter (``lrsf``) makes of it: ``(action, overridden)``."""
+        cfg, agent, fast = self.cfg, self.agent, self.fast
+        if self.steps < cfg.learning_starts:
+            a_nom = int(self.rng.integers(self.n_actions))
+        else:
+            a_nom = fast.act(obs, self.rng) if fast is not None else agent.act(obs, self.rng)
+        if cfg.filter != "lrsf":
+            return a_nom, False
+        q = fast.q_safe(obs) if fast is not None else agent.q_safe(obs)
+        return least_restrictive(q, a_nom, self.threshold)
+
+    def episode(self, ep: int) -> dict:
+        """One episode with the updates after every step; returns its log record."""
+        cfg, env, system = self.cfg, self.env, self.system
+        self.agent.gamma_safety = cfg.safety_gamma_at(ep)
         obs, _ = env.reset(seed=cfg.seed if ep == 0 else None)
         g = float(system.margin(true_state(env)))
         ep_ret, ep_len, overrides = 0.0, 0, 0
         losses: dict[str, list[float]] = {"q_loss": [], "policy_loss": [], "safety_loss": [], "entropy": []}
-        failed = truncated = False
         while True:
-            if steps < cfg.learning_starts:
-                a_nom = int(rng.integers(n_actions))
-            else:
-                a_nom = fast.act(obs, rng) if fast is not None else agent.act(obs, rng)
-            a = a_nom
-            if cfg.filter == "lrsf":
-                q = fast.q_safe(obs) if fast is not None else agent.q_safe(obs)
-                a, overridden = least_restrictive(q, a_nom, threshold)
-                overrides += int(overridden)
+            a, overridden = self._action(obs)
             obs2, r, term, trunc, info = env.step(a)
             if cfg.filter == "shield":
-                a = info["shield"]["action"]
-                overrides += int(info["shield"]["overridden"])
+                a, overridden = info["shield"]["action"], info["shield"]["overridden"]
+            overrides += int(overridden)
             g2 = float(system.margin(true_state(env)))
             failed = bool(term) and g2 < 0
-            buf.add(obs, a, r, obs2, term, failed, g, g2)
-            steps += 1
+            self.buf.add(obs, a, r, obs2, term, failed, g, g2)
+            self.steps += 1
             ep_ret += float(r)
             ep_len += 1
-            if steps >= cfg.learning_starts and len(buf) >= cfg.batch_size:
-                _updates(agent, fast, buf, cfg, losses)
+            if self.steps >= cfg.learning_starts and len(self.buf) >= cfg.batch_size:
+                _updates(self.agent, self.fast, self.buf, cfg, losses)
             obs, g = obs2, g2
             if term or trunc:
-                truncated = bool(trunc) and not term
                 break
-        rec = {
-            "episode": ep,
-            "return": ep_ret,
-            "length": ep_len,
-            "failed": failed,
-            "truncated": truncated,
-            "overrides": overrides,
-            "shield_rate": overrides / ep_len,
-            "alpha": agent.alpha,
-            "gamma_safety": agent.gamma_safety,
-            "threshold": threshold,
-            "env_steps": steps,
-            "seconds": time.perf_counter() - t0,
-            **{k: (float(np.mean(v)) if v else None) for k, v in losses.items()},
-        }
+        return {"episode": ep, "return": ep_ret, "length": ep_len, "failed": failed,
+                "truncated": bool(trunc) and not term, "overrides": overrides, "shield_rate": overrides / ep_len,
+                "alpha": self.agent.alpha, "gamma_safety": self.agent.gamma_safety, "threshold": self.threshold,
+                "env_steps": self.steps, "seconds": time.perf_counter() - self.t0,
+                **{k: (float(np.mean(v)) if v else None) for k, v in losses.items()}}
+
+    def monitor(self, ep: int, rec: dict) -> None:
+        """Every ``monitor_every`` episodes: the audit's certified rates, and the adaptive threshold."""
+        cfg, certs = self.cfg, self.certs
         if "monitor" in certs and ((ep + 1) % cfg.monitor_every == 0 or ep == cfg.episodes - 1):
-            q_mon = _q_max(agent, certs["monitor"].states)
-            rec["monitor"] = monitor_record(q_mon, certs["monitor"], threshold)
+            q_mon = _q_max(self.agent, certs["monitor"].states)
+            rec["monitor"] = monitor_record(q_mon, certs["monitor"], self.threshold)
             if cfg.adaptive_threshold and cfg.threshold_rule != "fixed":
-                threshold = certified_threshold(q_mon, certs["monitor"], cfg.threshold_epsilon)["threshold"]
+                self.threshold = certified_threshold(q_mon, certs["monitor"], cfg.threshold_epsilon)["threshold"]
+
+    def threshold_choice(self) -> dict:
+        """The deployed threshold: the fixed one, or the certified rule's (raised by the closed-loop check)."""
+        cfg, certs = self.cfg, self.certs
+        if "threshold" not in certs:
+            return {"rule": "fixed", "threshold": float(cfg.threshold)}
+        q_thr = _q_max(self.agent, certs["threshold"].states)
+        choice = certified_threshold(q_thr, certs["threshold"], cfg.threshold_epsilon)
+        if cfg.threshold_rule == "certified+closed-loop":
+            choice = {**closed_loop_threshold(self.agent, self.system, choice["threshold"], q_thr,
+                                              cfg.threshold_episodes, cfg.seed), "certified": choice}
+        return choice
+
+
+def _train(system, cfg, progress, certificates) -> TrainingResult:
+    run = _Run(system, cfg, certificates)
+    res = TrainingResult(run.system.name, cfg, run.agent)
+    for ep in range(cfg.episodes):
+        check_interrupt()
+        rec = run.episode(ep)
+        run.monitor(ep, rec)
         res.log.append(rec)
         if progress is not None:
             progress(rec)
-    res.seconds = time.perf_counter() - t0
-    res.env_steps = steps
-    if "threshold" in certs:
-        q_thr = _q_max(agent, certs["threshold"].states)
-        res.threshold_choice = certified_threshold(q_thr, certs["threshold"], cfg.threshold_epsilon)
-        if cfg.threshold_rule == "certified+closed-loop":
-            res.threshold_choice = {**closed_loop_threshold(agent, system, res.threshold_choice["threshold"], q_thr,
-                                                            cfg.threshold_episodes, cfg.seed),
-                                    "certified": res.threshold_choice}
-    else:
-        res.threshold_choice = {"rule": "fixed", "threshold": float(cfg.threshold)}
-    env.close()
+    res.seconds = time.perf_counter() - run.t0
+    res.env_steps = run.steps
+    res.threshold_choice = run.threshold_choice()
+    run.env.close()
     return res
 
 

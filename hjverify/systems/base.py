@@ -1,8 +1,9 @@
 """What a system provides to the solver, the environments, the plots, the benchmark and the audit.
 
-A new system is one module with a :class:`System` subclass and one ``register`` call in
-:mod:`hjverify.systems`; everything else (solver, kernels, artifacts, plots, bench, learning, audit) reads what it
-needs from the class.
+A new system is one module with a :class:`System` subclass and one :func:`hjverify.systems.register` call;
+everything else (solver, kernels, certification, artifacts, plots, bench, learning, audit) reads what it needs from
+the class. What the system needs from elsewhere — its Gymnasium environment, a certification strategy of its own —
+it names by ``"module:Name"`` references (:mod:`hjverify.entrypoints`), imported only when used.
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ class System(ABC):
     action_labels: ClassVar[tuple[str, ...]]  #: one human-readable label per action index
     #: Gymnasium environment id of this system, or None if it has no environment (cannot be trained on).
     env_id: ClassVar[str | None] = None
+    #: ``"module:Class"`` of an environment hjverify registers under :attr:`env_id` (None: the id is Gymnasium's
+    #: own or another package's)
+    env_entry_point: ClassVar[str | None] = None
     #: steps in an episode of the environment (its time limit); None without an environment.
     episode_steps: ClassVar[int | None] = None
     #: horizon of the undiscounted truth the audit compares with: the H-step value where the undiscounted
@@ -57,10 +61,11 @@ class System(ABC):
     #: the slice on which an audit pictures a critic against certified verdicts: (axes, {other axis: value})
     verdict_slice: ClassVar[tuple[tuple[int, int], dict[int, float]]] = ((0, 1), {})
     bench_grids: ClassVar[tuple[tuple[int, ...], ...]] = ()  #: grid shapes timed by ``hjverify bench``
-    #: certification strategy (:data:`hjverify.certify.strategies.STRATEGIES`)
-    certifier: ClassVar[str] = "generic"
-    #: cells per axis of the sound cell kernels the generic certifier uses (None: no cell kernel)
-    kernel_cells: ClassVar[tuple[int, ...] | None] = None
+    #: ``"module:Class"`` of the system's own :class:`~hjverify.certify.strategy.Strategy` subclass; None: the
+    #: generic strategy (viability kernels, a grid-value heuristic, beam search, interval enumeration)
+    certifier: ClassVar[str | None] = None
+    #: cells per axis of the sound viability kernels the generic strategy uses (None: no viability kernel)
+    viability_cells: ClassVar[tuple[int, ...] | None] = None
 
     params: Any  #: frozen dataclass of physical parameters
     state_vars: tuple[StateVar, ...]  #: the state coordinates (set by ``__init__``, may depend on params)

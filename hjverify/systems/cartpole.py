@@ -96,7 +96,7 @@ class CartPole(System):
     plot = PlotSpec(axes=(0, 2), cuts={1: (-1.0, 0.0, 1.0), 3: (-1.0, 0.0, 1.0)})
     verdict_slice = ((2, 3), {0: 0.0, 1: 0.0})  # θ–θ̇ at x = ẋ = 0, the picture people know
     bench_grids = ((31, 31, 31, 31), (41, 41, 41, 41), (51, 51, 51, 51))
-    certifier = "cartpole"
+    certifier = "hjverify.certify.cartpole:CartPoleStrategy"
 
     def __init__(self, params: CartPoleParams | None = None):
         self.params = params or CartPoleParams()

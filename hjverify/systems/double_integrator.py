@@ -47,7 +47,7 @@ class DoubleIntegrator(System):
     action_labels = ("accelerate −", "coast", "accelerate +")
     plot = PlotSpec(axes=(0, 1))
     bench_grids = ((201, 201), (801, 801))
-    kernel_cells = (384, 640)
+    viability_cells = (384, 640)
 
     def __init__(self, params: DoubleIntegratorParams | None = None):
         self.params = params or DoubleIntegratorParams()

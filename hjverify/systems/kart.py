@@ -40,6 +40,23 @@ model and the Gymnasium environment ``hjverify/Kart-v0``, so they cannot drift a
 See :class:`KartParams`. Derived quantities (κ, the steady-state speed limit ``√(a_lat R)`` = 12 m/s at the
 defaults, the margin width) are properties. Sensitivity: ``a_lat`` 9.81 (dry tyres, 1 g) to 14.7 m/s² (1.5 g).
 
+## Environment ``hjverify/Kart-v0`` (:class:`KartEnv`, registered when :mod:`hjverify` is imported)
+
+| | |
+|---|---|
+| Action space | ``Discrete(15)``: index ``3·j + k`` = steering ``δ_j`` × acceleration ``a_k`` |
+| Observation | ``Box(3,)`` float32: ``(e_y [m], e_psi [rad], v [m/s])`` |
+| Reward | progress along the centre line in this step, metres (``Δs``) |
+| Termination | the margin ``g`` becomes negative (off the track or heading error > 1 rad) |
+| Truncation | ``max_episode_steps`` (default 300 steps = 30 s), applied by ``gymnasium.make`` |
+| Start state | ``e_y ~ U(−0.5, 0.5)``, ``e_psi ~ U(−0.1, 0.1)``, ``v ~ U(4, 8)``; or ``reset(options={"state": s})`` |
+| info | ``margin`` (g of the new state), ``progress`` (Δs) |
+
+It steps with :func:`kart_rk4`, the integrator of the grid model, in float64::
+
+    import gymnasium as gym, hjverify
+    env = gym.make("hjverify/Kart-v0", render_mode="rgb_array")
+
 ## Version history
 
 * v0 (hjverify 0.1): first version.
@@ -49,8 +66,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
+from ..errors import InputError
 from .base import PlotSpec, StateVar, System
 
 STEERING = (-0.45, -0.225, 0.0, 0.225, 0.45)  # rad
@@ -120,11 +140,12 @@ def kart_rk4(state, action: int, p: KartParams, xp=np):
 class Kart(System):
     name = "kart"
     env_id = "hjverify/Kart-v0"
+    env_entry_point = "hjverify.systems.kart:KartEnv"
     episode_steps = 300  # Kart-v0's time limit (30 s)
     plot = PlotSpec(axes=(0, 1), cuts={2: (4.0, 8.0, 12.0, 16.0)})
     verdict_slice = ((0, 1), {2: 8.0})  # e_y–e_ψ at 8 m/s
     bench_grids = ((77, 49, 29), (153, 97, 57))  # the default grid and about twice the nodes per axis
-    kernel_cells = (76, 48, 28)  # one cell between neighbouring nodes of the default grid
+    viability_cells = (76, 48, 28)  # one cell between neighbouring nodes of the default grid
     action_labels = tuple(
         f"steer {d:+.3f} rad, {'brake' if a < 0 else 'coast' if a == 0 else 'throttle'} {a:+.1f} m/s²"
         for d in STEERING
@@ -155,3 +176,95 @@ class Kart(System):
         p = self.params
         e_y, e_psi = state[..., 0], state[..., 1]
         return xp.minimum(p.width - xp.abs(e_y), p.width * (1.0 - xp.abs(e_psi) / p.psi_max))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The environment
+
+
+class KartEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, params: KartParams | None = None):
+        self.system = Kart(params)
+        self.params = self.system.params
+        p = self.params
+        self.action_space = spaces.Discrete(self.system.n_actions)
+        hi = np.array([2 * p.track_half_width, np.pi, p.v_max], dtype=np.float32)
+        lo = np.array([-2 * p.track_half_width, -np.pi, p.v_min], dtype=np.float32)
+        self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise InputError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' or None")
+        self.render_mode = render_mode
+        self.state: np.ndarray | None = None
+        self.s = 0.0  # arc length travelled, m (for rendering)
+
+    def _obs(self):
+        lo, hi = self.observation_space.low, self.observation_space.high
+        return np.clip(self.state, lo, hi).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and "state" in options:
+            self.state = np.asarray(options["state"], dtype=np.float64).reshape(3).copy()
+        else:
+            self.state = np.array(
+                [
+                    self.np_random.uniform(-0.5, 0.5),
+                    self.np_random.uniform(-0.1, 0.1),
+                    self.np_random.uniform(4.0, 8.0),
+                ]
+            )
+        self.s = 0.0
+        return self._obs(), {"margin": float(self.system.margin(self.state))}
+
+    def step(self, action):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise InputError(f"action {action!r} is not in {self.action_space}")
+        nxt, ds = kart_rk4(self.state, int(action), self.params, np)
+        self.state = np.asarray(nxt, dtype=np.float64)
+        self.s += float(ds)
+        g = float(self.system.margin(self.state))
+        terminated = g < 0
+        return self._obs(), float(ds), terminated, False, {"margin": g, "progress": float(ds)}
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return render_kart(self.params, self.state, self.s)
+
+
+def render_kart(p: KartParams, state, s: float, size: int = 400) -> np.ndarray:
+    """Top view of the corner and the kart as an ``[size, size, 3]`` uint8 image."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Polygon, Wedge
+
+    fig = Figure(figsize=(size / 100, size / 100), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, 1, 1))
+    R, w = p.radius, p.track_half_width
+    centre = np.array([0.0, R])  # left-hand bend around this point
+    phi = s / R
+    ax.add_patch(Wedge(centre, R + w, 0, 360, width=2 * w, color="0.35"))
+    th = np.linspace(0, 2 * np.pi, 200)
+    ax.plot(centre[0] + R * np.sin(th), centre[1] - R * np.cos(th), "w--", lw=0.8)
+    e_y, e_psi = float(state[0]), float(state[1])
+    pos = centre + (R - e_y) * np.array([np.sin(phi), -np.cos(phi)])
+    head = phi + e_psi
+    fwd = np.array([np.cos(head), np.sin(head)])
+    left = np.array([-fwd[1], fwd[0]])
+    L, hw = 1.6, p.kart_half_width
+    corners = [pos + fwd * L / 2 + left * hw, pos - fwd * L / 2 + left * hw,
+               pos - fwd * L / 2 - left * hw, pos + fwd * L / 2 - left * hw]
+    ax.add_patch(Polygon(corners, closed=True, color="tab:red"))
+    ax.set_xlim(pos[0] - 12, pos[0] + 12)
+    ax.set_ylim(pos[1] - 12, pos[1] + 12)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    ax.text(0.02, 0.96, f"v = {float(state[2]):.1f} m/s", transform=ax.transAxes, color="k")
+    canvas.draw()
+    img = np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    return img

@@ -1,0 +1,176 @@
+"""Caching: when to reuse a file and when to compute, and where every output goes by default.
+
+:class:`DiskCache` keeps results as files under a folder (``$HJVERIFY_GRIDS``, else ``./grids``): grid solutions,
+viability kernels, invariant-set proofs and the audit's certified samples. It implements the three methods of
+:class:`hjverify.certify.resources.Resources`, so a certification strategy given a ``DiskCache`` reuses what an
+earlier process computed. A cached file is used only if it loads (format, version and hash checked) and is the
+same problem (system and parameters, grid, settings); anything else is recomputed and rewritten. An unwritable
+folder is not an error: the result is returned unsaved.
+
+The default paths of every command's outputs are here too, so the command line holds no policy of its own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from . import horizon as hz
+from .certify import Certificate, certify_states
+from .certify.resources import key as resource_key
+from .certify.viability import Cells, ViabilityKernel, viability_kernel
+from .errors import ArtifactError, InputError
+from .horizon import EPISODE
+from .io.certificate import load_certificate, save_certificate
+from .io.invariant import load_proof, save_proof
+from .io.solution import load_solution, save_solution
+from .io.viability import load_viability_kernel, save_viability_kernel
+from .solving import Solution, SolverSettings, solve
+from .solving.grid import Grid
+
+
+def grids_folder() -> Path:
+    """Where cached results live: ``$HJVERIFY_GRIDS``, or ``./grids``."""
+    return Path(os.environ.get("HJVERIFY_GRIDS", "grids"))
+
+
+def default_solution_path(system_name: str, gamma: float, shape, root: str | os.PathLike | None = None,
+                          horizon: int | None = None) -> Path:
+    """``grids/<system>_gamma<γ>[_h<H>]_<n0>x<n1>….npz`` under ``root`` (default: :func:`grids_folder`)."""
+    root = Path(root) if root is not None else grids_folder()
+    g = np.format_float_positional(float(gamma), trim="-")  # exact shortest repr: 0.9999999 is not 1
+    h = f"_h{int(horizon)}" if horizon else ""
+    return root / f"{system_name}_gamma{g}{h}_{'x'.join(str(n) for n in shape)}.npz"
+
+
+def default_certificate_path(system_name: str, horizon, label: str) -> Path:
+    """``certificates/<system>_h<H|inf>_<label>.npz``: where ``hjverify certify`` writes by default."""
+    return Path("certificates") / f"{system_name}_h{hz.short(horizon)}_{label}.npz"
+
+
+def default_plot_dir(system_name: str) -> Path:
+    return Path("reports") / system_name
+
+
+def default_checkpoint_path(system_name: str, label: str, seed: int) -> Path:
+    return Path("reports") / "train" / f"{system_name}_{label}_seed{seed}.safetensors"
+
+
+def default_report_dir(system_name: str) -> Path:
+    return Path("reports") / f"audit_{system_name}"
+
+
+def default_experiment_dir(system_name: str) -> Path:
+    return Path("reports") / f"experiment_{system_name}"
+
+
+def load_or_compute(path: Path, load, accept, compute, save, on_compute=None):
+    """The artifact at ``path`` if it loads and ``accept(artifact)``, else ``compute()``, saved to ``path`` when
+    the folder is writable (``on_compute(path)`` is called first). A damaged cache file is recomputed."""
+    if path.exists():
+        with contextlib.suppress(ArtifactError):
+            found = load(path)
+            if accept(found):
+                return found
+    if on_compute is not None:
+        on_compute(path)
+    result = compute()
+    with contextlib.suppress(OSError, InputError):
+        save(result, path)
+    return result
+
+
+def _same_solution(sol: Solution, system, grid: Grid, settings: SolverSettings) -> bool:
+    s = sol.settings
+    return (sol.success and sol.system.describe() == system.describe() and sol.grid == grid
+            and s.gamma == settings.gamma and s.horizon == settings.horizon and s.dtype == settings.dtype
+            and s.tol <= settings.tol)
+
+
+def audit_states(system, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` states uniform in the system's sample box and inside the constraint set (``g ≥ 0``): the audit's
+    certified sample and training's held-out samples."""
+    rng = np.random.default_rng(seed)
+    low, high = system.sample_box()
+    out, have = [], 0
+    for _ in range(1000):
+        cand = rng.uniform(low, high, size=(max(2 * n, 256), system.state_dim))
+        keep = cand[np.asarray(system.margin(cand)) >= 0]
+        out.append(keep)
+        have += len(keep)
+        if have >= n:
+            break
+    return np.concatenate(out)[:n]
+
+
+class DiskCache:
+    """Results as files under ``root`` (default: :func:`grids_folder`, read when used). Implements
+    :class:`hjverify.certify.resources.Resources`. ``on_compute(path)`` is called before anything is computed
+    (the command line uses it to say so)."""
+
+    def __init__(self, root: str | os.PathLike | None = None, on_compute: Callable[[Path], None] | None = None):
+        self._root = None if root is None else Path(root)
+        self.on_compute = on_compute
+
+    @property
+    def root(self) -> Path:
+        return self._root if self._root is not None else grids_folder()
+
+    def solution(self, system, grid: Grid, settings: SolverSettings) -> Solution:
+        """The solution of (system, grid, settings): a cached one if it is successful, for the same system,
+        parameters, grid, γ, horizon and dtype, and at least as tight a tolerance; else solved and cached."""
+        path = default_solution_path(system.name, settings.gamma, grid.shape, self.root, settings.horizon)
+        return load_or_compute(path, load_solution, lambda sol: _same_solution(sol, system, grid, settings),
+                               lambda: solve(system, grid, settings), save_solution, self.on_compute)
+
+    def viability_kernel(self, system, cells: Cells) -> ViabilityKernel:
+        """The viability kernels of ``system`` on ``cells`` to their fixed points."""
+        path = self.root / f"{system.name}_cells_{'x'.join(map(str, cells.shape))}.npz"
+
+        def accept(k):
+            return k.system.describe() == system.describe() and k.cells == cells and k.horizon is hz.FOREVER
+
+        return load_or_compute(path, load_viability_kernel, accept, lambda: viability_kernel(system, cells),
+                               save_viability_kernel, self.on_compute)
+
+    def invariant_proof(self, system, name: str, params: dict, prove: Callable[[], dict]) -> dict:
+        """The statistics of the proof of the invariant set ``name`` with ``params``, from a cached record of the
+        same proof (hash-checked) or proved now and recorded."""
+        proof_key = {"set": name, "system": system.describe(), "params": params}
+        digest = hashlib.sha256(resource_key(proof_key).encode()).hexdigest()[:16]
+        path = self.root / f"{system.name}_{name}_proof_{digest}.npz"
+        if path.exists():
+            with contextlib.suppress(ArtifactError):
+                return load_proof(path, proof_key)
+        if self.on_compute is not None:
+            self.on_compute(path)
+        stats = prove()
+        with contextlib.suppress(OSError, InputError):
+            path, sha = save_proof(proof_key, stats, path)
+            return {**stats, "path": str(path), "sha256": sha}
+        return stats
+
+    def certified_sample(self, system, n: int, seed: int = 0, horizon=EPISODE) -> Certificate:
+        """The certificate of :func:`audit_states` (``n`` states, ``seed``), cached; certified with this cache's
+        resources."""
+        h = hz.resolve(horizon, system)
+        states = audit_states(system, n, seed)
+        path = self.root / f"{system.name}_audit_h{hz.short(h)}_n{n}_seed{seed}.npz"
+
+        def accept(cert):
+            return cert.system.describe() == system.describe() and cert.horizon == h and np.array_equal(cert.states,
+                                                                                                       states)
+
+        return load_or_compute(path, load_certificate, accept,
+                               lambda: certify_states(system, states, h, resources=self), save_certificate,
+                               self.on_compute)
+
+
+__all__ = ["DiskCache", "audit_states", "default_certificate_path", "default_checkpoint_path",
+           "default_experiment_dir", "default_plot_dir", "default_report_dir", "default_solution_path",
+           "grids_folder", "load_or_compute"]

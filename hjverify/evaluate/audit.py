@@ -1,0 +1,255 @@
+"""Audit a learned safety critic: what is certain first, grid comparisons after.
+
+A critic ``Q̂`` (``[N, d] -> [N, |A|]``) calls a state safe iff ``max_a Q̂(s, a) > threshold``. The audit reports:
+
+* **certified rates** — on a certified state sample inside the constraint set (:mod:`hjverify.certify`), the
+  false-safe rate (critic-safe among the truly unsafe) and the false-unsafe rate, each as an interval
+  ``[lower, upper]`` over every possible truth of the undecided states, and the undecided share
+  (:mod:`.metrics`);
+* **the closed loop** — the least-restrictive filter with the critic, in the system's Gymnasium environment, from
+  the environment's reset distribution, from certified-safe states and from the critic's own safe set, under the
+  checkpoint's policy and a uniformly random one; in the same run, with the same starts and nominal seeds, the
+  exact grid ``Q_γ`` behind the same filter and the certified shield (:mod:`.rollouts`);
+* **agreement with the grid values** — with ``V_γ`` (the critic's target) and the undiscounted (horizon) value on
+  the grid nodes inside the constraint set, each beside the grid's own accuracy measured against the certificate;
+* **the contraction check** on the grid MDP: ``r = ‖T Q̂ − Q̂‖∞``, the bound ``r/(1 − γ)`` and the share of nodes
+  whose sign (for the grid MDP) it fixes.
+
+:func:`run_audit` is the whole audit of one critic with :class:`AuditSettings` (what ``hjverify audit`` runs);
+:func:`audit` is the measurement given the truths and the certificate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import horizon as hz
+from ..cache import DiskCache
+from ..certify import certify_states, validate
+from ..errors import InputError
+from ..horizon import EPISODE
+from ..io.solution import load_solution
+from ..options import setting
+from ..solving import SolverSettings
+from ..solving.grid import Grid
+from .metrics import bellman_check, boundary_mask, certified_rates, set_metrics
+from .rollouts import closed_loop
+
+
+@dataclass(frozen=True)
+class AuditSettings:
+    """How much an audit measures. The fields' metadata carries the help text the command line shows."""
+
+    samples: int = setting(20000, "certified states inside the constraint set for the certified rates")
+    rollouts: int = setting(100, "closed-loop episodes per row (0: no closed loop)")
+    seed: int = setting(0, "seed of the certified sample and of the closed loop")
+    slice_points: int = setting(41, "points per axis of the picture of the critic against certified verdicts "
+                                "(0: no picture)")
+    allow_unconverged: bool = setting(False, "use truths that did not converge (the JSON and the report say so)")
+
+    def __post_init__(self):
+        if int(self.samples) < 1 or int(self.rollouts) < 0 or int(self.slice_points) < 0:
+            raise InputError(f"samples must be >= 1 and rollouts, slice_points >= 0; got {self.samples}, "
+                             f"{self.rollouts}, {self.slice_points}", param="samples")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The truths: checked before use
+
+
+def check_truth(sol, system, gamma: float, horizon, what: str, allow_unconverged: bool = False, *,
+                check_horizon: bool = True) -> list[str]:
+    """Refuse a solution that is not the truth it is used as: another system or parameters, another γ or (with
+    ``check_horizon``) another solver horizon, a grid outside the system's domain, non-finite or non-float
+    values, or (unless ``allow_unconverged``) an iteration stopped before its stop rule. Returns warnings (an
+    empty safe set is a computed answer, not an error, but it is reported)."""
+    if sol.system.describe() != system.describe():
+        raise InputError(f"{what} {sol.source or ''} is for {sol.system!r}, the critic for {system!r}",
+                         param="solution")
+    if abs(sol.gamma - gamma) > 1e-12:
+        raise InputError(f"{what} {sol.source or ''} has gamma {sol.gamma}, expected {gamma}", param="solution")
+    if check_horizon and sol.horizon != horizon:
+        raise InputError(f"{what} {sol.source or ''} has horizon {sol.horizon}, expected {horizon}",
+                         param="solution")
+    low, high, _ = system.default_domain()
+    if np.any(np.array(sol.grid.low) < np.array(low) - 1e-12) or np.any(np.array(sol.grid.high) > np.array(high) + 1e-12):
+        raise InputError(f"{what} {sol.source or ''}: its grid box reaches outside the system's domain",
+                         param="solution")
+    if not np.issubdtype(sol.values.dtype, np.floating) or not np.all(np.isfinite(sol.values)):
+        raise InputError(f"{what} {sol.source or ''}: values are not all finite floats", param="solution")
+    if sol.status == "empty":
+        return [f"{what}: {sol.message}"]
+    if not sol.success and not allow_unconverged:
+        raise InputError(f"{what} {sol.source or ''} did not converge ({sol.status}: {sol.message}); solve it "
+                         "again, or allow unconverged truths", param="solution")
+    return [f"{what}: used although it did not converge ({sol.status})"] if not sol.success else []
+
+
+def load_truths(system, gamma: float, grid=None, discounted_path=None, undiscounted_path=None, *, cache=None,
+                allow_unconverged: bool = False):
+    """``(discounted, undiscounted)``: the grid truths an audit of a critic with discount ``gamma`` compares with.
+
+    Each is read from its path when one is given, otherwise taken from ``cache`` (a :class:`~hjverify.cache.DiskCache`,
+    the default) or solved on ``grid`` (or the given discounted solution's grid); both are checked with
+    :func:`check_truth`. The undiscounted truth is the value over ``system.undiscounted_horizon`` steps where the
+    system sets one.
+    """
+    cache = cache if cache is not None else DiskCache()
+    if discounted_path:
+        discounted = load_solution(discounted_path)
+        grid = discounted.grid
+    else:
+        discounted = cache.solution(system, grid or Grid.for_system(system), SolverSettings(gamma=gamma))
+    check_truth(discounted, system, gamma, None, "discounted solution", allow_unconverged)
+    horizon = system.undiscounted_horizon
+    if undiscounted_path:
+        undiscounted = load_solution(undiscounted_path)
+    else:
+        undiscounted = cache.solution(system, discounted.grid, SolverSettings(gamma=1.0, horizon=horizon))
+    if undiscounted.grid != discounted.grid:
+        raise InputError("the undiscounted solution must be on the discounted one's grid", param="solution_inf")
+    check_truth(undiscounted, system, 1.0, horizon, "undiscounted solution", allow_unconverged)
+    return discounted, undiscounted
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The report object and the audit
+
+
+@dataclass
+class AuditReport:
+    """Everything an audit measured, with the provenance of the critic, the truths and the certificate.
+
+    :func:`hjverify.evaluate.report.write_audit_report` renders it alone; the fields after ``info`` are in-memory
+    data for the figures and are not part of the JSON.
+    """
+
+    system: str
+    gamma: float
+    threshold: float
+    certified: dict
+    closed_loop: dict | None
+    grid: dict
+    contraction: dict
+    critic: dict = field(default_factory=dict)
+    truths: dict = field(default_factory=dict)
+    allow_unconverged: bool = False
+    info: dict = field(default_factory=dict)
+    critic_values: np.ndarray | None = field(default=None, repr=False)  #: max_a Q̂ on the grid nodes
+    solutions: dict = field(default_factory=dict, repr=False)  #: the grid truths, for the figures
+    certificate: object = field(default=None, repr=False)
+    verdict_slice: dict | None = field(default=None, repr=False)  #: certified verdicts on a slice, for a figure
+
+    def to_json(self) -> dict:
+        return {
+            "system": self.system, "gamma": self.gamma, "threshold": self.threshold,
+            "certified": self.certified, "closed_loop": self.closed_loop, "grid": self.grid,
+            "bellman_residual": self.contraction["bellman_residual"],
+            "error_bound": self.contraction["error_bound"], "contraction": self.contraction,
+            "critic": self.critic, "truths": self.truths, "allow_unconverged": self.allow_unconverged,
+            "info": self.info,
+        }
+
+    def rows(self) -> list[tuple[str, object]]:
+        """The labelled summary ``hjverify audit`` prints."""
+        c = self.certified
+
+        def interval(d):
+            return f"[{100 * d['lower']:.2f} %, {100 * d['upper']:.2f} %]"
+
+        rows = [("system", self.system), ("gamma", self.gamma), ("threshold", self.threshold),
+                ("certified states", f"{c['n']} ({c['safe']} safe, {c['unsafe']} unsafe, {c['undecided']} "
+                                     "undecided)"),
+                ("false-safe rate (certified)", interval(c["false_safe_rate"])),
+                ("false-unsafe rate (certified)", interval(c["false_unsafe_rate"]))]
+        for row in (self.closed_loop or {}).get("rows", []):
+            rows.append((f"closed loop: {row['filter']}, {row['starts']}, {row['nominal']}",
+                         f"{row['failures']}/{row['episodes']} failed, shield rate {100 * row['shield_rate']:.1f} %"))
+        return rows + [("Bellman residual", self.contraction["bellman_residual"]),
+                       ("error bound r/(1-gamma)", self.contraction["error_bound"])]
+
+
+def grid_agreement(v_hat_nodes, q_hat_nodes, sol, cert, threshold: float) -> dict:
+    """Agreement of the critic with one grid value on the nodes inside the constraint set, and that grid's own
+    accuracy against the certificate."""
+    inside = sol.margin.reshape(-1) >= 0
+    q_true = sol.q_values().reshape(sol.system.n_actions, -1).T
+    m = set_metrics(v_hat_nodes[inside], sol.values.reshape(-1)[inside].astype(np.float64), q_hat_nodes[inside],
+                    q_true[inside], boundary_mask(sol.values).reshape(-1)[inside], threshold)
+    val = validate(sol, certificate=cert)
+    m["grid_accuracy"] = {"positive": val["positive"], "nonpositive": val["nonpositive"]}
+    return m
+
+
+def verdict_slice(system, critic, n: int = 41, horizon=EPISODE, cache=None) -> dict:
+    """Certified verdicts and the critic's ``max_a Q̂`` on an ``n × n`` grid of the system's verdict slice (inside
+    its sample box), for the audit's picture."""
+    (i, j), fixed = system.verdict_slice
+    low, high = system.sample_box()
+    u, v = np.meshgrid(np.linspace(low[i], high[i], n), np.linspace(low[j], high[j], n), indexing="ij")
+    states = np.zeros((n * n, system.state_dim))
+    states[:, i], states[:, j] = u.reshape(-1), v.reshape(-1)
+    for k, val in fixed.items():
+        states[:, k] = val
+    cert = certify_states(system, states, horizon, resources=cache)
+    return {"axes": [i, j], "fixed": {str(k): v for k, v in fixed.items()}, "n": n, "horizon": hz.to_json(cert.horizon),
+            "states": states, "verdict": cert.verdict, "critic": critic(states).max(axis=1)}
+
+
+def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100, seed: int = 0,
+          allow_unconverged: bool = False, slice_points: int = 41, cache=None) -> AuditReport:
+    """Measure ``critic`` against ``certificate`` (certified states inside the constraint set), in the closed
+    loop, and against the grid truths ``discounted`` (V_γ at its own γ) and ``undiscounted`` (γ = 1)."""
+    cache = cache if cache is not None else DiskCache()
+    system = discounted.system
+    if discounted.grid != undiscounted.grid:
+        raise InputError("the discounted and undiscounted solutions must be on the same grid", param="solution")
+    if abs(discounted.gamma - critic.gamma) > 1e-12:
+        raise InputError(f"solution has gamma {discounted.gamma}, the critic {critic.gamma}", param="solution")
+    if certificate.system.describe() != system.describe():
+        raise InputError("the certificate is for another system or other parameters", param="certificate")
+    warnings = (check_truth(discounted, system, critic.gamma, None, "discounted truth", allow_unconverged)
+                + check_truth(undiscounted, system, 1.0, None, "undiscounted truth", allow_unconverged,
+                              check_horizon=False))
+    thr = float(critic.threshold)
+    certified = certified_rates(critic(certificate.states).max(axis=1) > thr, certificate)
+    grid = discounted.grid
+    nodes = grid.states(np.float64).reshape(-1, grid.ndim)
+    q_hat = critic(nodes)
+    v_hat = q_hat.max(axis=1)
+    truths = {"discounted": discounted, "undiscounted": undiscounted}
+    agreement = {k: grid_agreement(v_hat, q_hat, sol, certificate, thr) for k, sol in truths.items()}
+    loop = None
+    if rollouts and system.env_id is not None:
+        loop = closed_loop(critic, discounted, certificate, rollouts, seed=seed, cache=cache)
+    contraction = bellman_check(q_hat, discounted)
+    picture = verdict_slice(system, critic, slice_points, certificate.horizon, cache) if slice_points else None
+    return AuditReport(
+        system.name, critic.gamma, thr, certified, loop, agreement, contraction,
+        critic=critic.provenance(), truths={k: s.provenance() for k, s in truths.items()},
+        allow_unconverged=allow_unconverged,
+        info={"nodes": len(nodes), "nodes_inside_constraints": int(np.sum(discounted.margin >= 0)),
+              "truth_warnings": warnings},
+        critic_values=v_hat.reshape(grid.shape), solutions=truths, certificate=certificate,
+        verdict_slice=picture,
+    )
+
+
+def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | None = None, discounted_path=None,
+              undiscounted_path=None, cache: DiskCache | None = None) -> AuditReport:
+    """The whole audit of ``critic``: its truths (:func:`load_truths`), the certified sample of
+    ``settings.samples`` states (cached), then :func:`audit`."""
+    settings = settings or AuditSettings()
+    cache = cache if cache is not None else DiskCache()
+    system = critic.system
+    discounted, undiscounted = load_truths(system, critic.gamma, grid, discounted_path, undiscounted_path,
+                                           cache=cache, allow_unconverged=settings.allow_unconverged)
+    cert = cache.certified_sample(system, settings.samples, settings.seed)
+    return audit(critic, discounted, undiscounted, cert, rollouts=settings.rollouts, seed=settings.seed,
+                 allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache)
+
+
+__all__ = ["AuditReport", "AuditSettings", "audit", "check_truth", "grid_agreement", "load_truths", "run_audit",
+           "verdict_slice"]

@@ -1,0 +1,241 @@
+"""Markdown audit reports with figures, rendered from an :class:`~hjverify.audit.AuditReport` alone.
+
+The report leads with what is certain (the certified rates and the closed-loop table with its baselines), then the
+picture of the critic against certified verdicts, then the grid comparisons and the contraction check. Paths are
+shown relative to the working folder; names taken from files are escaped.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+from pathlib import Path
+
+import numpy as np
+
+from ..plotting import new_figure, plot_solutions, save_png
+from ..safeio import atomic_path, check_output
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{100 * x:.2f} %"
+
+
+def _interval(d) -> str:
+    return f"[{_pct(d['lower'])}, {_pct(d['upper'])}]"
+
+
+def escape(text) -> str:
+    """Text from a file or a user, safe inside Markdown: one line, no markup characters."""
+    text = " ".join(str(text).split())
+    return re.sub(r"([\\`*_\[\]|<>#])", r"\\\1", text)
+
+
+def display_path(path) -> str:
+    """A path as a report shows it: relative to the working folder when it lies inside it, else its name."""
+    if path is None:
+        return "(computed in memory)"
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return os.path.basename(str(path))
+
+
+def display_command(command: str) -> str:
+    """The command line with absolute paths shown as :func:`display_path` shows them."""
+    try:
+        tokens = shlex.split(command)
+    except ValueError:
+        return command
+    return shlex.join(display_path(t) if os.path.isabs(t) else t for t in tokens)
+
+
+def _code(text) -> str:
+    return "`" + str(text).replace("`", "'").replace("\n", " ") + "`"
+
+
+def _truth_line(name: str, t: dict) -> str:
+    bound = "" if t["gamma"] == 1 else f", error bound {t['error_bound']:.3g}"
+    return (f"- {name}: {_code(display_path(t['path']))}, sha256 {_code(t['sha256'] or 'n/a')} "
+            f"({escape(t['status'])}{bound})")
+
+
+def _certified(c: dict) -> list[str]:
+    h = "forever" if c["horizon"] is None else f"{c['horizon']} steps"
+    return [
+        f"## Certified rates (against proven verdicts for \"safe for {h}\")",
+        "",
+        f"{c['n']} states uniform in the sample box and inside the constraint set: {c['safe']} certified safe, "
+        f"{c['unsafe']} certified unsafe, {c['undecided']} undecided ({_pct(c['undecided_share'])}). The intervals "
+        "run over every possible truth of the undecided states.",
+        "",
+        "| rate | interval |",
+        "|---|---|",
+        f"| false-safe (critic safe, truly unsafe) | {_interval(c['false_safe_rate'])} |",
+        f"| false-unsafe (critic unsafe, truly safe) | {_interval(c['false_unsafe_rate'])} |",
+        f"| critic calls safe | {_pct(c['critic_safe_share'])} of the states |",
+        "",
+    ]
+
+
+def _closed_loop(cl) -> list[str]:
+    if not cl:
+        return []
+    lines = [
+        f"## Closed loop ({cl['episodes']} episodes per row, up to {cl['horizon']} steps, threshold "
+        f"{cl['threshold']:g})",
+        "",
+        "Same starts and nominal seeds in every row of a block. Zero failures: the bound ln(1/β)/N with "
+        f"β = {cl['beta']:g} (and the scenario bound ε).",
+        "",
+        "| starts | nominal | filter | failures | rate [95 % CI] | shield rate | mean length | bound if 0 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in cl["rows"]:
+        ci = r["failure_rate_ci95"]
+        bound = ""
+        if "zero_failure_bound" in r:
+            eps = r["scenario_epsilon"]
+            bound = f"{_pct(r['zero_failure_bound'])} (ε {_pct(eps) if eps < 1 else 'vacuous'})"
+        lines.append(f"| {r['starts']} | {r['nominal']} | {r['filter']} | {r['failures']}/{r['episodes']} | "
+                     f"{_pct(r['failure_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {_pct(r['shield_rate'])} | "
+                     f"{r['mean_length']:.1f} | {bound} |")
+    return lines + [""]
+
+
+def _grid(name: str, m: dict) -> list[str]:
+    acc = m["grid_accuracy"]
+    t, sa, ve = m.get("tolerant", {}), m.get("state_action", {}), m["value_error"]
+    return [
+        f"### Agreement with {name}",
+        "",
+        f"On the {m['n_states']} grid nodes inside the constraint set. The grid value itself, against the "
+        f"certificate: of its positive states {_pct(acc['positive']['certified_unsafe']['share'])} are certified "
+        f"unsafe, of its non-positive states {_pct(acc['nonpositive']['certified_safe']['share'])} certified safe.",
+        "",
+        "| metric | value |",
+        "|---|---|",
+        f"| critic safe where the grid value is not (of its non-positive nodes) | {_pct(m['false_safe_rate'])} |",
+        f"| critic unsafe where the grid value is positive | {_pct(m['false_unsafe_rate'])} |",
+        f"| the same, ignoring nodes next to the grid's boundary | {_pct(t.get('false_safe_rate'))} / "
+        f"{_pct(t.get('false_unsafe_rate'))} |",
+        f"| state-action disagreement (safe / unsafe) | {_pct(sa.get('false_safe_rate'))} / "
+        f"{_pct(sa.get('false_unsafe_rate'))} |",
+        f"| value difference max / mean / 99 % (abs) | {ve['max_abs']:.4g} / {ve['mean_abs']:.4g} / "
+        f"{ve['q99_abs']:.4g} |",
+        "",
+    ]
+
+
+def _contraction(c) -> list[str]:
+    return [
+        "## Contraction check (grid MDP, known model)",
+        "",
+        f"- Bellman residual ‖TQ̂ − Q̂‖∞ = {c['bellman_residual']:.4g}",
+        f"- implied bound ‖Q̂ − Q*‖∞ ≤ r/(1−γ) = {c['error_bound']:.4g}; measured {c['measured_error']:.4g} "
+        f"({'respected' if c['bound_respected'] else 'VIOLATED'})",
+        f"- grid nodes whose sign (for the grid MDP) the bound fixes: {_pct(c['grid_mdp_sign_fraction'])}",
+        "",
+    ]
+
+
+def _verdict_picture(rep, out_dir: Path) -> Path | None:
+    sl = rep.verdict_slice
+    if not sl:
+        return None
+    from matplotlib.lines import Line2D
+
+    system = rep.solutions["discounted"].system
+    i, j = sl["axes"]
+    n = sl["n"]
+    S = sl["states"]
+    fig = new_figure((5.6, 4.6))
+    ax = fig.add_subplot()
+    colors = {1: "tab:green", -1: "tab:red", 0: "0.6"}
+    for v, c in colors.items():
+        m = sl["verdict"] == v
+        ax.scatter(S[m, i], S[m, j], s=14, color=c, marker="s", linewidths=0)
+    U, W = S[:, i].reshape(n, n), S[:, j].reshape(n, n)
+    crit = sl["critic"].reshape(n, n) - rep.threshold
+    if crit.min() < 0 < crit.max():
+        ax.contour(U, W, crit, levels=[0.0], colors=["k"], linewidths=1.8)
+    vg = rep.solutions["discounted"].value_at(S).reshape(n, n)
+    if np.nanmin(vg) < 0 < np.nanmax(vg):
+        ax.contour(U, W, vg, levels=[0.0], colors=["tab:blue"], linewidths=1.2, linestyles="--")
+    names, units = system.state_names, system.state_units
+    ax.set(xlabel=f"{names[i]} [{units[i]}]", ylabel=f"{names[j]} [{units[j]}]")
+    fixed = ", ".join(f"{names[int(k)]} = {v:g}" for k, v in sl["fixed"].items())
+    h = "forever" if sl["horizon"] is None else f"{sl['horizon']} steps"
+    ax.set_title(f"critic vs certified verdicts (safe for {h}){', ' + fixed if fixed else ''}", fontsize=8)
+    handles = [Line2D([], [], color="k", label="critic: max Q̂ = threshold"),
+               Line2D([], [], color="tab:blue", ls="--", label="grid V_γ = 0"),
+               Line2D([], [], color="tab:green", marker="s", ls="", label="certified safe"),
+               Line2D([], [], color="tab:red", marker="s", ls="", label="certified unsafe"),
+               Line2D([], [], color="0.6", marker="s", ls="", label="undecided")]
+    ax.legend(handles=handles, fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return save_png(fig, out_dir / "critic_vs_certified.png")
+
+
+def _error_histogram(rep, out_dir: Path) -> Path:
+    fig = new_figure((10, 3.6))
+    axes = fig.subplots(1, 2)
+    discounted, undiscounted = rep.solutions["discounted"], rep.solutions["undiscounted"]
+    for a, sol, name in ((axes[0], discounted, f"V_γ (γ={discounted.gamma:g})"), (axes[1], undiscounted, "V_∞")):
+        inside = (sol.margin >= 0).reshape(-1)
+        a.hist((rep.critic_values - sol.values).reshape(-1)[inside], bins=120, color="tab:blue")
+        a.axvline(0, color="k", lw=0.8)
+        a.set(xlabel=f"max_a Q̂ − {name}", ylabel="grid nodes", title=f"value difference against {name}")
+        a.set_yscale("log")
+    fig.tight_layout()
+    return save_png(fig, out_dir / "error_histogram.png")
+
+
+def check_report_folder(out_dir) -> None:
+    """Every file the report writes can be written (checked before the audit's work; creates nothing)."""
+    out_dir = Path(out_dir)
+    for name in ("report.md", "critic_vs_certified.png", "error_histogram.png", "slices/slice.png"):
+        check_output(out_dir / name, param="report")
+
+
+def write_audit_report(rep, out_dir, command: str) -> Path:
+    """Write ``report.md`` with its figures under ``out_dir``; return the report's path."""
+    out_dir = Path(out_dir)
+    check_report_folder(out_dir)
+    picture = _verdict_picture(rep, out_dir)
+    slices = plot_solutions([rep.solutions["discounted"], rep.solutions["undiscounted"]], out_dir / "slices",
+                            extra=[("learned critic", rep.critic_values)])
+    _error_histogram(rep, out_dir)
+    crit = rep.critic
+    shape = rep.truths["discounted"]["grid_shape"]
+    cert = rep.certified["certificate"]
+    lines = [
+        f"# Audit of a learned safety critic: {escape(rep.system)}, γ = {rep.gamma:g}, threshold {rep.threshold:g}",
+        "",
+        f"Command: {_code(display_command(command))}",
+        "",
+        f"- model: {_code(display_path(crit['path']))} ({escape(crit['kind'])}), sha256 {_code(crit['sha256'])}",
+        f"- certificate: {_code(display_path(cert['path']))}, sha256 {_code(cert['sha256'] or 'n/a')}",
+        _truth_line("V_γ truth (the critic's target)", rep.truths["discounted"]),
+        _truth_line("undiscounted (horizon) value", rep.truths["undiscounted"]),
+        f"- grid: {'x'.join(map(str, shape))}; the critic calls a state safe iff max_a Q̂ > {rep.threshold:g}",
+    ]
+    if rep.allow_unconverged:
+        lines.append("- **unconverged truths were allowed for this audit**")
+    for w in rep.info.get("truth_warnings", []):
+        lines.append(f"- note: {escape(w)}")
+    lines += ["", *_certified(rep.certified), *_closed_loop(rep.closed_loop)]
+    if picture:
+        lines += [f"![critic against certified verdicts]({picture.name})", ""]
+    lines += ["## Grid comparisons", "",
+              *_grid("V_γ, the critic's target", rep.grid["discounted"]),
+              *_grid("the undiscounted (horizon) value", rep.grid["undiscounted"]),
+              *_contraction(rep.contraction),
+              "## Figures", "", "![value differences](error_histogram.png)", "",
+              *[f"![{p.stem}](slices/{p.name})" for p in slices]]
+    path = out_dir / "report.md"
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,156 @@
+"""The closed loop: episodes in a system's Gymnasium environment behind a filter, from chosen starts.
+
+:func:`start_states` draws the starts (the reset distribution, certified-safe states, the critic's own safe set);
+:func:`run_filtered` runs the least-restrictive filter on any Q function, :func:`run_shield` the certified shield
+with the same starts and nominal seeds; :func:`closed_loop` is the audit's table of every start kind × nominal
+policy × filter, each row with its Clopper–Pearson interval and, for zero failures, the bound ``ln(1/β)/N`` beside
+the scenario bound of Lin & Bansal (2023). Training's closed-loop threshold check and the experiment use the same
+functions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..certify import SAFE
+from ..safeio import check_interrupt
+from ..stats import clopper_pearson, scenario_epsilon, zero_failure_bound
+from ..systems.env import make_env, set_state, true_state
+from .critics import grid_critic
+from .filter import least_restrictive
+from .shield import SafetyShield
+
+
+def start_states(kind: str, system, critic, cert, n: int, rng: np.random.Generator, seed: int) -> np.ndarray:
+    """``n`` start states of one kind: ``"reset"`` (the environment's reset distribution, reset seeds ``seed``,
+    ``seed + 1``, …), ``"certified safe"`` (drawn from ``cert``'s safe states) or ``"critic safe"`` (uniform in the
+    sample box, inside the constraint set, where the critic says safe)."""
+    if kind == "reset":
+        env, _ = make_env(system)
+        out = []
+        for i in range(n):
+            env.reset(seed=seed + i)
+            out.append(true_state(env))
+        env.close()
+        return np.array(out)
+    if kind == "certified safe":
+        idx = np.flatnonzero(cert.verdict == SAFE)
+        return cert.states[rng.choice(idx, size=n, replace=len(idx) < n)] if len(idx) else np.zeros((0, system.state_dim))
+    low, high = system.sample_box()
+    found = []
+    for _ in range(200):
+        cand = rng.uniform(low, high, size=(max(8 * n, 1024), system.state_dim))
+        cand = cand[np.asarray(system.margin(cand)) >= 0]
+        found.append(cand[critic(cand).max(axis=1) > critic.threshold])
+        if sum(len(f) for f in found) >= n:
+            break
+    return np.concatenate(found)[:n]
+
+
+def nominal_actions(kind: str, critic, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The nominal policy's actions: ``"checkpoint policy"`` (the critic's agent) or ``"uniform random"``."""
+    if kind == "checkpoint policy":
+        return critic.agent.sample_actions(obs, rng)
+    return rng.integers(0, critic.n_actions, size=len(obs))
+
+
+def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, seed: int, horizon: int):
+    """Episodes from ``starts`` under the least-restrictive filter on ``q_fn`` (``[N, d] -> [N, A]``) with the
+    nominal policy ``nominal`` (of ``critic``); returns ``(failed, steps, overrides, total steps)``."""
+    n = len(starts)
+    envs = []
+    for i, s in enumerate(starts):
+        env, _ = make_env(system, horizon)
+        env.reset(seed=seed + i)
+        set_state(env, s)
+        envs.append(env)
+    rng = np.random.default_rng(seed)
+    obs = np.array([np.asarray(true_state(e), np.float32) for e in envs])
+    alive, failed, steps = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
+    overrides = total = 0
+    for _ in range(horizon):
+        idx = np.flatnonzero(alive)
+        if not len(idx):
+            break
+        act, over = least_restrictive(q_fn(obs[idx]), nominal_actions(nominal, critic, obs[idx], rng), threshold)
+        overrides += int(over.sum())
+        total += len(idx)
+        for j, a in zip(idx, act):
+            o, _, term, trunc, _ = envs[j].step(int(a))
+            obs[j] = o
+            steps[j] += 1
+            if term:
+                failed[j] = bool(system.margin(true_state(envs[j])) < 0)
+            alive[j] = not (term or trunc)
+    for e in envs:
+        e.close()
+    return failed, steps, overrides, total
+
+
+def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, cache=None):
+    """Episodes under the certified shield with the same starts and nominal seeds as :func:`run_filtered`."""
+    env = SafetyShield(make_env(system, horizon)[0], cache=cache)
+    rng = np.random.default_rng(seed)
+    n = len(starts)
+    failed, steps = np.zeros(n, bool), np.zeros(n, int)
+    overrides = total = 0
+    for i, s in enumerate(starts):
+        obs, _ = env.reset(seed=seed + i, options={"state": s})
+        done = False
+        while not done:
+            a = int(nominal_actions(nominal, critic, np.asarray(obs, np.float32)[None], rng)[0])
+            obs, _, term, trunc, info = env.step(a)
+            steps[i] += 1
+            total += 1
+            overrides += info["shield"]["overridden"]
+            failed[i] |= bool(term)
+            done = term or trunc
+    env.close()
+    return failed, steps, overrides, total
+
+
+def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, beta) -> dict:
+    n, k = len(failed), int(np.sum(failed))
+    lo, hi = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
+    row = {"filter": filter_name, "starts": starts_name, "nominal": nominal, "episodes": n, "failures": k,
+           "failure_rate": k / n if n else float("nan"), "failure_rate_ci95": [lo, hi],
+           "shield_rate": overrides / max(total, 1), "mean_length": float(np.mean(steps)) if n else float("nan")}
+    if n and k == 0:
+        row["zero_failure_bound"] = zero_failure_bound(n, beta)
+        row["scenario_epsilon"] = scenario_epsilon(n, beta)
+    return row
+
+
+def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: float = 1e-6,
+                filters=("critic", "grid Q_gamma", "certified shield"), cache=None) -> dict:
+    """The closed-loop table: every start kind × nominal policy × filter, with the same starts and seeds."""
+    system = discounted.system
+    horizon = system.episode_steps
+    grid_q = grid_critic(discounted)
+    nominals = (["checkpoint policy"] if critic.agent is not None else []) + ["uniform random"]
+    rows, counts = [], {}
+    for s_i, starts_name in enumerate(("reset", "certified safe", "critic safe")):
+        starts = start_states(starts_name, system, critic, cert, episodes, np.random.default_rng(seed + 7919 * s_i),
+                              seed)
+        counts[starts_name] = len(starts)
+        if not len(starts):
+            continue
+        for nominal in nominals:
+            check_interrupt()
+            run_seed = seed + 1000 * s_i
+            if "critic" in filters:
+                rows.append(_row("critic", starts_name, nominal,
+                                 *run_filtered(system, critic, critic.threshold, starts, nominal, critic, run_seed,
+                                                horizon), beta))
+            if "grid Q_gamma" in filters:
+                rows.append(_row("grid Q_gamma", starts_name, nominal,
+                                 *run_filtered(system, grid_q, critic.threshold, starts, nominal, critic, run_seed,
+                                                horizon), beta))
+            if "certified shield" in filters:
+                rows.append(_row("certified shield", starts_name, nominal,
+                                 *run_shield(system, starts, nominal, critic, run_seed, horizon, cache), beta))
+    return {"episodes": episodes, "horizon": horizon, "beta": beta, "threshold": critic.threshold,
+            "start_counts": counts, "rows": rows}
+
+
+__all__ = ["closed_loop", "nominal_actions", "run_filtered", "run_shield", "start_states"]

@@ -1,0 +1,133 @@
+"""Command-line options from dataclass fields: one place for defaults, help text and choices.
+
+Every settings dataclass (``SolverSettings``, ``CertifySettings``, ``TrainConfig``, ``AuditSettings``,
+``ExperimentSettings``, ``BenchSettings``) declares its fields with :func:`setting` (a default and a help line, and
+optionally ``choices``); :func:`add_field_options` turns the named fields into ``--field-name`` options and
+:func:`field_values` reads back those that were given. Validation stays in the dataclass. Also here: the parsers of
+the value types options take and the :class:`Parser` that answers a usage error with one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import MISSING, field, fields
+
+from .errors import HjverifyError
+
+MAX_SEED = 2**32 - 1
+
+
+class UsageError(HjverifyError):
+    """Bad command-line input found by the command line itself."""
+
+
+def setting(default, help: str, **meta):
+    """A settings field whose default, help text and (optional) choices live in one place."""
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("mutable defaults are not allowed in settings")
+    return field(default=default, metadata={"help": help, **meta})
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit status 2), like every other hjverify error."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+def finite_float(text: str) -> float:
+    """A float option: a finite number (``nan`` and ``inf`` are refused where they enter)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+def seed_int(text: str) -> int:
+    """A seed option: an integer in [0, 2**32 - 1] (what numpy, torch and Gymnasium all accept)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= v <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"{v} is outside [0, {MAX_SEED}]")
+    return v
+
+
+def int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+
+
+def str_tuple(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def parse_grid(text: str | None):
+    """``--grid``: one node count for every axis, or a comma-separated count per axis."""
+    if text is None:
+        return None
+    try:
+        sizes = [int(t) for t in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--grid {text!r} is not a node count or a comma-separated list of counts") from None
+    if any(n < 2 for n in sizes):
+        raise UsageError(f"--grid {text!r}: every axis needs at least 2 nodes")
+    return sizes[0] if len(sizes) == 1 else sizes
+
+
+_PARSERS = {"float": finite_float, "int": int, "str": str, "int | None": int, "float | None": finite_float,
+            "str | None": str, "tuple[int, ...]": int_tuple, "tuple[str, ...]": str_tuple}
+
+
+def add_field_options(parser, cls, names=None) -> None:
+    """Add ``--field-name`` options for the fields ``names`` (default: all) of dataclass ``cls``; unset options
+    stay absent from the namespace, so the dataclass's own defaults apply."""
+    for f in fields(cls):
+        if (names is not None and f.name not in names) or "help" not in f.metadata:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if str(f.type) == "bool":
+            parser.add_argument(flag, dest=f.name, action="store_true", default=argparse.SUPPRESS,
+                                help=f.metadata["help"])
+            continue
+        choices = f.metadata.get("choices")
+        choices = choices() if callable(choices) else choices
+        default = f.default if f.default is not MISSING else None
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        kind = seed_int if f.name == "seed" else f.metadata.get("parse") or _PARSERS[str(f.type)]
+        parser.add_argument(flag, dest=f.name, type=kind, choices=choices, default=argparse.SUPPRESS,
+                            metavar=f.metadata.get("metavar"), help=f"{f.metadata['help']} (default: {shown})")
+
+
+def field_values(args, cls, **fixed) -> dict:
+    """The options of :func:`add_field_options` that were given, as keyword arguments for ``cls``."""
+    out = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
+    return {**out, **fixed}
+
+
+def flag_for(parser, param: str | None) -> str | None:
+    """The option of ``parser`` that sets ``param`` (an API name), if it has one."""
+    for action in getattr(parser, "_actions", []):
+        if param and action.dest == param and action.option_strings:
+            return action.option_strings[0]
+    return None
+
+
+def table(rows) -> str:
+    """Labelled values, one per line, labels aligned (the text output of every command)."""
+    rows = list(rows)
+    if not rows:
+        return ""
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {f'{v:.6g}' if isinstance(v, float) else v}" for k, v in rows)
+
+
+__all__ = ["MAX_SEED", "Parser", "UsageError", "add_field_options", "field_values", "finite_float", "flag_for",
+           "int_tuple", "parse_grid", "seed_int", "setting", "str_tuple", "table"]
