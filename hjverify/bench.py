@@ -43,6 +43,8 @@ class BenchSettings:
                           metavar="EPISODES")
     cells: bool = setting(False, "instead: build each system's inner and outer viability kernels from scratch, "
                           "timed")
+    startup: int = setting(0, "instead: time N runs each of `hjverify --help` and a usage error in fresh processes",
+                           metavar="N")
 
 
 def time_sweeps(op, repeats: int = 5, sweeps: int = 5) -> float:
@@ -304,10 +306,13 @@ def bench_training(name: str, episodes: int, seeds: int = 2) -> dict:
 def run(systems: list[str], settings: BenchSettings, progress=None) -> dict:
     """The benchmark ``settings`` selects, on ``systems`` (default: every system with benchmark grids, or the
     systems each other benchmark applies to)."""
+    systems = [system_class(n).name for n in systems]  # module:Class references register their system
     for name in systems:
         if name not in bench_systems():
             raise InputError(f"no benchmark grids for {name!r}; choose from {', '.join(bench_systems())}",
                              param="systems")
+    if settings.startup:
+        return {"machine": machine(), "startup": bench_startup(settings.startup)}
     if settings.train:
         return {"machine": machine(), "training": [bench_training(n, settings.train) for n in systems or ["cartpole"]]}
     if settings.certify or settings.shield or settings.cells:
@@ -327,8 +332,30 @@ def _certified(names: list[str], settings: BenchSettings) -> dict:
     return out
 
 
+def bench_startup(n: int) -> list[dict]:
+    """Wall seconds of ``hjverify --help`` and of a usage error (``hjverify solve cartpol``), each run ``n`` times in
+    a fresh interpreter: what a user waits for before the command answers."""
+    import subprocess
+    import sys
+
+    rows = []
+    for argv in (["--help"], ["solve", "cartpol"]):
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "hjverify", *argv], capture_output=True, check=False)
+            times.append(time.perf_counter() - t0)
+        rows.append({"command": "hjverify " + " ".join(argv), "runs": n, "median_s": float(np.median(times)),
+                     "max_s": float(np.max(times))})
+    return rows
+
+
 def format_result(res: dict) -> str:
     """The Markdown tables of any :func:`run` result."""
+    if "startup" in res:
+        return "\n".join(["| command | runs | median s | max s |", "|---|---|---|---|"]
+                         + [f"| `{r['command']}` | {r['runs']} | {r['median_s']:.2f} | {r['max_s']:.2f} |"
+                            for r in res["startup"]])
     if "training" in res:
         return format_training(res)
     if "rows" in res:

@@ -10,7 +10,6 @@ error answer at once.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -48,18 +47,11 @@ from .options import (
     table,
 )
 from .plotting import plot_solutions
-from .progress import Bar, SolveProgress
-from .safeio import Terminated, atomic_path, check_output, interrupts_at_safe_points
+from .progress import Bar, SolveProgress, enabled
+from .safeio import Terminated, check_output, interrupts_at_safe_points
 from .solving import SolverSettings, solve
 from .solving.grid import Grid
-from .systems import available, get_system, trainable
-
-SOLVE_FIELDS = ("gamma", "tol", "max_iterations", "horizon", "dtype", "kernel", "devices", "ordering", "steps")
-TRAIN_FIELDS = ("episodes", "seed", "filter", "gamma", "gamma_safety", "threshold", "hidden", "lr", "safety_lr",
-                "batch_size", "buffer_size", "learning_starts", "tau", "target_entropy_scale", "updates_per_step",
-                "safety_updates_per_step", "max_episode_steps", "gamma_safety_end", "gamma_safety_period",
-                "gamma_safety_decay", "threshold_rule", "threshold_epsilon", "threshold_samples", "monitor_every",
-                "monitor_samples", "updates")
+from .systems import available, get_system, system_class, trainable
 
 
 def _emit(args, data: dict, rows) -> int:
@@ -98,7 +90,13 @@ def cmd_solve(args) -> int:
     return _emit(args, {**sol.summary(), "output": str(out)}, [*sol.rows(), ("output", str(out))])
 
 
+def _register_system(args) -> None:  # --system module:Class: so files made for the user's system load
+    if getattr(args, "system", None):
+        system_class(args.system)
+
+
 def cmd_plot(args) -> int:
+    _register_system(args)
     check_output(Path(args.out or "reports") / "slice.png")
     sols = [load_solution(p) for p in args.solutions]
     names = {s.system.name for s in sols}
@@ -135,8 +133,7 @@ def cmd_train(args) -> int:
     save_checkpoint(res.agent, system, cfg, out, threshold_choice=res.threshold_choice,
                     extra={"recipe": args.recipe,
                            "training_summary": {k: v for k, v in summary.items() if k != "returns"}})
-    with atomic_path(log_path) as tmp:
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in res.log))
+    res.write_log(log_path)
     files = {"checkpoint": str(out), "log": str(log_path)}
     return _emit(args, {**summary, **files}, [*res.rows(), *files.items()])
 
@@ -144,12 +141,13 @@ def cmd_train(args) -> int:
 def cmd_export(args) -> int:
     from .agent.export import export_onnx
 
+    _register_system(args)
     out = export_onnx(args.model, args.onnx)
     return _emit(args, {"onnx": str(out)}, [("wrote", str(out))])
 
 
 def cmd_experiment(args) -> int:
-    from .learning.experiment import analyse, run_experiment, write_report
+    from .learning.experiment import analyse, run_experiment, summary, write_report
 
     _trainable(args.system)
     settings = ExperimentSettings(**field_values(args, ExperimentSettings))
@@ -160,13 +158,7 @@ def cmd_experiment(args) -> int:
         exp = run_experiment(args.system, settings, progress=(lambda d, t: bar.set(d, total=t)) if bar.show else None)
     analysis = analyse(exp)
     paths = write_report(analysis, out_dir, args.command_line)
-    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict) and "mean" in v}
-             for f, a in analysis["agents"].items()}
-    result = {"system": args.system, "seeds": exp["seeds"], "episodes": exp["episodes"], "agents": brief,
-              "grid_baseline": analysis.get("grid_baseline"), "outputs": [str(p) for p in paths]}
-    rows = [(f"[{f}]", ", ".join(f"{k} {v['mean']:.3g} [{v['lo']:.3g}, {v['hi']:.3g}]" for k, v in a.items()))
-            for f, a in brief.items()]
-    return _emit(args, result, rows + [("output", str(p)) for p in paths])
+    return _emit(args, *summary(analysis, paths))
 
 
 def cmd_audit(args) -> int:
@@ -208,6 +200,7 @@ def cmd_certify(args) -> int:
 
 
 def cmd_validate(args) -> int:
+    _register_system(args)
     sol = load_solution(args.solution)
     cert = load_certificate(args.certificate) if args.certificate else None
     res = validate(sol, args.samples, hz.parse(args.horizon), args.seed, certificate=cert, resources=DiskCache())
@@ -216,7 +209,7 @@ def cmd_validate(args) -> int:
 
 def cmd_bench(args) -> int:
     settings = bench.BenchSettings(**field_values(args, bench.BenchSettings))
-    show = Bar("bench").show
+    show = enabled()  # a line per grid on a terminal
 
     def progress(row):
         if show:
@@ -235,6 +228,11 @@ def _system_help() -> str:
     return f"system: {', '.join(available())}, or module:Class of your own System subclass"
 
 
+def _system_option(s) -> None:
+    s.add_argument("--system", metavar="MODULE:CLASS", help="your own system, for files made for it (registered "
+                                                             "before they are read)")
+
+
 def _add_model_commands(command) -> None:
     s = command("train", cmd_train, "discrete SAC with a safety critic and a least-restrictive filter")
     s.add_argument("system", help=f"a system with an environment ({', '.join(trainable())})")
@@ -242,12 +240,13 @@ def _add_model_commands(command) -> None:
                    help="named configuration: annealed (γ annealed 0.9 → 0.999, certified threshold; the "
                         "recommended one) or paper (γ = 0.99, threshold 0); options given override it "
                         "(default: annealed)")
-    add_field_options(s, TrainConfig, TRAIN_FIELDS)
+    add_field_options(s, TrainConfig)
     s.add_argument("--out", help="checkpoint path (default reports/train/<system>_<recipe, or the filter if not "
                                  "lrsf>_seed<S>.safetensors)")
     s = command("export", cmd_export, "write a checkpoint's safety critic as ONNX ([N, d] float32 -> [N, A])")
     s.add_argument("model", help="hjverify checkpoint (.safetensors or .pt)")
     s.add_argument("--onnx", required=True, metavar="OUT.onnx", help="the ONNX file to write")
+    _system_option(s)
 
 
 def _add_audit(command) -> None:
@@ -284,11 +283,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("solve", cmd_solve, "grid value iteration for a system's safety value function")
     s.add_argument("system", help=_system_help())
     s.add_argument("--grid", help="nodes per axis: N, or N1,N2,... (default: the system's)")
-    add_field_options(s, SolverSettings, SOLVE_FIELDS)
+    add_field_options(s, SolverSettings)
     s.add_argument("--out", help="output .npz (default: grids/<system>_gamma<γ>_<grid>.npz)")
     s = command("plot", cmd_plot, "PNG slices of the safe set of one or more solutions")
     s.add_argument("solutions", nargs="+", help="solution .npz files of one system and grid (e.g. γ=0.99 and γ=1)")
     s.add_argument("--out", help="output folder (default: reports/<system>)")
+    _system_option(s)
     _add_model_commands(command)
     s = command("experiment", cmd_experiment, "SAC, the paper's filter, the annealed filter and the shield over "
                                               "seeds, with bootstrap intervals")
@@ -311,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=seed_int, default=0)
     s.add_argument("--certificate", help="use the states and verdicts of this certificate instead of certifying "
                                          "new samples")
+    _system_option(s)
     s = command("bench", cmd_bench, "sweep speed of the fast kernels against the straightforward gather")
     s.add_argument("systems", nargs="*", help="systems to benchmark (default: all)")
     add_field_options(s, bench.BenchSettings)

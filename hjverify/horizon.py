@@ -14,6 +14,8 @@ the command line's spelling (``500``, ``inf``, ``episode``); files store an ``in
 
 from __future__ import annotations
 
+import argparse
+
 from .errors import InputError
 
 
@@ -70,6 +72,14 @@ def parse(text: str | None):
     return resolve(value)
 
 
+def argument(text: str):
+    """:func:`parse` for an argparse option (its error is argparse's one line)."""
+    try:
+        return parse(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def steps(horizon, otherwise: int) -> int:
     """The number of steps a search runs for: ``horizon`` itself, or ``otherwise`` for :data:`FOREVER`."""
     return otherwise if horizon is FOREVER else int(horizon)
@@ -95,4 +105,5 @@ def short(horizon) -> str:
     return "inf" if horizon is FOREVER else str(int(horizon))
 
 
-__all__ = ["EPISODE", "FOREVER", "Horizon", "from_json", "label", "parse", "resolve", "short", "steps", "to_json"]
+__all__ = ["EPISODE", "FOREVER", "Horizon", "argument", "from_json", "label", "parse", "resolve", "short", "steps",
+           "to_json"]

@@ -28,7 +28,8 @@ from .errors import ArtifactError, InputError
 
 MAX_FILE_BYTES = 1 << 30  #: largest file hjverify reads (1 GiB)
 MAX_EXPANDED_BYTES = 4 << 30  #: largest total an archive may expand to
-MAX_RATIO = 200  #: largest compression ratio of an archive member (a zip bomb is far above)
+MAX_RATIO = 200  #: largest compression ratio of a large archive member (a zip bomb is far above)
+LARGE_MEMBER = 256 << 20  #: members expanding beyond this must not exceed MAX_RATIO (smaller ones: only the total)
 MAX_MEMBERS = 10_000
 
 
@@ -78,7 +79,7 @@ def check_zip(path, what: str, param: str | None = None, max_total: int = MAX_EX
         if name.startswith("/") or ".." in Path(name).parts or "\\" in name:
             raise error(f"{path}: archive member name {name!r} leaves the archive", param=param)
         total += info.file_size
-        if info.compress_size and info.file_size / info.compress_size > max_ratio and info.file_size > (1 << 20):
+        if info.compress_size and info.file_size / info.compress_size > max_ratio and info.file_size > LARGE_MEMBER:
             raise error(f"{path}: archive member {name!r} expands {info.file_size / info.compress_size:.0f}-fold "
                         f"(limit {max_ratio}); refused as a possible zip bomb", param=param)
     if total > max_total:

@@ -14,8 +14,8 @@ import pytest
 import hjverify  # noqa: F401  (registers hjverify/Kart-v0)
 from hjverify import FOREVER, InputError, get_system
 from hjverify.certify import SAFE, UNDECIDED, UNSAFE, certify_states, sample_states
-from hjverify.certify.replay import failed, step_rows, survived, survived_in_env
 from hjverify.certify.intervals import box_image, box_margin
+from hjverify.certify.replay import failed, step_rows, survived, survived_in_env
 
 THETA_MAX = 12 * 2 * math.pi / 360
 

@@ -69,7 +69,7 @@ def test_two_processes_give_the_one_process_values(tmp_path):
     ({"--coordinator": "localhost:70000"}, "not HOST:PORT"),
     ({"--process-id": "2"}, "--process-id must be in [0, 1]"),
     ({"--processes": "two"}, "'two' is not an integer"),
-    ({"--system": "pendulum"}, "unknown system"),
+    ({"--system": "no-such-system"}, "unknown system"),
     ({"--grid": "41,x"}, "--grid"),
     ({"--gamma": "1.5"}, "gamma must be in (0, 1]"),
 ])

@@ -17,14 +17,13 @@ import pytest
 import torch
 
 from hjverify import Grid, get_system, load_solution, save_solution, solve
-from hjverify.cache import default_solution_path
-from hjverify.io import load_states
-from hjverify.cli import main
-from hjverify.evaluate.critics import CriticError, TrustedCodeWarning, load_critic
-from hjverify.errors import ArtifactError, CheckpointError, InputError
-from hjverify.agent.checkpoint import load_checkpoint
+from hjverify.agent.checkpoint import load_checkpoint, save_checkpoint
 from hjverify.agent.config import TrainConfig
-from hjverify.agent.checkpoint import save_checkpoint
+from hjverify.cache import default_solution_path
+from hjverify.cli import main
+from hjverify.errors import ArtifactError, CheckpointError, InputError
+from hjverify.evaluate.critics import CriticError, TrustedCodeWarning, load_critic
+from hjverify.io import load_states
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning", "ignore::DeprecationWarning")
 
@@ -212,15 +211,47 @@ def _npy_bytes(a) -> bytes:
     return buf.getvalue()
 
 
+def _declare_size(path, member: str, size: int):
+    """Rewrite the uncompressed size the archive's central directory declares for ``member`` (what a crafted
+    zip bomb lies about), without writing the data."""
+    import struct
+
+    raw = bytearray(path.read_bytes())
+    name = member.encode()
+    at = raw.rfind(b"PK\x01\x02")
+    while at >= 0:
+        n_len = struct.unpack_from("<H", raw, at + 28)[0]
+        if bytes(raw[at + 46:at + 46 + n_len]) == name:
+            struct.pack_into("<I", raw, at + 24, size)
+            break
+        at = raw.rfind(b"PK\x01\x02", 0, at)
+    path.write_bytes(bytes(raw))
+    return path
+
+
 def test_zip_bomb_traversal_and_huge_headers_are_refused_before_reading(tmp_path, capsys):
     meta = _npy_bytes(np.array(json.dumps({"format": "hjverify.solution", "format_version": 2})))
-    bomb = _npz_with(tmp_path / "bomb.npz", {"metadata.npy": meta,
-                                             "values.npy": _npy_bytes(np.zeros(8 << 20))})  # 64 MiB of zeros
-    assert bomb.stat().st_size < 1 << 20
+    # a member that claims to expand 3 GiB from a few kilobytes: refused by its ratio, before anything is read
+    bomb = _declare_size(_npz_with(tmp_path / "bomb.npz", {"metadata.npy": meta,
+                                                           "values.npy": _npy_bytes(np.zeros(1 << 16))}),
+                         "values.npy", 3 << 30)
     with pytest.raises(ArtifactError, match="zip bomb"):
         load_solution(bomb)
+    bomb_pt = _declare_size(_npz_with(tmp_path / "bomb.pt", {"archive/data.pkl": bytes(1 << 16)}),
+                            "archive/data.pkl", 3 << 30)
     with pytest.raises(CriticError, match="zip bomb"):
-        load_critic(_npz_with(tmp_path / "bomb.pt", {"archive/data.pkl": bytes(64 << 20)}))
+        load_critic(bomb_pt)
+    # members that together claim more than the 4 GiB an archive may expand to
+    many = _npz_with(tmp_path / "many.npz", {"metadata.npy": meta, **{f"a{i}.npy": _npy_bytes(np.zeros(3))
+                                                                       for i in range(20)}})
+    for i in range(20):
+        _declare_size(many, f"a{i}.npy", 250 << 20)
+    with pytest.raises(ArtifactError, match="expands to"):
+        load_solution(many)
+    # a highly compressible member of modest size is an ordinary array (our own viability kernels are like it)
+    ok = _npz_with(tmp_path / "zeros.npz", {"metadata.npy": meta, "values.npy": _npy_bytes(np.zeros(8 << 20))})
+    with pytest.raises(ArtifactError, match="sha256"):
+        load_solution(ok)  # gets past the archive checks to the (deliberately absent) content hash
     trav = _npz_with(tmp_path / "trav.npz", {"metadata.npy": meta, "../../evil.npy": _npy_bytes(np.zeros(3))})
     with pytest.raises(ArtifactError, match="leaves the archive"):
         load_solution(trav)
@@ -634,10 +665,10 @@ def test_zip_members_encrypted_or_oddly_compressed_are_refused(sol, tmp_path, ca
 
 
 def test_solutions_and_certificates_must_agree_with_their_system(sol, tmp_path, capsys):
+    from hjverify.certify import certify_states
     from hjverify.io import save_certificate
     from hjverify.io.artifact import write_artifact
     from hjverify.io.solution import solution_metadata
-    from hjverify.certify import certify_states
 
     meta = solution_metadata(sol)
     arrays = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals)}

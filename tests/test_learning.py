@@ -6,15 +6,14 @@ import pytest
 import torch
 
 from hjverify import Grid, get_system, solve
-from hjverify.solving.bellman import safety_backup
-from hjverify.cli import main
-from hjverify.agent.checkpoint import load_checkpoint
+from hjverify.agent.agent import safety_target
+from hjverify.agent.checkpoint import load_checkpoint, save_checkpoint
 from hjverify.agent.config import TrainConfig
+from hjverify.cli import main
 from hjverify.errors import CheckpointError
 from hjverify.evaluate.filter import least_restrictive
 from hjverify.learning.train import train
-from hjverify.agent.agent import safety_target
-from hjverify.agent.checkpoint import save_checkpoint
+from hjverify.solving.bellman import safety_backup
 
 
 def test_safety_target_on_hand_made_batch():

@@ -12,17 +12,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hjverify import SafetyFilter, get_system
+from hjverify.agent.agent import Agent
+from hjverify.agent.checkpoint import load_checkpoint, save_checkpoint
+from hjverify.agent.config import RECIPES, TrainConfig
 from hjverify.certify import SAFE, UNDECIDED, UNSAFE
 from hjverify.cli import main
-from hjverify.evaluate.critics import load_critic
 from hjverify.errors import InputError
-from hjverify.agent.checkpoint import load_checkpoint, save_checkpoint
-from hjverify.agent.config import TrainConfig
-from hjverify.learning.train import train
-from hjverify.agent.agent import Agent
-from hjverify.agent.config import RECIPES
+from hjverify.evaluate.critics import load_critic
 from hjverify.learning.replay import ReplayBuffer
 from hjverify.learning.threshold import _fs_upper, certified_threshold
+from hjverify.learning.train import train
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 

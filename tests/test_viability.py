@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from hjverify import FOREVER, get_system
-from hjverify.io import load_viability_kernel, save_viability_kernel
 from hjverify.certify.ellipsoid import CARTPOLE_ELLIPSOID, EllipsoidInvariant, prove
 from hjverify.certify.viability import INVARIANT, NEVER, Cells, viability_kernel
+from hjverify.io import load_viability_kernel, save_viability_kernel
 
 
 def _sample_in_cells(cells, mask, rng, per_cell=4):

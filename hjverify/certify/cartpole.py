@@ -513,6 +513,8 @@ class CartPoleStrategy(Strategy):
             path = np.zeros(horizon, np.int8)
             found, paths, forever = [], [], []
             for i in ledger.open():
+                if ledger.expired():
+                    break
                 length, entered = _beam(self.c, ledger.states[i], width, horizon, P, T, level, path)
                 if entered >= 0:
                     if ledger.horizon is FOREVER:
@@ -549,6 +551,8 @@ class CartPoleStrategy(Strategy):
             budget = ledger.settings.frontier
             idx, refuted_by = [], []
             for i in ledger.open():
+                if ledger.expired():
+                    break
                 s = ledger.states[i]
                 if adaptive_runs:
                     k = refute_adaptive(self.c, s, grid, budget, horizon, max_runs=adaptive_runs)
@@ -572,9 +576,10 @@ class CartPoleStrategy(Strategy):
         st = [self.invariant_stage(E, "invariant ellipsoid")]
         for policy in self.backup_policies():
             st.append(self.policy_stage(policy, policy.__name__, E))
-        st.append(self.beam_stage(s.beam[0], invariant=E))
+        beams = s.beam_widths(self.system, steps(ledger.horizon, self.prefix_steps))
+        st.append(self.beam_stage(beams[0], invariant=E))
         st.append(self.refute_stage(s.abstraction[0]))
-        for width in s.beam[1:]:
+        for width in beams[1:]:
             st.append(self.beam_stage(width, invariant=E))
         st.append(self.refute_stage(s.abstraction[0], adaptive_runs=s.adaptive_runs))
         if s.thorough:

@@ -13,6 +13,7 @@ then heavier search and refutation on the states still open.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -28,6 +29,7 @@ from .resources import Resources
 from .strategy import Strategy, strategy_for
 
 SAFE, UNSAFE, UNDECIDED = 1, -1, 0
+BEAM_WORK = 1 << 23  #: successor evaluations per state the widest default beam may cost
 
 
 @dataclass(frozen=True)
@@ -35,22 +37,37 @@ class CertifySettings:
     """Budgets of the certification. Larger budgets decide more states and take longer; none affects soundness."""
 
     frontier: int = setting(4096, "boxes the interval enumeration keeps per state before it merges or abstracts")
-    beam: tuple[int, ...] = setting((128, 2048), "beam widths of the witness search, tried in turn")
+    beam: tuple[int, ...] = setting((), "beam widths of the witness search, tried in turn (default: from the "
+                                    "system: a narrow one, then the widest whose cost per state stays near "
+                                    "2^23 successor evaluations, at most 2048)")
     abstraction: tuple[int, ...] = setting((64, 128), "cells per axis of CartPole's refutation abstraction (fast, "
                                            "thorough)")
     adaptive_runs: int = setting(400, "runs of CartPole's adaptive (prefix-splitting) refutation per state")
     thorough: bool = setting(False, "add a last, slower refutation pass (finer abstraction, 5x the runs)")
     env_replay: bool = setting(False, "also replay every witness in the Gymnasium environment itself")
+    time_limit: float | None = setting(None, "seconds (after the strategy's one-time set-up) after which the states "
+                                       "still open are left undecided; checked between stages and inside them")
 
     def __post_init__(self):
         if int(self.frontier) < 1:
             raise InputError(f"frontier must be >= 1, got {self.frontier!r}", param="frontier")
-        if not self.beam or any(int(b) < 1 for b in self.beam):
+        if any(int(b) < 1 for b in self.beam):
             raise InputError(f"beam widths must be >= 1, got {self.beam!r}", param="beam")
         if not self.abstraction or any(int(b) < 2 for b in self.abstraction):
             raise InputError(f"abstraction cells must be >= 2, got {self.abstraction!r}", param="abstraction")
         if int(self.adaptive_runs) < 0:
             raise InputError(f"adaptive_runs must be >= 0, got {self.adaptive_runs!r}", param="adaptive_runs")
+        if self.time_limit is not None and not (math.isfinite(self.time_limit) and self.time_limit > 0):
+            raise InputError(f"time_limit must be a positive number of seconds, got {self.time_limit!r}",
+                             param="time_limit")
+
+    def beam_widths(self, system, horizon: int) -> tuple[int, ...]:
+        """The beam widths to try: the given ones, or a narrow one and the widest whose cost per state
+        (``width · actions · horizon`` successor evaluations) stays near :data:`BEAM_WORK`, between 16 and 2048."""
+        if self.beam:
+            return tuple(int(b) for b in self.beam)
+        wide = int(np.clip(BEAM_WORK // max(1, system.n_actions * int(horizon)), 16, 2048))
+        return (min(128, wide), wide) if wide > 128 else (wide,)
 
     def describe(self) -> dict:
         return asdict(self)
@@ -103,6 +120,8 @@ class Ledger:
 
     def __init__(self, system, states: np.ndarray, horizon, settings: CertifySettings):
         self.system, self.states, self.horizon, self.settings = system, states, horizon, settings
+        #: perf_counter time after which stages stop (the states still open stay undecided); see start_clock
+        self.deadline = math.inf
         n = len(states)
         self.verdict = np.zeros(n, np.int8)
         self.refuted_by = np.full(n, -1, np.int32)
@@ -115,6 +134,16 @@ class Ledger:
     def open(self) -> np.ndarray:
         """Indices of the states still undecided."""
         return np.flatnonzero(self.verdict == UNDECIDED)
+
+    def start_clock(self) -> None:
+        """Start the time limit (after the strategy's one-time set-up: proofs, viability kernels, heuristics)."""
+        if self.settings.time_limit is not None:
+            self.deadline = time.perf_counter() + self.settings.time_limit
+
+    def expired(self) -> bool:
+        """The time limit has passed (a stage checks between chunks of its work; Ctrl-C / SIGTERM raise here)."""
+        check_interrupt()
+        return time.perf_counter() > self.deadline
 
     def _method(self, name: str) -> int:
         if name not in self.methods:
@@ -157,8 +186,8 @@ class Ledger:
 
 
 def check_states(system, states) -> np.ndarray:
-    """``states`` as float64 ``[N, d]`` inside the system's domain (its default grid box), or an InputError
-    naming the first bad row."""
+    """``states`` as float64 ``[N, d]`` inside the system's domain (its default grid box; any finite value along a
+    periodic axis), or an InputError naming the first bad row."""
     s = np.asarray(states)
     d = system.state_dim
     if s.ndim == 1 and s.shape[0] == d:
@@ -173,7 +202,7 @@ def check_states(system, states) -> np.ndarray:
         i = int(np.flatnonzero(bad)[0])
         raise InputError(f"state row {i} is not finite: {s[i].tolist()}", param="states")
     low, high, _ = system.default_domain()
-    out = ~np.all((s >= np.array(low)) & (s <= np.array(high)), axis=1)
+    out = ~np.all((s >= np.array(low)) & (s <= np.array(high)) | np.array(system.periodic), axis=1)
     if out.any():
         i = int(np.flatnonzero(out)[0])
         box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(system.state_names, low, high))
@@ -208,13 +237,16 @@ def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | 
     dead = np.flatnonzero(failed(system, states))
     ledger.refuted(dead, 0, "failed at the start")
     strategy = strategy if strategy is not None else strategy_for(system, resources)
-    for stage in strategy.stages(ledger):
-        check_interrupt()
-        if not len(ledger.open()):
+    stages = strategy.stages(ledger)
+    ledger.start_clock()
+    for stage in stages:
+        if not len(ledger.open()) or ledger.expired():
             break
         stage(ledger)
         if progress is not None:
             progress(getattr(stage, "__name__", "stage"), len(ledger.open()))
     info = {**ledger.info, "strategy": strategy.describe(), "rejected_witnesses": ledger.rejected}
+    if settings.time_limit is not None:
+        info["time_limit"] = {"seconds": settings.time_limit, "reached": time.perf_counter() > ledger.deadline}
     return Certificate(system, horizon, states, ledger.verdict, ledger.witness, ledger.refuted_by, ledger.method,
                        tuple(ledger.methods), settings, time.perf_counter() - t0, info)

@@ -38,6 +38,7 @@ from fractions import Fraction
 
 import numpy as np
 
+from ..safeio import check_interrupt
 from .intervals import Interval, box_image, ix
 
 #: the shipped set (designed for the default CartPole-v1 parameters)
@@ -393,6 +394,7 @@ def prove(system, T=None, c: float | None = None, delta: float | None = None, *,
     stack = _initial_cover(su.R0)
     stats = {"processed": 0, "dropped": 0, "proven": 0, "failures": 0, "max_depth": 0, "by_action": [0, 0]}
     while stack:
+        check_interrupt()
         zl, zh, dep = stack.pop()
         if len(zl) > batch:
             stack.append((zl[batch:], zh[batch:], dep[batch:]))

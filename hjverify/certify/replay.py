@@ -2,14 +2,15 @@
 
 :func:`survived` steps many states at once with the system's own float64 ``step`` (the environments' arithmetic:
 CartPole's equals Gymnasium's ``CartPoleEnv.step`` bit for bit, the kart's is the function ``Kart-v0`` calls; both
-are tested); :func:`survived_in_env` replays one sequence in the Gymnasium environment itself.
+are tested); :func:`survived_in_env` replays one sequence in the Gymnasium environment itself, through its
+wrappers and the system's :class:`~hjverify.systems.env.EnvLink`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..systems.env import make_env, set_state
+from ..systems.env import env_link
 
 
 def step_rows(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -49,20 +50,25 @@ def survived(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def survived_in_env(system, state, actions) -> int:
-    """Steps the sequence survives when replayed in the system's Gymnasium environment (unwrapped: no time
-    limit), started in the exact float64 ``state``."""
-    env, _ = make_env(system)
+def survived_in_env(system, state, actions, env=None) -> int:
+    """Steps the sequence survives when replayed in the system's Gymnasium environment (through its wrappers and
+    :class:`~hjverify.systems.env.EnvLink`; a time limit long enough for the sequence), started in the exact
+    float64 ``state``. ``env``: an environment of yours to replay in (it is reset, not closed)."""
+    link = env_link(system)
+    own = env is None
+    env = link.make(len(actions) + 1) if own else env
     try:
         env.reset(seed=0)
-        set_state(env, state)
-        u = env.unwrapped
+        link.set_state(env, state)
         for t, a in enumerate(actions):
             if a < 0:
                 return t
-            _, _, terminated, _, _ = u.step(int(a))
-            if terminated:
+            _, _, failed, done = link.step(env, int(a))
+            if failed:
                 return t
+            if done:  # the episode ended without a failure: the rest of the sequence cannot be replayed here
+                return t + 1
         return len(actions)
     finally:
-        env.close()
+        if own:
+            env.close()

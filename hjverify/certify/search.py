@@ -13,8 +13,11 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
+from ..safeio import check_interrupt
 from .intervals import box_image, box_margin
 from .replay import failed, step_rows
 
@@ -33,6 +36,8 @@ def rollout(system, states: np.ndarray, policy, horizon: int, invariant=None):
     surv = np.where(alive, horizon, -1)
     entered = np.full(n, -1, np.int64)
     for t in range(horizon):
+        if t % 64 == 0:
+            check_interrupt()
         idx = np.flatnonzero(alive)
         if not len(idx):
             break
@@ -92,12 +97,14 @@ def _complete_with_invariant(system, starts, out, done_at, horizon: int, invaria
         s = step_rows(system, s, a)
 
 
-def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, invariant=None):
+def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, invariant=None, *,
+                deadline: float = float("inf")):
     """Beam search for witnesses from each start (vectorised over starts).
 
     ``score(states [M, d]) -> [M]`` ranks states (lower is better). A path that enters ``invariant`` is completed
     with the set's actions. Returns ``(actions [N, horizon] int16, reached [N])``: ``reached`` is the step at which
-    the path entered the invariant set, ``horizon`` if it survived every step without, −1 if no path was found.
+    the path entered the invariant set, ``horizon`` if it survived every step without, −1 if no path was found
+    (also for every start whose search was still running at ``deadline``, a ``time.perf_counter`` time).
     """
     n = len(starts)
     out = np.full((n, horizon), -1, np.int16)
@@ -107,6 +114,9 @@ def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, inv
     done_at = np.full(n, -1)  # depth at which a start's path reached the set (or the horizon)
     hit_node = np.full(n, -1)
     for depth in range(horizon):
+        check_interrupt()
+        if time.perf_counter() > deadline:
+            break
         keep = np.ones(len(beam), bool)
         if invariant is not None and len(beam):
             for j in np.flatnonzero(invariant.contains(beam)):
@@ -158,14 +168,23 @@ def _merge(lo, hi, owner, budget: int, scale: np.ndarray):
         q = q * 2.0
 
 
-def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int, max_boxes: int = 1 << 18):
-    """For each start, the step by which every action sequence has failed (−1: not proven within ``horizon``).
+#: relative tolerance (of the domain's width) within which a box that maps into itself counts as a fixed box
+SELF_MAP_TOLERANCE = 1e-9
+
+
+def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int, max_boxes: int = 1 << 18, *,
+                          deadline: float = float("inf")):
+    """For each start, the step by which every action sequence has failed (−1: not proven within ``horizon``, or
+    not before ``deadline``, a ``time.perf_counter`` time).
 
     ``budget`` boxes per start are kept before merging; all starts are propagated together, at most
-    ``max_boxes`` boxes in all.
+    ``max_boxes`` boxes in all. A start one of whose boxes (not failed) is mapped into itself by some action is
+    given up on: the abstraction keeps that box for ever, so it would run to the horizon for no proof (giving up
+    claims nothing, so it is sound).
     """
     low, high, _ = system.default_domain()
     scale = (np.asarray(high) - np.asarray(low)) * 1e-6  # first quantisation: a millionth of the box
+    tol = (np.asarray(high) - np.asarray(low)) * SELF_MAP_TOLERANCE
     clo, chi = system.constraint_box()
     n = len(starts)
     result = np.full(n, -1, np.int32)
@@ -173,23 +192,30 @@ def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int,
     hi = lo.copy()
     owner = np.arange(n)
     per_start = max(1, min(int(budget), max_boxes // max(n, 1)))
+    gave_up = np.zeros(n, bool)  # owners dropped for a fixed box: never refuted by their absence
     for t in range(1, horizon + 1):
+        check_interrupt()
+        if time.perf_counter() > deadline:
+            break
         A = system.n_actions
-        nlo, nhi = [], []
+        nlo, nhi, fixed = [], [], np.zeros(len(lo), bool)
         for a in range(A):
             ilo, ihi = box_image(system, lo, hi, a)
+            fixed |= np.all((ilo >= lo - tol) & (ihi <= hi + tol), axis=1)
             nlo.append(ilo)
             nhi.append(ihi)
+        _, ghi0 = box_margin(system, lo, hi)
+        gave_up[owner[fixed & (ghi0 >= 0)]] = True
         lo = np.maximum(np.concatenate(nlo), clo)
         hi = np.minimum(np.concatenate(nhi), chi)
         owner = np.tile(owner, A)
         nonempty = np.all(lo <= hi, axis=1)
         _, ghi = box_margin(system, lo, hi)
-        keep = nonempty & (ghi >= 0)
-        lo, hi, owner = lo[keep], hi[keep], owner[keep]
+        keep = nonempty & (ghi >= 0) & ~gave_up[owner]
         alive = np.zeros(n, bool)
-        alive[owner] = True
-        newly = np.flatnonzero(~alive & (result < 0))
+        alive[owner[nonempty & (ghi >= 0)]] = True
+        lo, hi, owner = lo[keep], hi[keep], owner[keep]
+        newly = np.flatnonzero(~alive & (result < 0) & ~gave_up)  # every box of the start has failed: proven
         result[newly] = t
         if not len(owner):
             break

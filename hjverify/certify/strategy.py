@@ -158,9 +158,10 @@ class Strategy(ABC):
             idx = ledger.open()
             horizon = steps(ledger.horizon, self.prefix_steps)
             for chunk in np.array_split(idx, max(1, len(idx) // 64)):
-                if not len(chunk):
+                if not len(chunk) or ledger.expired():
                     continue
-                actions, reached = beam_search(self.system, ledger.states[chunk], horizon, width, score, invariant)
+                actions, reached = beam_search(self.system, ledger.states[chunk], horizon, width, score, invariant,
+                                               deadline=ledger.deadline)
                 if ledger.horizon is FOREVER:
                     into = (reached >= 0) & (reached < horizon)
                     ledger.safe_forever(chunk[into], f"beam search (width {width}) to the invariant set")
@@ -177,7 +178,7 @@ class Strategy(ABC):
         def enumeration(ledger):
             idx = ledger.open()
             horizon = steps(ledger.horizon, self.prefix_steps)
-            k = refute_by_enumeration(self.system, ledger.states[idx], horizon, budget)
+            k = refute_by_enumeration(self.system, ledger.states[idx], horizon, budget, deadline=ledger.deadline)
             ledger.refuted(idx[k >= 0], k[k >= 0], f"interval enumeration (budget {budget})")
 
         return enumeration
@@ -209,8 +210,10 @@ class GenericStrategy(Strategy):
         self._value = None
 
     def invariant_set(self):
+        """The inner viability kernel's fixed point, if it has one and it is not empty."""
         kernel = self.kernel()
-        return KernelInvariant(kernel) if kernel is not None and kernel.inner_converged else None
+        ok = kernel is not None and kernel.inner_converged and kernel.invariant_fraction > 0
+        return KernelInvariant(kernel) if ok else None
 
     def backup_policies(self):
         return [Policy(self.greedy, "greedy on the grid value")]
@@ -258,10 +261,14 @@ class GenericStrategy(Strategy):
             st.append(self.invariant_stage(invariant, "inner viability kernel"))
         if kernel is not None:
             st.append(self.outer_stage(kernel))
-        for policy in self.backup_policies():
-            st.append(self.policy_stage(policy, policy.__name__, invariant))
-        for width in ledger.settings.beam:
-            st.append(self.beam_stage(width, self.score, invariant))
+        if invariant is not None or ledger.horizon is not FOREVER:  # else nothing can be proven safe for ever
+            self.value()  # the heuristic, computed now: part of the set-up, not of the time limit
+            for policy in self.backup_policies():
+                st.append(self.policy_stage(policy, policy.__name__, invariant))
+            for width in ledger.settings.beam_widths(self.system, steps(ledger.horizon, self.prefix_steps)):
+                st.append(self.beam_stage(width, self.score, invariant))
+        else:
+            ledger.info["invariant_set"] = None  # honest: for H = FOREVER the states not refuted stay undecided
         st.append(self.enumeration_stage(ledger.settings.frontier))
         return st
 

@@ -16,6 +16,14 @@ overlaps are found with a margin of 1e-9 cells, so a box touching a face counts 
   ``j`` fails within ``j`` steps under every action sequence (by induction: every successor lies in a removed
   cell or in the certainly failed outside).
 
+**Periodic axes** (angles, ``StateVar(periodic=True)``) wrap: an image that runs past ``high`` continues at
+``low``, nothing leaves the box along them, and a state is in the cell of its wrapped coordinate. The system's step
+need not wrap, so the environment's angle may grow without bound; the float step at a large angle rounds at that
+magnitude. Cells and images are therefore widened by :data:`PERIODIC_MARGIN` on periodic axes, which covers the
+rounding of the wrap and of the step for every periodic coordinate within ``±``:data:`PERIODIC_RANGE` (2^24, more
+than 10^8 steps of a heading that turns 0.1 rad per step): the kernels' claims hold while the environment's
+periodic coordinates stay in that range.
+
 ``levels`` record, per cell, the last inner iteration it survived (:data:`INVARIANT` for the fixed point) and the
 iteration at which the outer kernel removed it (:data:`NEVER` if it was not). ``horizon`` is the number of
 iterations asked for (:data:`hjverify.horizon.FOREVER`: to the fixed points).
@@ -32,26 +40,35 @@ from numba import njit, prange
 
 from ..errors import InputError
 from ..horizon import FOREVER
+from ..safeio import check_interrupt
 from .intervals import box_image, box_margin
 
 INVARIANT = np.iinfo(np.int32).max  #: inner level of a cell in the invariant fixed point
 NEVER = -1  #: outer removal step of a cell that was never removed
 _EDGE_MARGIN = 1e-9  # cells: an image this close to a face also counts the cell beyond it
 _CHUNK = 1 << 16  # cells per chunk when computing images
+PERIODIC_RANGE = float(2**24)  #: the claims hold while every periodic coordinate stays within ±this
+PERIODIC_MARGIN = 4 * PERIODIC_RANGE * 2.0**-52  #: widening of cells and images on periodic axes (1.5e-8)
 
 
 @dataclass(frozen=True)
 class Cells:
-    """A box cut into ``shape`` closed cells per axis; cell edges are ``linspace(low, high, n + 1)``."""
+    """A box cut into ``shape`` closed cells per axis; cell edges are ``linspace(low, high, n + 1)``. On a
+    ``periodic`` axis the last cell's upper edge is the first cell's lower edge."""
 
     low: tuple[float, ...]
     high: tuple[float, ...]
     shape: tuple[int, ...]
+    periodic: tuple[bool, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "low", tuple(float(v) for v in self.low))
         object.__setattr__(self, "high", tuple(float(v) for v in self.high))
         object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
+        object.__setattr__(self, "periodic", tuple(bool(p) for p in self.periodic) or (False,) * len(self.shape))
+        if len(self.periodic) != len(self.shape):
+            raise InputError(f"cells: periodic flags {self.periodic} do not match the shape {self.shape}",
+                             param="cells")
         if not (len(self.low) == len(self.high) == len(self.shape)) or any(n < 1 for n in self.shape):
             raise InputError(f"cells: bounds and shape disagree or are empty: {self}", param="cells")
         if not all(np.isfinite(lo) and np.isfinite(hi) and lo < hi for lo, hi in zip(self.low, self.high)):
@@ -65,7 +82,7 @@ class Cells:
         if len(shape) != len(low):
             raise InputError(f"cells has {len(shape)} sizes but {system.name} has {len(low)} state axes",
                              param="cells")
-        return cls(low, high, shape)
+        return cls(low, high, shape, system.periodic)
 
     @property
     def ndim(self) -> int:
@@ -96,20 +113,50 @@ class Cells:
             first = np.floor((lo - low) / width - _EDGE_MARGIN)
             last = np.floor((hi - low) / width + _EDGE_MARGIN)
         big = 2 * int(n.max()) + 2  # anything beyond the grid, kept finite
+        if any(self.periodic):  # wrap: first in [0, n), last − first < n (or every cell), in a doubled index space
+            per = np.asarray(self.periodic)
+            every = ~np.isfinite(first) | ~np.isfinite(last) | (last - first + 1 >= n)
+            f0 = np.mod(np.nan_to_num(first), n)
+            wf = np.where(every, 0, f0)
+            wl = np.where(every, n - 1, f0 + np.nan_to_num(last - first))
+            first, last = np.where(per, wf, first), np.where(per, wl, last)
         first = np.clip(np.nan_to_num(first, nan=-big, neginf=-big, posinf=big), -big, big).astype(np.int64)
         last = np.clip(np.nan_to_num(last, nan=big, neginf=-big, posinf=big), -big, big).astype(np.int64)
         return first, last
 
+    def inside(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Boxes ``[lo, hi]`` that lie in the grid box (periodic axes: always)."""
+        ok = (lo >= np.asarray(self.low)) & (hi <= np.asarray(self.high)) | np.asarray(self.periodic)
+        return np.all(ok, axis=1)
+
+    def widen_periodic(self, lo: np.ndarray, hi: np.ndarray):
+        """Boxes widened by :data:`PERIODIC_MARGIN` along periodic axes (see the module docstring)."""
+        if not any(self.periodic):
+            return lo, hi
+        m = np.where(np.asarray(self.periodic), PERIODIC_MARGIN, 0.0)
+        return lo - m, hi + m
+
     def containing(self, states: np.ndarray) -> np.ndarray:
         """Flat indices of the cells whose closed box contains each state, ``[N, 2^d]`` (repeats where a state
-        lies inside one cell; −1 where outside the box)."""
-        s = np.asarray(states, dtype=np.float64)
+        lies inside one cell; −1 where outside the box). A periodic coordinate is wrapped first."""
+        s = np.array(states, dtype=np.float64).reshape(-1, self.ndim)
         e = self.edges
         cands = []
         for k in range(self.ndim):
-            i = np.clip(np.searchsorted(e[k], s[:, k], side="right") - 1, 0, self.shape[k] - 1)
-            below = np.where((i > 0) & (s[:, k] == e[k][i]), i - 1, i)  # on a face: the cell below too
-            inside = (s[:, k] >= e[k][0]) & (s[:, k] <= e[k][-1])
+            x, n = s[:, k], self.shape[k]
+            if self.periodic[k]:
+                period = self.high[k] - self.low[k]
+                with np.errstate(invalid="ignore"):
+                    x = self.low[k] + np.mod(x - self.low[k], period)
+                x = np.where(x >= self.high[k], self.low[k], x)  # np.mod can round up to the period itself
+            i = np.clip(np.searchsorted(e[k], x, side="right") - 1, 0, n - 1)
+            on_face = x == e[k][i]
+            if self.periodic[k]:  # on a face: the cell below too, across the seam at low
+                below = np.where(on_face, (i - 1) % n, i)
+                inside = np.isfinite(x)
+            else:
+                below = np.where((i > 0) & on_face, i - 1, i)
+                inside = (x >= e[k][0]) & (x <= e[k][-1])
             cands.append((np.where(inside, i, -1), np.where(inside, below, -1)))
         out = []
         for choice in itertools.product((0, 1), repeat=self.ndim):
@@ -120,7 +167,10 @@ class Cells:
         return np.stack(out, axis=1)
 
     def describe(self) -> dict:
-        return {"low": list(self.low), "high": list(self.high), "shape": list(self.shape)}
+        out = {"low": list(self.low), "high": list(self.high), "shape": list(self.shape)}
+        if any(self.periodic):
+            out["periodic"] = list(self.periodic)
+        return out
 
 
 @dataclass
@@ -147,15 +197,16 @@ def cell_images(system, cells: Cells) -> CellImages:
     failed = np.empty(M, bool)
     safe = np.empty(M, bool)
     for s in range(0, M, _CHUNK):
+        check_interrupt()
         e = min(M, s + _CHUNK)
-        lo, hi = cells.boxes(s, e)
+        lo, hi = cells.widen_periodic(*cells.boxes(s, e))
         glo, ghi = box_margin(system, lo, hi)
         failed[s:e], safe[s:e] = ghi < 0, glo >= 0
         for a in range(A):
-            ilo, ihi = box_image(system, lo, hi, a)
+            ilo, ihi = cells.widen_periodic(*box_image(system, lo, hi, a))
             f, l = cells.index_range(ilo, ihi)
             first[a, s:e], last[a, s:e] = f, l
-            inside[a, s:e] = np.all((ilo >= np.asarray(cells.low)) & (ihi <= np.asarray(cells.high)), axis=1)
+            inside[a, s:e] = cells.inside(ilo, ihi)
             outside[a, s:e] = _outside_may_survive(system, cells, ilo, ihi) & ~inside[a, s:e]
     return CellImages(first, last, inside, outside, failed, safe, time.perf_counter() - t0)
 
@@ -168,6 +219,8 @@ def _outside_may_survive(system, cells: Cells, lo: np.ndarray, hi: np.ndarray) -
     low, high = np.asarray(cells.low), np.asarray(cells.high)
     may = np.zeros(len(lo), bool)
     for k in range(cells.ndim):
+        if cells.periodic[k]:  # nothing is outside along a periodic axis
+            continue
         for side in (0, 1):
             crosses = lo[:, k] < low[k] if side == 0 else hi[:, k] > high[k]
             if not crosses.any():
@@ -182,8 +235,12 @@ def _outside_may_survive(system, cells: Cells, lo: np.ndarray, hi: np.ndarray) -
     return may
 
 
-def _summed_area(mask: np.ndarray) -> np.ndarray:
-    """Summed-area table of a boolean cell mask, padded with a leading zero on every axis."""
+def _summed_area(mask: np.ndarray, periodic=()) -> np.ndarray:
+    """Summed-area table of a boolean cell mask, padded with a leading zero on every axis; a periodic axis is
+    tiled twice, so a range that wraps is one contiguous range of the doubled axis."""
+    for k, p in enumerate(periodic):
+        if p:
+            mask = np.concatenate([mask, mask], axis=k)
     d = mask.ndim
     sat = np.zeros(tuple(n + 1 for n in mask.shape), np.int64)
     sat[(slice(1, None),) * d] = mask
@@ -196,10 +253,10 @@ class _BoxQueries:
     """Summed-area lookups of the image boxes of one action, precomputed once: counting the marked cells in every
     image box is then 2^d gathers and a signed sum per box."""
 
-    def __init__(self, shape, first: np.ndarray, last: np.ndarray):
+    def __init__(self, shape, first: np.ndarray, last: np.ndarray, periodic=()):
         d = len(shape)
-        n = np.asarray(shape)
-        sat_shape = tuple(k + 1 for k in shape)
+        n = np.asarray(shape) * (1 + np.asarray(periodic or (False,) * d, dtype=int))  # periodic: doubled
+        sat_shape = tuple(int(k) + 1 for k in n)
         strides = np.array([int(np.prod(sat_shape[k + 1 :])) for k in range(d)])
         lo = np.clip(first, 0, n)  # SAT index of the first cell
         hi = np.maximum(np.clip(last + 1, 0, n), lo)  # SAT index one past the last cell
@@ -292,7 +349,7 @@ class ViabilityKernel:
         }
 
 
-def _inner(images: CellImages, queries, shape, horizon):
+def _inner(images: CellImages, queries, shape, horizon, periodic=()):
     A = images.first.shape[0]
     kept = images.certainly_safe.reshape(shape).copy()
     level = np.where(kept, 0, -1).astype(np.int64).reshape(-1)
@@ -302,7 +359,8 @@ def _inner(images: CellImages, queries, shape, horizon):
     while horizon is FOREVER or it < horizon:
         ok_any = np.zeros(kept.size, bool)
         best = np.full(kept.size, -1, np.int16)
-        sat = _summed_area(kept)
+        check_interrupt()
+        sat = _summed_area(kept, periodic)
         for a in range(A):
             ok = images.inside[a] & (queries[a].counts(sat) == vol[a])
             best = np.where(ok & ~ok_any, a, best)
@@ -320,14 +378,15 @@ def _inner(images: CellImages, queries, shape, horizon):
     return level.astype(np.int32).reshape(shape), action.reshape(shape), it, converged
 
 
-def _outer(images: CellImages, queries, shape, horizon):
+def _outer(images: CellImages, queries, shape, horizon, periodic=()):
     A = images.first.shape[0]
     alive = ~images.certainly_failed.reshape(shape)
     removed = np.where(alive.reshape(-1), NEVER, 0).astype(np.int32)
     it, converged = 0, False
     while horizon is FOREVER or it < horizon:
         survive = np.zeros(alive.size, bool)
-        sat = _summed_area(alive)
+        check_interrupt()
+        sat = _summed_area(alive, periodic)
         for a in range(A):
             survive |= images.outside_may_survive[a] | (queries[a].counts(sat) > 0)
         new = alive.reshape(-1) & survive
@@ -347,9 +406,10 @@ def viability_kernel(system, cells: Cells, horizon=FOREVER, images: CellImages |
     if cells.ndim != system.state_dim:
         raise InputError(f"cells have {cells.ndim} axes, {system.name} has {system.state_dim} states", param="cells")
     images = images or cell_images(system, cells)
-    queries = [_BoxQueries(cells.shape, images.first[a], images.last[a]) for a in range(system.n_actions)]
-    level, action, it_in, conv_in = _inner(images, queries, cells.shape, horizon)
-    removed, it_out, conv_out = _outer(images, queries, cells.shape, horizon)
+    queries = [_BoxQueries(cells.shape, images.first[a], images.last[a], cells.periodic)
+               for a in range(system.n_actions)]
+    level, action, it_in, conv_in = _inner(images, queries, cells.shape, horizon, cells.periodic)
+    removed, it_out, conv_out = _outer(images, queries, cells.shape, horizon, cells.periodic)
     return ViabilityKernel(system, cells, horizon, level, action, removed, it_in, it_out, conv_in, conv_out,
                       time.perf_counter() - t0, info={"image_seconds": images.seconds})
 

@@ -27,9 +27,9 @@ import numpy as np
 
 from .. import horizon as hz
 from ..cache import DiskCache
-from ..certify import certify_states, validate
+from ..certify import certify_states, strategy_for, validate
 from ..errors import InputError
-from ..horizon import EPISODE
+from ..horizon import EPISODE, FOREVER
 from ..io.solution import load_solution
 from ..options import setting
 from ..solving import SolverSettings
@@ -48,6 +48,9 @@ class AuditSettings:
     slice_points: int = setting(41, "points per axis of the picture of the critic against certified verdicts "
                                 "(0: no picture)")
     allow_unconverged: bool = setting(False, "use truths that did not converge (the JSON and the report say so)")
+    horizon: object = setting(EPISODE, "the certified verdicts' horizon: steps, inf or episode (episode: the "
+                              "system's episode; for a system without one, forever where it has a certified invariant "
+                              "set, else its undiscounted horizon or 100 steps)", parse=hz.argument, metavar="H")
 
     def __post_init__(self):
         if int(self.samples) < 1 or int(self.rollouts) < 0 or int(self.slice_points) < 0:
@@ -244,12 +247,30 @@ def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | Non
     settings = settings or AuditSettings()
     cache = cache if cache is not None else DiskCache()
     system = critic.system
+    horizon, why = audit_horizon(system, settings.horizon, cache)
     discounted, undiscounted = load_truths(system, critic.gamma, grid, discounted_path, undiscounted_path,
                                            cache=cache, allow_unconverged=settings.allow_unconverged)
-    cert = cache.certified_sample(system, settings.samples, settings.seed)
-    return audit(critic, discounted, undiscounted, cert, rollouts=settings.rollouts, seed=settings.seed,
-                 allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache)
+    cert = cache.certified_sample(system, settings.samples, settings.seed, horizon)
+    rep = audit(critic, discounted, undiscounted, cert, rollouts=settings.rollouts, seed=settings.seed,
+                allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache)
+    if why:
+        rep.info["horizon_note"] = why
+    return rep
 
 
-__all__ = ["AuditReport", "AuditSettings", "audit", "check_truth", "grid_agreement", "load_truths", "run_audit",
-           "verdict_slice"]
+def audit_horizon(system, horizon, cache=None) -> tuple:
+    """``(horizon, note)``: the horizon the certified verdicts are about. EPISODE is the system's episode; for a
+    system without one, FOREVER if its strategy has a certified invariant set (else nothing could be proven safe
+    for ever), and otherwise its ``undiscounted_horizon`` (or 100 steps), with a note that says so."""
+    h = hz.resolve(horizon, system)
+    if horizon is not EPISODE or h is not FOREVER:
+        return h, None
+    if strategy_for(system, cache).invariant_set() is not None:
+        return h, None
+    steps = int(system.undiscounted_horizon or 100)
+    return steps, (f"{system.name} has no episode and no certified invariant set, so no state can be proven safe "
+                   f"for ever; the certified verdicts are for {steps} steps")
+
+
+__all__ = ["AuditReport", "AuditSettings", "audit", "audit_horizon", "check_truth", "grid_agreement", "load_truths",
+           "run_audit", "verdict_slice"]

@@ -226,6 +226,8 @@ def write_audit_report(rep, out_dir, command: str) -> Path:
         lines.append("- **unconverged truths were allowed for this audit**")
     for w in rep.info.get("truth_warnings", []):
         lines.append(f"- note: {escape(w)}")
+    if rep.info.get("horizon_note"):
+        lines.append(f"- note: {escape(rep.info['horizon_note'])}")
     lines += ["", *_certified(rep.certified), *_closed_loop(rep.closed_loop)]
     if picture:
         lines += [f"![critic against certified verdicts]({picture.name})", ""]

@@ -15,7 +15,7 @@ import numpy as np
 from ..certify import SAFE
 from ..safeio import check_interrupt
 from ..stats import clopper_pearson, scenario_epsilon, zero_failure_bound
-from ..systems.env import make_env, set_state, true_state
+from ..systems.env import env_link
 from .critics import grid_critic
 from .filter import least_restrictive
 from .shield import SafetyShield
@@ -26,11 +26,12 @@ def start_states(kind: str, system, critic, cert, n: int, rng: np.random.Generat
     ``seed + 1``, …), ``"certified safe"`` (drawn from ``cert``'s safe states) or ``"critic safe"`` (uniform in the
     sample box, inside the constraint set, where the critic says safe)."""
     if kind == "reset":
-        env, _ = make_env(system)
+        link = env_link(system)
+        env = link.make()
         out = []
         for i in range(n):
             env.reset(seed=seed + i)
-            out.append(true_state(env))
+            out.append(link.state(env))
         env.close()
         return np.array(out)
     if kind == "certified safe":
@@ -58,17 +59,19 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
     """Episodes from ``starts`` under the least-restrictive filter on ``q_fn`` (``[N, d] -> [N, A]``) with the
     nominal policy ``nominal`` (of ``critic``); returns ``(failed, steps, overrides, total steps)``."""
     n = len(starts)
-    envs = []
+    link = env_link(system)
+    envs, obs = [], []
     for i, s in enumerate(starts):
-        env, _ = make_env(system, horizon)
+        env = link.make(horizon)
         env.reset(seed=seed + i)
-        set_state(env, s)
+        obs.append(link.set_state(env, s))
         envs.append(env)
     rng = np.random.default_rng(seed)
-    obs = np.array([np.asarray(true_state(e), np.float32) for e in envs])
+    obs = np.array(obs, np.float32).reshape(n, -1)
     alive, failed, steps = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
     overrides = total = 0
     for _ in range(horizon):
+        check_interrupt()
         idx = np.flatnonzero(alive)
         if not len(idx):
             break
@@ -76,12 +79,9 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
         overrides += int(over.sum())
         total += len(idx)
         for j, a in zip(idx, act):
-            o, _, term, trunc, _ = envs[j].step(int(a))
-            obs[j] = o
+            obs[j], _, failed[j], done = link.step(envs[j], int(a))
             steps[j] += 1
-            if term:
-                failed[j] = bool(system.margin(true_state(envs[j])) < 0)
-            alive[j] = not (term or trunc)
+            alive[j] = not done
     for e in envs:
         e.close()
     return failed, steps, overrides, total
@@ -89,7 +89,7 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
 
 def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, cache=None):
     """Episodes under the certified shield with the same starts and nominal seeds as :func:`run_filtered`."""
-    env = SafetyShield(make_env(system, horizon)[0], cache=cache)
+    env = SafetyShield(env_link(system).make(horizon), system=system, cache=cache)
     rng = np.random.default_rng(seed)
     n = len(starts)
     failed, steps = np.zeros(n, bool), np.zeros(n, int)
@@ -103,8 +103,8 @@ def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, ca
             steps[i] += 1
             total += 1
             overrides += info["shield"]["overridden"]
-            failed[i] |= bool(term)
-            done = term or trunc
+            failed[i] |= info["shield"]["failed"]
+            done = term or trunc or info["shield"]["failed"]
     env.close()
     return failed, steps, overrides, total
 

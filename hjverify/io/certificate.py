@@ -57,7 +57,7 @@ def load_certificate(path: str | os.PathLike) -> Certificate:
             settings, float(meta["summary"]["seconds"]), dict(meta["info"]), str(path), meta["sha256"],
         )
     except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
-        why = " ".join(str(exc).split())[:160]
+        why = " ".join(str(exc).split())[:320]
         raise ArtifactError(f"{path}: certificate metadata is missing or invalid ({why})",
                             param="certificate") from None
     _check_certificate(path, cert)

@@ -29,7 +29,7 @@ from .._json import clean
 from ..errors import ArtifactError, InputError
 from ..solving import BELLMAN_FORM, SUCCESSOR_RULE, Solution, SolverSettings
 from ..solving.grid import Grid
-from ..systems import get_system
+from ..systems import available, get_system
 from .artifact import array_hash, check_hash, library_versions, read_artifact, write_artifact
 
 FORMAT = "hjverify.solution"
@@ -48,12 +48,25 @@ class Persisted:
 
 
 def load_system(d):
-    """The system a file's ``system`` block describes (name and parameters)."""
-    return get_system(d["name"], d["params"])
+    """The system a file's ``system`` block describes: the registered system of that name with the recorded
+    parameters. The file's ``reference`` is never imported (a file does not choose what code runs): a system that
+    is not registered here is an error that says how to register it; one whose code has changed since the file
+    was written (another fingerprint) is refused as stale."""
+    name, reference = d["name"], d.get("reference")
+    if name not in available():
+        how = f"pass --system {reference}, import its module, or install its entry point" if reference else (
+            "register it first")
+        raise InputError(f"the file is for system {name!r}, which is not registered in this process; {how}")
+    system = get_system(name, d["params"])
+    recorded, current = d.get("fingerprint"), system.fingerprint()
+    if recorded is not None and current is not None and recorded != current:
+        raise InputError(f"the file was made by other code of system {name!r} (fingerprint {recorded}, the code now "
+                         f"gives {current}); compute it again with the current system")
+    return system
 
 
 def _load_grid(d):
-    return Grid(tuple(d["low"]), tuple(d["high"]), tuple(d["shape"]))
+    return Grid(tuple(d["low"]), tuple(d["high"]), tuple(d["shape"]), tuple(d.get("periodic", ())))
 
 
 def _load_settings(d):
@@ -151,7 +164,7 @@ def _read_v2(path: Path, meta: dict, arrays: dict) -> dict:
         try:
             out[p.key] = p.load(meta.get(p.key) if p.optional else meta[p.key])
         except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as exc:
-            why = " ".join(str(exc).split())[:160]
+            why = " ".join(str(exc).split())[:320]
             raise ArtifactError(f"{path}: metadata field {p.key!r} is missing or invalid ({why})",
                                 param="solution") from None
     if meta.get("gamma") != out["settings"].gamma:
@@ -181,7 +194,7 @@ def _read_v1(path: Path, meta: dict, arrays: dict) -> dict:
             "box_face_fraction": _number(conv.get("box_face_fraction")),
         }
     except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as exc:
-        why = " ".join(str(exc).split())[:160]
+        why = " ".join(str(exc).split())[:320]
         raise ArtifactError(f"{path}: format-1 metadata is missing or invalid ({why})", param="solution") from None
 
 

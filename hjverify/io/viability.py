@@ -44,7 +44,8 @@ def load_viability_kernel(path: str | os.PathLike) -> ViabilityKernel:
     meta, arrays = _read(path)
     check_hash(path, meta, arrays, param="kernel")
     try:
-        cells = Cells(tuple(meta["cells"]["low"]), tuple(meta["cells"]["high"]), tuple(meta["cells"]["shape"]))
+        c = meta["cells"]
+        cells = Cells(tuple(c["low"]), tuple(c["high"]), tuple(c["shape"]), tuple(c.get("periodic", ())))
         kernel = ViabilityKernel(
             load_system(meta["system"]), cells, from_json(meta["horizon"]), arrays["inner_level"],
             arrays["inner_action"], arrays["outer_removed"], int(meta["inner_iterations"]),

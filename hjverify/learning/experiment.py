@@ -130,7 +130,8 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     for name in settings.configs:
         for s in range(settings.seeds):
             cfg = replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes)
-            jobs.append((system_name, name, cfg.describe(), settings.rollouts, settings.eval_samples))
+            # workers import the system by its reference: one registered in this process only is found there too
+            jobs.append((system.reference(), name, cfg.describe(), settings.rollouts, settings.eval_samples))
     # the certified samples, once, before the workers start (they read them from the cache)
     DiskCache().certified_sample(system, settings.eval_samples, 0)
     for name in settings.configs:
@@ -138,7 +139,7 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     results = _run_jobs(jobs, settings.workers, progress)
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
-    return {"system": system_name, "seeds": settings.seeds, "episodes": settings.episodes,
+    return {"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
             "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
             "configs": list(settings.configs), "runs": results, "grid_baseline": grid}
 
@@ -275,4 +276,16 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
     return [fig_path, md_path, js_path]
 
 
-__all__ = ["CONFIGS", "ExperimentSettings", "analyse", "evaluate", "run_experiment", "write_report"]
+def summary(analysis: dict, paths: list[Path]) -> tuple[dict, list]:
+    """``(JSON, rows)``: every configuration's means with their intervals and the files written (what
+    ``hjverify experiment`` prints)."""
+    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict) and "mean" in v}
+             for f, a in analysis["agents"].items()}
+    result = {"system": analysis["system"], "seeds": analysis["seeds"], "episodes": analysis["episodes"],
+              "agents": brief, "grid_baseline": analysis.get("grid_baseline"), "outputs": [str(p) for p in paths]}
+    rows = [(f"[{f}]", ", ".join(f"{k} {v['mean']:.3g} [{v['lo']:.3g}, {v['hi']:.3g}]" for k, v in a.items()))
+            for f, a in brief.items()]
+    return result, rows + [("output", str(p)) for p in paths]
+
+
+__all__ = ["CONFIGS", "ExperimentSettings", "analyse", "evaluate", "run_experiment", "summary", "write_report"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -14,8 +15,8 @@ from ..agent.config import TrainConfig
 from ..agent.networks import margin_scale, obs_scale
 from ..evaluate.filter import least_restrictive
 from ..evaluate.shield import SafetyShield
-from ..safeio import check_interrupt
-from ..systems.env import make_env, true_state
+from ..safeio import atomic_path, check_interrupt
+from ..systems.env import env_link
 from .replay import ReplayBuffer
 from .threshold import certified_threshold, closed_loop_threshold, monitor_record, training_certificates
 
@@ -65,6 +66,11 @@ class TrainingResult:
             "monitor": [{"episode": r["episode"], **r["monitor"]} for r in self.log if "monitor" in r],
         }
 
+    def write_log(self, path) -> None:
+        """The per-episode records as JSON lines (written atomically)."""
+        with atomic_path(path) as tmp:
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in self.log))
+
     def rows(self) -> list[tuple[str, object]]:
         """The labelled summary ``hjverify train`` prints."""
         s = self.summary()
@@ -100,13 +106,15 @@ class _Run:
     def __init__(self, system, cfg: TrainConfig, certificates):
         torch.manual_seed(cfg.seed)
         self.cfg, self.rng = cfg, np.random.default_rng(cfg.seed)
-        self.env, self.system = make_env(system, cfg.max_episode_steps)
+        self.link = env_link(system)
+        self.system = self.link.system
+        self.env = self.link.make(cfg.max_episode_steps)
         if cfg.filter == "shield":
-            self.env = SafetyShield(self.env)
+            self.env = SafetyShield(self.env, system=self.system)
         self.certs = certificates if certificates is not None else training_certificates(self.system, cfg)
         self.env.action_space.seed(cfg.seed)
-        self.n_actions = int(self.env.action_space.n)
-        obs_dim = int(self.env.observation_space.shape[0])
+        self.n_actions = self.system.n_actions
+        obs_dim = self.system.state_dim
         self.agent = Agent(obs_dim, self.n_actions, cfg, obs_scale(self.system), margin_scale(self.system))
         self.fast = self.agent.numpy_updates() if cfg.updates == "numpy" else None
         self.buf = ReplayBuffer(obs_dim, cfg.buffer_size, self.rng)
@@ -128,20 +136,23 @@ class _Run:
 
     def episode(self, ep: int) -> dict:
         """One episode with the updates after every step; returns its log record."""
-        cfg, env, system = self.cfg, self.env, self.system
+        cfg, env, system, link = self.cfg, self.env, self.system, self.link
         self.agent.gamma_safety = cfg.safety_gamma_at(ep)
         obs, _ = env.reset(seed=cfg.seed if ep == 0 else None)
-        g = float(system.margin(true_state(env)))
+        obs = link.observation(env, obs)
+        g = float(system.margin(link.state(env)))
         ep_ret, ep_len, overrides = 0.0, 0, 0
         losses: dict[str, list[float]] = {"q_loss": [], "policy_loss": [], "safety_loss": [], "entropy": []}
         while True:
             a, overridden = self._action(obs)
-            obs2, r, term, trunc, info = env.step(a)
+            obs2, r, term, trunc, info = env.step(a if cfg.filter == "shield" else link.action(env, a))
             if cfg.filter == "shield":
                 a, overridden = info["shield"]["action"], info["shield"]["overridden"]
             overrides += int(overridden)
-            g2 = float(system.margin(true_state(env)))
-            failed = bool(term) and g2 < 0
+            obs2 = link.observation(env, obs2)
+            g2 = float(system.margin(link.state(env)))
+            failed = link.failed(env, term)
+            term = bool(term) or failed  # failure is terminal: the safety target bootstraps from g there
             self.buf.add(obs, a, r, obs2, term, failed, g, g2)
             self.steps += 1
             ep_ret += float(r)

@@ -60,7 +60,7 @@ def initialize(coordinator: str, num_processes: int, process_id: int, timeout: i
         raise InputError(f"process_id must be an integer in [0, {num_processes - 1}], got {process_id!r}",
                          param="process_id")
     if xla_bridge.backends_are_initialized():
-        raise InputError("JAX is already initialised in this process; call hjverify.distributed.initialize before "
+        raise InputError("JAX is already initialised in this process; call hjverify.solving.distributed.initialize before "
                          "anything uses JAX")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.config.update("jax_num_cpu_devices", 1)

@@ -1,7 +1,9 @@
-"""Regular grids: per-axis bounds and node counts; nodes include both bounds.
+"""Regular grids: per-axis bounds and node counts; nodes include both bounds, except on periodic axes.
 
-Node ``i`` on axis ``k`` sits at ``low[k] + i·(high[k] − low[k])/(n[k] − 1)``. Values on a grid are arrays of
-shape ``grid.shape`` indexed ``[i_0, …, i_{d−1}]`` (``indexing="ij"``).
+Node ``i`` on axis ``k`` sits at ``low[k] + i·(high[k] − low[k])/(n[k] − 1)``. A periodic axis (an angle) is the
+circle ``[low, high)``: its ``n`` nodes sit at ``low + i·(high − low)/n`` (``high`` is node 0 again), the last
+cell joins node ``n − 1`` to node 0, and every point of the line lies on it after wrapping. Values on a grid are
+arrays of shape ``grid.shape`` indexed ``[i_0, …, i_{d−1}]`` (``indexing="ij"``).
 """
 
 from __future__ import annotations
@@ -17,16 +19,21 @@ from ..errors import InputError
 @dataclass(frozen=True)
 class Grid:
     low: tuple[float, ...]  #: lower bound per axis (state units)
-    high: tuple[float, ...]  #: upper bound per axis
+    high: tuple[float, ...]  #: upper bound per axis (periodic: low + the period)
     shape: tuple[int, ...]  #: node count per axis
+    periodic: tuple[bool, ...] = ()  #: per axis: periodic (default: none)
 
     def __post_init__(self):
         low = tuple(float(v) for v in self.low)
         high = tuple(float(v) for v in self.high)
         shape = tuple(int(n) for n in self.shape)
+        periodic = tuple(bool(p) for p in self.periodic) or (False,) * len(shape)
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
         object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "periodic", periodic)
+        if len(periodic) != len(shape):
+            raise InputError(f"grid periodic flags {periodic} do not match its {len(shape)} axes", param="grid")
         if not (len(low) == len(high) == len(shape)) or not shape:
             raise InputError(f"grid bounds and shape disagree: low {low}, high {high}, shape {shape}", param="grid")
         for k, (lo, hi, n) in enumerate(zip(low, high, shape)):
@@ -51,7 +58,7 @@ class Grid:
                     f"give one size or {len(low)} sizes",
                     param="nodes",
                 )
-        return cls(low, high, shape)
+        return cls(low, high, shape, tuple(system.periodic))
 
     @property
     def ndim(self) -> int:
@@ -63,11 +70,17 @@ class Grid:
 
     @property
     def spacing(self) -> np.ndarray:
-        return (np.array(self.high) - np.array(self.low)) / (np.array(self.shape) - 1)
+        cells = np.array(self.shape) - 1 + np.array(self.periodic, dtype=int)  # a periodic axis has n cells
+        return (np.array(self.high) - np.array(self.low)) / cells
 
     @property
     def axes(self) -> list[np.ndarray]:
-        return [np.linspace(lo, hi, n) for lo, hi, n in zip(self.low, self.high, self.shape)]
+        return [np.linspace(lo, hi, n, endpoint=not p) for lo, hi, n, p in
+                zip(self.low, self.high, self.shape, self.periodic)]
+
+    @property
+    def any_periodic(self) -> bool:
+        return any(self.periodic)
 
     def states(self, dtype=np.float64) -> np.ndarray:
         """All nodes, shape ``[*shape, d]``."""
@@ -75,9 +88,14 @@ class Grid:
         return np.stack(mesh, axis=-1).astype(dtype, copy=False)
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        """Boolean ``[...]``: point lies in the closed box."""
+        """Boolean ``[...]``: point lies in the closed box (any finite value along a periodic axis)."""
         p = np.asarray(points)
-        return np.all((p >= np.array(self.low)) & (p <= np.array(self.high)), axis=-1)
+        per = np.array(self.periodic)
+        ok = ((p >= np.array(self.low)) & (p <= np.array(self.high))) | (per & np.isfinite(p))
+        return np.all(ok, axis=-1)
 
     def describe(self) -> dict:
-        return {"low": list(self.low), "high": list(self.high), "shape": list(self.shape)}
+        out = {"low": list(self.low), "high": list(self.high), "shape": list(self.shape)}
+        if self.any_periodic:
+            out["periodic"] = list(self.periodic)
+        return out

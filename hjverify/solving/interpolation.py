@@ -1,7 +1,7 @@
 """Multilinear interpolation on a :class:`~hjverify.grid.Grid`.
 
-``stencil`` finds, for each query point, the lower corner of its cell and the fractional position inside it;
-``interpolate`` combines the ``2^d`` corner values with the tensor-product weights. The weights are non-negative
+``stencil`` finds, for each query point, the lower corner of its cell and the fractional position inside it
+(wrapping on periodic axes); ``interpolate`` combines the ``2^d`` corner values with the tensor-product weights. The weights are non-negative
 and sum to one (a convex combination), which is why the grid Bellman operator keeps the monotonicity and
 γ-contraction of the continuous one.
 
@@ -23,19 +23,29 @@ def stencil(grid: Grid, points: np.ndarray):
     """Cell corners and fractions of ``points`` (shape ``[..., d]``, float64 recommended).
 
     Returns:
-        lower: int64 ``[..., d]``, index of the cell's lower corner, in ``[0, n_k − 2]``.
+        lower: int64 ``[..., d]``, index of the cell's lower corner, in ``[0, n_k − 2]`` (``[0, n_k − 1]`` on a
+            periodic axis, whose last cell joins node ``n_k − 1`` to node 0).
         frac: float ``[..., d]`` in ``[0, 1]``, position inside the cell (clipped for outside points).
-        inside: bool ``[...]``, the point lies in the closed grid box.
+        inside: bool ``[...]``, the point lies in the closed grid box (periodic axes: wherever it is finite).
     """
     p = np.asarray(points, dtype=np.float64)
-    low = np.asarray(grid.low)
-    high = np.asarray(grid.high)
     n = np.asarray(grid.shape)
-    inside = np.all((p >= low) & (p <= high), axis=-1)
-    u = (p - low) / grid.spacing  # continuous index
-    lower = np.clip(np.floor(u), 0, n - 2).astype(np.int64)
+    inside = grid.contains(p)
+    u = (p - np.asarray(grid.low)) / grid.spacing  # continuous index
+    if grid.any_periodic:
+        per = np.asarray(grid.periodic)
+        with np.errstate(invalid="ignore"):
+            u = np.where(per, np.mod(u, n), u)
+    top = n - 2 + np.asarray(grid.periodic, dtype=int)
+    lower = np.clip(np.floor(np.nan_to_num(u)), 0, top).astype(np.int64)
     frac = np.clip(u - lower, 0.0, 1.0)
     return lower, frac, inside
+
+
+def corner_index(grid: Grid, lower: np.ndarray, corner: tuple[int, ...]) -> tuple:
+    """Per-axis node indices of one corner of the cells with lower corners ``lower`` (wrapped on periodic axes)."""
+    return tuple((lower[..., k] + c) % n if p else lower[..., k] + c
+                 for k, (c, n, p) in enumerate(zip(corner, grid.shape, grid.periodic)))
 
 
 def corners(d: int) -> list[tuple[int, ...]]:
@@ -65,6 +75,5 @@ def interpolate(values: np.ndarray, grid: Grid, points: np.ndarray) -> np.ndarra
     fracs = [frac[..., k] for k in range(grid.ndim)]
     out = np.zeros(lower.shape[:-1], dtype=np.result_type(values.dtype, np.float64))
     for c in corners(grid.ndim):
-        idx = tuple(lower[..., k] + c[k] for k in range(grid.ndim))
-        out = out + corner_weight(fracs, c) * values[idx]
+        out = out + corner_weight(fracs, c) * values[corner_index(grid, lower, c)]
     return np.where(inside, out, np.nan)

@@ -533,7 +533,8 @@ def box_diagnostics(system: System, grid: Grid, box_exit: np.ndarray, values: np
         idx = np.unravel_index(np.arange(s, e), grid.shape)
         face = np.zeros(e - s, bool)
         for k, n in enumerate(grid.shape):
-            face |= (idx[k] == 0) | (idx[k] == n - 1)
+            if not grid.periodic[k]:  # a periodic axis has no face
+                face |= (idx[k] == 0) | (idx[k] == n - 1)
         g = np.asarray(system.margin(chunk_states(grid, s, e), xp=np))
         n_safe += int(safe.sum())
         n_exit += int((safe & box_exit[s:e]).sum())

@@ -12,11 +12,13 @@ from .base import PlotSpec, StateVar, System
 from .cartpole import CartPole, CartPoleParams
 from .double_integrator import DoubleIntegrator, DoubleIntegratorParams
 from .kart import Kart, KartParams, kart_rk4
+from .pendulum import Pendulum, PendulumParams
 from .registry import available, get_system, register, system_class, trainable
 
 register(CartPole)
 register(DoubleIntegrator)
 register(Kart)
+register(Pendulum)
 
 __all__ = [
     "CartPole",
@@ -25,6 +27,8 @@ __all__ = [
     "DoubleIntegratorParams",
     "Kart",
     "KartParams",
+    "Pendulum",
+    "PendulumParams",
     "PlotSpec",
     "StateVar",
     "System",

@@ -8,7 +8,12 @@ it names by ``"module:Name"`` references (:mod:`hjverify.entrypoints`), imported
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
+import hashlib
+import inspect
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -18,13 +23,20 @@ import numpy as np
 
 @dataclass(frozen=True)
 class StateVar:
-    """One state coordinate: name, unit and the default grid bounds."""
+    """One state coordinate: name, unit and the default grid bounds.
+
+    A ``periodic`` coordinate (an angle) lives on the circle ``[low, high)``: ``low`` and ``high`` are the same
+    point, grids place ``nodes`` nodes at ``low + i·(high − low)/nodes`` (``high`` itself is not a node) and
+    interpolate across the seam, and no successor ever leaves the box along it. The system's ``step`` need not
+    wrap the coordinate (the environment may not either); everything that reads a grid wraps it.
+    """
 
     name: str  #: identifier, also the observation order
     unit: str  #: physical unit, "" for dimensionless
     low: float  #: default grid lower bound
-    high: float  #: default grid upper bound
+    high: float  #: default grid upper bound (for a periodic coordinate: low + the period)
     nodes: int  #: default node count along this axis
+    periodic: bool = False  #: the coordinate is an angle with period ``high − low``
 
 
 @dataclass(frozen=True)
@@ -66,6 +78,12 @@ class System(ABC):
     certifier: ClassVar[str | None] = None
     #: cells per axis of the sound viability kernels the generic strategy uses (None: no viability kernel)
     viability_cells: ClassVar[tuple[int, ...] | None] = None
+    #: ``"module:Class"`` of the :class:`~hjverify.systems.env.EnvLink` that connects this system to its
+    #: environment (None: the default link — ``env.unwrapped.state``, action index = environment action)
+    env_link: ClassVar[str | None] = None
+    #: a version the author bumps when the dynamics change; None: the fingerprint is a hash of the code of the
+    #: module that defines the class (see :meth:`fingerprint`)
+    version: ClassVar[str | None] = None
 
     params: Any  #: frozen dataclass of physical parameters
     state_vars: tuple[StateVar, ...]  #: the state coordinates (set by ``__init__``, may depend on params)
@@ -81,6 +99,26 @@ class System(ABC):
     @property
     def state_dim(self) -> int:
         return len(self.state_vars)
+
+    @property
+    def periodic(self) -> tuple[bool, ...]:
+        """Per state coordinate: periodic (an angle)."""
+        return tuple(v.periodic for v in self.state_vars)
+
+    @classmethod
+    def reference(cls) -> str:
+        """``"module:Class"``: where the class is imported from (recorded in every artifact)."""
+        return f"{cls.__module__}:{cls.__qualname__}"
+
+    @classmethod
+    def fingerprint(cls) -> str | None:
+        """What identifies the system's code in artifacts, so a cached result of other code is never reused:
+        ``version:<v>`` where the class declares :attr:`version`, else the sha256 of the code (its syntax tree,
+        docstrings and comments left out) of the module that defines the class. None where the source cannot
+        be read (a class typed into an interactive session: declare a ``version``)."""
+        if cls.version is not None:
+            return f"version:{cls.version}"
+        return _module_fingerprint(cls.__module__)
 
     @property
     def n_actions(self) -> int:
@@ -125,15 +163,38 @@ class System(ABC):
         )
 
     def describe(self) -> dict:
-        """JSON-ready description stored in artifacts."""
-        return {
+        """JSON-ready description stored in artifacts: the name, where the class lives and the fingerprint of its
+        code, the parameters, the state layout and the actions. Two systems are the same problem iff their
+        descriptions are equal."""
+        out = {
             "name": self.name,
+            "reference": self.reference(),
+            "fingerprint": self.fingerprint(),
             "params": dataclasses.asdict(self.params),
             "state_names": list(self.state_names),
             "state_units": list(self.state_units),
             "actions": np.asarray(self.actions).tolist(),
             "action_labels": list(self.action_labels),
         }
+        if any(self.periodic):
+            out["periodic"] = list(self.periodic)
+        return out
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.params!r})"
+
+
+@functools.cache
+def _module_fingerprint(module_name: str) -> str | None:
+    module = sys.modules.get(module_name)
+    try:
+        source = inspect.getsource(module)
+    except (OSError, TypeError):
+        return None
+    tree = ast.parse(source)
+    for node in ast.walk(tree):  # docstrings do not change the dynamics
+        body = getattr(node, "body", None)
+        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) and isinstance(
+                getattr(body[0], "value", None), ast.Constant) and isinstance(body[0].value.value, str):
+            body[0] = ast.Pass()
+    return "sha256:" + hashlib.sha256(ast.dump(tree).encode()).hexdigest()[:16]

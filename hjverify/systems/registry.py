@@ -104,6 +104,8 @@ def get_system(name: str, params: dict | None = None) -> System:
     if not isinstance(params, dict):
         raise InputError(f"parameters for system {name!r} must be a mapping, got {type(params).__name__}",
                          param="params")
+    params = {k: tuple(v) if isinstance(getattr(defaults, k, None), tuple) and isinstance(v, list) else v
+              for k, v in params.items()}
     for key, value in params.items():
         _check_parameter(name, key, value, getattr(defaults, key, None))
     try:

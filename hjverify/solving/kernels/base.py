@@ -20,7 +20,7 @@ import numpy as np
 
 from ...errors import InputError
 from ..grid import Grid
-from ..interpolation import stencil
+from ..interpolation import corners, stencil
 
 CHUNK = 1 << 18  #: nodes per chunk when building tables
 
@@ -167,22 +167,48 @@ def scan_successors(system, grid: Grid, dtype: str, visit=None) -> Successors:
     return Successors(interp, fixed, g, exit_value, box_exit)
 
 
+def corner_offsets(grid: Grid) -> np.ndarray:
+    """``[W, 2^d]`` int64: the flat offset of each cell corner from the cell's lower corner, for each wrap code
+    ``w`` (bit ``j`` set: the cell is the last one along the ``j``-th periodic axis, whose upper corner is node 0
+    of that axis). Without periodic axes ``W = 1``."""
+    st = strides(grid.shape)
+    per = [k for k, p in enumerate(grid.periodic) if p]
+    out = np.zeros((1 << len(per), 1 << grid.ndim), np.int64)
+    for w in range(out.shape[0]):
+        wrapped = {k for j, k in enumerate(per) if (w >> j) & 1}
+        for ci, c in enumerate(corners(grid.ndim)):
+            out[w, ci] = sum(ck * (-(grid.shape[k] - 1) * st[k] if k in wrapped else st[k]) for k, ck in enumerate(c))
+    return out
+
+
+def wrap_codes(grid: Grid, lower: np.ndarray) -> np.ndarray:
+    """``uint8 [...]``: the wrap code (see :func:`corner_offsets`) of the cells with lower corners ``lower``."""
+    code = np.zeros(lower.shape[:-1], np.uint8)
+    for j, k in enumerate(k for k, p in enumerate(grid.periodic) if p):
+        code |= (lower[..., k] == grid.shape[k] - 1).astype(np.uint8) << np.uint8(j)
+    return code
+
+
 def gather_tables(system, grid: Grid, dtype: str):
-    """``(successors, base [A, N] int32, frac [A, d, N])``: the flat lower corner of every successor's cell
-    (clipped to a cell inside the grid) and its position in the cell, the tables of the gather kernels."""
+    """``(successors, base [A, N] int32, frac [A, d, N], wrap [A, N] uint8 or None)``: the flat lower corner of
+    every successor's cell and its position in the cell, the tables of the gather kernels; ``wrap`` (periodic
+    grids only) holds each cell's wrap code, the row of :func:`corner_offsets` its corners use."""
     A, N, d = system.n_actions, grid.size, grid.ndim
     st = strides(grid.shape)
-    top = N - 1 - int(st.sum())  # largest lower-corner index whose cell lies inside
+    top = N - 1 - (0 if grid.any_periodic else int(st.sum()))  # largest lower-corner index of a cell
     base = np.empty((A, N), np.int32)
     frac_t = np.empty((A, d, N), dtype)
+    wrap = np.zeros((A, N), np.uint8) if grid.any_periodic else None
 
     def visit(a, s, e, lower, frac):
         base[a, s:e] = np.clip((lower * st).sum(-1), 0, top)
         frac_t[a, :, s:e] = frac.T
+        if wrap is not None:
+            wrap[a, s:e] = wrap_codes(grid, lower)
 
     succ = scan_successors(system, grid, dtype, visit)
-    return succ, base, frac_t
+    return succ, base, frac_t, wrap
 
 
-__all__ = ["CHUNK", "SweepKernel", "Successors", "chunk_states", "gather_tables", "node_margin", "scan_successors",
-           "strides", "x64_context"]
+__all__ = ["CHUNK", "SweepKernel", "Successors", "chunk_states", "corner_offsets", "gather_tables", "node_margin",
+           "scan_successors", "strides", "wrap_codes", "x64_context"]

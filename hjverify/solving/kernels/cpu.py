@@ -30,8 +30,8 @@ from numba import njit, prange
 
 from ...errors import InputError
 from ..grid import Grid
-from ..interpolation import corners, stencil
-from .base import SweepKernel, gather_tables, strides
+from ..interpolation import stencil
+from .base import SweepKernel, corner_offsets, gather_tables
 from .structure import check_separable, plane_stencil
 
 # ---------------------------------------------------------------------------------------------------------
@@ -231,12 +231,15 @@ def _sep_box_exit(out, P, t_dv, t_pin, t_gpn, x_in, g_xn, v_axis, v_low, v_high)
 
 
 @njit(cache=True)
-def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, one, bits, inf, in_place):
+def _gather_block(first, stop, v, out, base, frac, wrap, g, offsets, gamma, gam, omg, one, bits, inf, in_place):
     """Nodes ``[first, stop)``: per action, every node's ``2^d`` corners and the successor rule, the running max
     in a block buffer, then the backup into ``out``; returns (max |change|, signs unchanged). ``in_place``
     (``out`` is ``v``): nothing of the block is written before all of it is computed. ``base < 0`` marks a
-    successor that is not interpolated; its value (the successor rule's) is stored in ``frac[a, 0]``."""
+    successor that is not interpolated; its value (the successor rule's) is stored in ``frac[a, 0]``. The corner
+    offsets are row ``wrap[a, n]`` of ``offsets`` (``[W, 2^d]``; periodic grids), row 0 where ``wrap`` is empty;
+    they are unsigned, so a wrapped corner's negative offset adds modulo 2^64."""
     A, d = frac.shape[0], frac.shape[1]
+    periodic = wrap.shape[1] > 0
     L = stop - first
     best = np.empty(L, v.dtype)
     for m in range(L):
@@ -247,26 +250,27 @@ def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, 
             b0 = base[a, n]
             if b0 >= 0:
                 q = np.uint64(b0)  # unsigned: no per-read check for Python's negative wrap-around
+                w = wrap[a, n] if periodic else 0
                 if d == 2:
                     f0, f1 = frac[a, 0, n], frac[a, 1, n]
                     e0, e1 = one - f0, one - f1
-                    val = (e0 * (e1 * v[q + offsets[0]] + f1 * v[q + offsets[1]])
-                           + f0 * (e1 * v[q + offsets[2]] + f1 * v[q + offsets[3]]))
+                    val = (e0 * (e1 * v[q + offsets[w, 0]] + f1 * v[q + offsets[w, 1]])
+                           + f0 * (e1 * v[q + offsets[w, 2]] + f1 * v[q + offsets[w, 3]]))
                 elif d == 3:
                     f0, f1, f2 = frac[a, 0, n], frac[a, 1, n], frac[a, 2, n]
                     e0, e1, e2 = one - f0, one - f1, one - f2
-                    val = (e0 * (e1 * (e2 * v[q + offsets[0]] + f2 * v[q + offsets[1]])
-                                 + f1 * (e2 * v[q + offsets[2]] + f2 * v[q + offsets[3]]))
-                           + f0 * (e1 * (e2 * v[q + offsets[4]] + f2 * v[q + offsets[5]])
-                                   + f1 * (e2 * v[q + offsets[6]] + f2 * v[q + offsets[7]])))
+                    val = (e0 * (e1 * (e2 * v[q + offsets[w, 0]] + f2 * v[q + offsets[w, 1]])
+                                 + f1 * (e2 * v[q + offsets[w, 2]] + f2 * v[q + offsets[w, 3]]))
+                           + f0 * (e1 * (e2 * v[q + offsets[w, 4]] + f2 * v[q + offsets[w, 5]])
+                                   + f1 * (e2 * v[q + offsets[w, 6]] + f2 * v[q + offsets[w, 7]])))
                 else:
                     val = 0.0 * one
-                    for c in range(offsets.shape[0]):
-                        w = one
+                    for c in range(offsets.shape[1]):
+                        wt = one
                         for k in range(d):
                             f = frac[a, k, n]
-                            w *= f if (c >> (d - 1 - k)) & 1 else one - f
-                        val += w * v[q + offsets[c]]
+                            wt *= f if (c >> (d - 1 - k)) & 1 else one - f
+                        val += wt * v[q + offsets[w, c]]
             else:
                 val = frac[a, 0, n]
             bb = best[m]
@@ -277,19 +281,19 @@ def _gather_block(first, stop, v, out, base, frac, g, offsets, gamma, gam, omg, 
 
 
 @njit(parallel=True, cache=True)
-def _gather_jacobi(v, out, block, base, frac, g, offsets, gamma, gam, omg, one, bits, inf):
+def _gather_jacobi(v, out, block, base, frac, wrap, g, offsets, gamma, gam, omg, one, bits, inf):
     N = v.shape[0]
     nb = (N + block - 1) // block
     chg = np.zeros(nb)
     sm = np.ones(nb, np.bool_)
     for b in prange(nb):
-        chg[b], sm[b] = _gather_block(b * block, min(N, (b + 1) * block), v, out, base, frac, g, offsets, gamma,
-                                      gam, omg, one, bits, inf, False)
+        chg[b], sm[b] = _gather_block(b * block, min(N, (b + 1) * block), v, out, base, frac, wrap, g, offsets,
+                                      gamma, gam, omg, one, bits, inf, False)
     return chg.max(), sm.all()
 
 
 @njit(parallel=True, cache=True)
-def _gather_gauss_seidel(v, stripes, row, forward, base, frac, g, offsets, gamma, gam, omg, one, bits, inf):
+def _gather_gauss_seidel(v, stripes, row, forward, base, frac, wrap, g, offsets, gamma, gam, omg, one, bits, inf):
     """In place, one first-axis slice (``row`` nodes) at a time; stripes of slices coloured red / black."""
     S = stripes.shape[0]
     chg = np.zeros(S)
@@ -300,8 +304,8 @@ def _gather_gauss_seidel(v, stripes, row, forward, base, frac, g, offsets, gamma
             first, stop = stripes[s, 0], stripes[s, 1]
             for k in range(stop - first):
                 r = first + k if forward else stop - 1 - k
-                c, ok = _gather_block(r * row, (r + 1) * row, v, v, base, frac, g, offsets, gamma, gam, omg, one,
-                                      bits, inf, True)
+                c, ok = _gather_block(r * row, (r + 1) * row, v, v, base, frac, wrap, g, offsets, gamma, gam, omg,
+                                      one, bits, inf, True)
                 chg[s] = max(chg[s], c)
                 sm[s] = sm[s] and ok
     return chg.max(), sm.all()
@@ -562,18 +566,21 @@ class CpuGatherOperator(CpuKernel):
         A, N, d = system.n_actions, grid.size, grid.ndim
         b = np.dtype(dtype).itemsize
 
+        wrap = 1 if grid.any_periodic else 0  # a wrap code per node and action on periodic grids
+
         def phase(bb):  # one operator of value width bb, its build transient and its two value arrays
-            return A * (4 + d * bb) + bb + 1 + 2 * bb + A * (1 + bb)
+            return A * (4 + d * bb + wrap) + bb + 1 + 2 * bb + A * (1 + bb)
 
         if not transient:
-            return int(N * (A * (4 + d * b) + b + 1 + 2 * b))
+            return int(N * (A * (4 + d * b + wrap) + b + 1 + 2 * b))
         verify = phase(8) + b + 1 if b < 8 else 0
         return int(N * max(phase(b), verify) + CHUNK_SCRATCH)
 
     def _build(self, system, grid, dtype):
-        A, N, d = system.n_actions, grid.size, grid.ndim
-        succ, base, frac_t = gather_tables(system, grid, dtype)
-        self._offsets = np.array([int(np.dot(c, strides(grid.shape))) for c in corners(d)], np.uint64)
+        A, N = system.n_actions, grid.size
+        succ, base, frac_t, wrap = gather_tables(system, grid, dtype)
+        self._offsets = corner_offsets(grid).astype(np.uint64)  # negative offsets wrap modulo 2^64
+        self._wrap = wrap if wrap is not None else np.zeros((A, 0), np.uint8)
         self._row = row = N // grid.shape[0]
         rows = np.arange(N) // row
         reach = 1
@@ -582,7 +589,8 @@ class CpuGatherOperator(CpuKernel):
             if live.any():
                 r0 = base[a][live] // row - rows[live]
                 reach = max(reach, int(np.abs(r0).max()), int(np.abs(r0 + 1).max()))
-        self._stripes = _stripes(grid.shape[0], reach, _threads())
+        # a periodic first axis joins the last slice to the first: no two stripes may then run side by side
+        self._stripes = _stripes(grid.shape[0], grid.shape[0] if grid.periodic[0] else reach, _threads())
         for a in range(A):
             dead = ~succ.interp[a]
             base[a, dead] = -1
@@ -593,7 +601,7 @@ class CpuGatherOperator(CpuKernel):
     def _args(self):
         t = self.tables
         # inf in the values' dtype: the node's own margin is the only one (min(g, inf) = g, no promotion)
-        return (t.base, t.frac, t.g, self._offsets, *self._scalars(), self.dtype.type(np.inf))
+        return (t.base, t.frac, self._wrap, t.g, self._offsets, *self._scalars(), self.dtype.type(np.inf))
 
     def _jacobi(self, v, out):
         return _gather_jacobi(v, out, self.BLOCK, *self._args())

@@ -32,10 +32,12 @@ from .base import (
     Successors,
     SweepKernel,
     chunk_states,
+    corner_offsets,
     gather_tables,
     node_margin,
     scan_successors,
     strides,
+    wrap_codes,
 )
 from .structure import check_separable, plane_stencil, tau_x
 
@@ -60,14 +62,16 @@ def _best(values: Iterable):
     return best
 
 
-def _interp_gather(v, base, frac, st):
+def _interp_gather(v, base, frac, offsets: np.ndarray, wrap=None):
     """Multilinear interpolation of flat ``v`` at cells ``base`` (flat lower corners) with fractions ``frac``
-    ``[d, M]``: the ``2^d`` corners gathered one by one, weighted by products of per-axis fractions."""
+    ``[d, M]``: the ``2^d`` corners gathered one by one, weighted by products of per-axis fractions. ``offsets``
+    is :func:`~.base.corner_offsets`; ``wrap`` (periodic grids) picks each cell's row of it."""
     import jax.numpy as jnp
 
     acc = None
-    for c in corners(len(st)):
-        term = corner_weight(frac, c) * jnp.take(v, base + int(np.dot(c, st)), mode="clip")
+    for ci, c in enumerate(corners(frac.shape[0])):
+        off = int(offsets[0, ci]) if wrap is None else jnp.asarray(offsets[:, ci])[wrap]
+        term = corner_weight(frac, c) * jnp.take(v, base + off, mode="clip")
         acc = term if acc is None else acc + term
     return acc
 
@@ -108,7 +112,7 @@ class JaxKernel(SweepKernel):
         A, N, d = system.n_actions ** int(steps), grid.size, grid.ndim
         b = np.dtype(dtype).itemsize
         per_node = A * (1 + b) + b + 1 + 4 * b  # interp, fixed, g, box_exit, v / v_new / residual work
-        per_node += A * (cls._table_bytes(d, b) + cls._work_bytes(d, b))
+        per_node += A * (cls._table_bytes(d, b) + cls._work_bytes(d, b) + (1 if grid.any_periodic else 0))
         extra = CHUNK * (d * 8 * 6 + 64) if transient else 0
         return int(N * per_node + extra)
 
@@ -216,6 +220,7 @@ class GatherTables(NamedTuple):
     g: object  #: [N]
     base: object  #: [A, N] int32, flat index of the successor cell's lower corner
     frac: object  #: [A, d, N], position of the successor inside its cell
+    wrap: object = None  #: [A, N] uint8 wrap code of the cell (periodic grids only)
 
 
 class GatherOperator(JaxKernel):
@@ -225,11 +230,12 @@ class GatherOperator(JaxKernel):
     _table_bytes = staticmethod(lambda d, b: 4 + d * b)
 
     def _build(self, system, grid, dtype):
-        succ, base, frac = gather_tables(system, grid, dtype)
-        return succ, GatherTables(succ.interp, succ.fixed, succ.g.astype(dtype), base, frac)
+        succ, base, frac, wrap = gather_tables(system, grid, dtype)
+        self._offsets = corner_offsets(grid)
+        return succ, GatherTables(succ.interp, succ.fixed, succ.g.astype(dtype), base, frac, wrap)
 
     def raw_next(self, v, t, a):
-        return _interp_gather(v, t.base[a], t.frac[a], strides(self.grid.shape))
+        return _interp_gather(v, t.base[a], t.frac[a], self._offsets, None if t.wrap is None else t.wrap[a])
 
     def make_gauss_seidel_step(self):
         """One in-place (block Gauss–Seidel) sweep: the nodes are updated one first-axis slice at a time, each
@@ -243,12 +249,11 @@ class GatherOperator(JaxKernel):
 
         n_blocks = self.grid.shape[0]
         size = self.grid.size // n_blocks
-        st = strides(self.grid.shape)
 
         def block_update(t, v, b):
             block = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, b * size, size, axis=-1), t)
             best = _best(
-                jnp.where(block.interp[a], _interp_gather(v, block.base[a], block.frac[a], st), block.fixed[a])
+                jnp.where(block.interp[a], self.raw_next(v, block, a), block.fixed[a])
                 for a in range(self.system.n_actions)
             )
             return jax.lax.dynamic_update_slice_in_dim(v, safety_backup(block.g, best, self.gamma), b * size, axis=0)
@@ -297,15 +302,16 @@ class WeightsOperator(JaxKernel):
         A, N, d = system.n_actions, grid.size, grid.ndim
         st = strides(grid.shape)
         cs = corners(d)
-        offsets = np.array([int(np.dot(c, st)) for c in cs])
-        top = N - 1 - int(offsets.max())
+        offsets = corner_offsets(grid)
+        top = N - 1 - (0 if grid.any_periodic else int(offsets.max()))
         idx = np.empty((A, len(cs), N), np.int32)
         w = np.empty((A, len(cs), N), dtype)
 
         def visit(a, s, e, lower, frac):
             base = np.clip((lower * st).sum(-1), 0, top)
+            code = wrap_codes(grid, lower)
             for ci, c in enumerate(cs):
-                idx[a, ci, s:e] = base + offsets[ci]
+                idx[a, ci, s:e] = base + offsets[code, ci]
                 w[a, ci, s:e] = corner_weight(frac.T, c)
 
         succ = scan_successors(system, grid, dtype, visit)
@@ -466,6 +472,7 @@ class MultiStepTables(NamedTuple):
     frac: object  #: [S, d, N]
     A: object  #: [S, N]: min over j < m of (B_j + γ^j g(s_j))
     B: object  #: [S, N]: Σ_{j<m} γ^j (1 − γ) g(s_j)
+    wrap: object = None  #: [S, N] uint8 wrap code of the m-th state's cell (periodic grids only)
 
 
 class MultiStepOperator(GatherOperator):
@@ -490,15 +497,16 @@ class MultiStepOperator(GatherOperator):
         S, N, d = A0**m, grid.size, grid.ndim
         gamma = self.gamma
         st = strides(grid.shape)
-        top = N - 1 - int(st.sum())
+        top = N - 1 - (0 if grid.any_periodic else int(st.sum()))
         g_all = node_margin(system, grid)
         exit_value = -float(np.max(np.abs(g_all)))
         t = {k: np.empty((S, N), dtype) for k in ("fixed", "A", "B")}
         interp = np.empty((S, N), bool)
         base = np.zeros((S, N), np.int32)
         frac_t = np.zeros((S, d, N), dtype)
+        wrap = np.zeros((S, N), np.uint8) if grid.any_periodic else None
         box_exit = np.zeros(N, bool)
-        low, high = np.asarray(grid.low), np.asarray(grid.high)
+        self._offsets = corner_offsets(grid)
         for s0 in range(0, N, CHUNK):
             e0 = min(N, s0 + CHUNK)
             start = chunk_states(grid, s0, e0)
@@ -517,7 +525,7 @@ class MultiStepOperator(GatherOperator):
                     b_sum = np.where(live, b_sum + power * (1.0 - gamma) * g, b_sum)
                     power *= gamma
                     x = np.where(live[:, None], np.asarray(system.step(x, a, xp=np), dtype=np.float64), x)
-                    inside = np.all((x >= low) & (x <= high), axis=1)
+                    inside = grid.contains(x)
                     gn = np.asarray(system.margin(x, xp=np))
                     leave = live & (~inside | (gn < 0))  # left the box, or failed (terminal)
                     fx = np.where(gn < 0, gn, exit_value)
@@ -531,8 +539,10 @@ class MultiStepOperator(GatherOperator):
                 t["B"][sigma, s0:e0] = b_sum
                 base[sigma, s0:e0] = np.clip((lower * st).sum(-1), 0, top)
                 frac_t[sigma, :, s0:e0] = frac.T
+                if wrap is not None:
+                    wrap[sigma, s0:e0] = wrap_codes(grid, lower)
         succ = Successors(interp, t["fixed"], g_all, exit_value, box_exit)
-        tables = MultiStepTables(interp, t["fixed"], g_all.astype(dtype), base, frac_t, t["A"], t["B"])
+        tables = MultiStepTables(interp, t["fixed"], g_all.astype(dtype), base, frac_t, t["A"], t["B"], wrap)
         return succ, tables
 
     def apply(self, v, t=None):
@@ -540,10 +550,9 @@ class MultiStepOperator(GatherOperator):
 
         t = self.tables if t is None else t
         power = self.gamma**self.steps
-        st = strides(self.grid.shape)
 
         def value(k):
-            raw = _interp_gather(v, t.base[k], t.frac[k], st)
+            raw = _interp_gather(v, t.base[k], t.frac[k], self._offsets, None if t.wrap is None else t.wrap[k])
             return jnp.where(t.interp[k], jnp.minimum(t.A[k], t.B[k] + power * raw), t.fixed[k])
 
         return _best(value(k) for k in range(t.base.shape[0]))

@@ -21,6 +21,8 @@ def check_separable(system, grid: Grid) -> None:
     if grid.ndim != 4:
         raise InputError(f"kernel 'separable' needs a 4-D CartPole-like system, {system.name} has {grid.ndim} "
                          "axes; use kernel 'fused'", param="kernel")
+    if grid.any_periodic:
+        raise InputError("the separable kernels do not wrap periodic axes; use kernel 'fused'", param="kernel")
     probe = np.random.default_rng(0).uniform(np.array(grid.low), np.array(grid.high), size=(512, 4))
     gains = [tau_x(system, a) for a in range(system.n_actions)]
     if not np.allclose(gains, gains[0], rtol=0, atol=1e-12):  # the x shift is shared by every action

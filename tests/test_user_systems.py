@@ -1,0 +1,278 @@
+"""A user's own system, from a file outside the package: registration, the command line, artifacts that load back in
+a fresh process and never go stale, the one-file example of docs/architecture.md, the example package's entry point,
+and the horizon the audit falls back to."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hjverify import FOREVER, DiskCache, get_system, load_solution, register, save_solution
+from hjverify.certify import SAFE, UNDECIDED, UNSAFE, CertifySettings, certify_states, sample_states
+from hjverify.certify.replay import survived
+from hjverify.errors import ArtifactError, InputError
+from hjverify.systems import System, available
+
+ROOT = Path(__file__).resolve().parent.parent
+DOC_EXAMPLE = re.search(r"```python\n(# mysystems.py\n.*?)```", (ROOT / "docs" / "architecture.md").read_text(),
+                        re.S).group(1)
+README = (ROOT / "README.md").read_text()
+README_EXAMPLE = re.search(r"```python\n(# brake.py.*?)```\n+```bash\n(.*?)```", README, re.S)
+
+LINE = textwrap.dedent('''
+    from dataclasses import dataclass
+    import numpy as np
+    from hjverify.systems import PlotSpec, StateVar, System
+
+
+    @dataclass(frozen=True)
+    class LineParams:
+        dt: float = 0.1
+        push: float = 1.0
+
+
+    class Line(System):
+        """A point on a line pushed left or right; it must stay within |x| <= 1 (velocity bounded by 2)."""
+
+        name = "{name}"
+        action_labels = ("left", "right")
+        plot = PlotSpec(axes=(0, 1))
+        viability_cells = (64, 64)
+
+        def __init__(self, params=None):
+            self.params = params or LineParams()
+            self.state_vars = (StateVar("x", "m", -1.2, 1.2, 25), StateVar("v", "m/s", -2.0, 2.0, 25))
+
+        @property
+        def actions(self):
+            return np.array([[-self.params.push], [self.params.push]])
+
+        def step(self, state, action, xp=np):
+            p = self.params
+            u = p.push if int(action) == 1 else -p.push
+            return xp.stack([state[..., 0] + p.dt * state[..., 1], state[..., 1] + {gain} * p.dt * u], axis=-1)
+
+        def margin(self, state, xp=np):
+            return 1.0 - xp.abs(state[..., 0])
+''')
+
+
+def _write_system(folder: Path, module: str, name: str, gain: str = "1.0") -> str:
+    (folder / f"{module}.py").write_text(LINE.format(name=name, gain=gain))
+    return f"{module}:Line"
+
+
+def _run(args, cwd, env=None, timeout=300):
+    """hjverify in a fresh process (nothing registered but what it finds itself)."""
+    res = subprocess.run([sys.executable, "-m", "hjverify", *args], cwd=cwd, capture_output=True, text=True,
+                         timeout=timeout, env={**os.environ, **(env or {})})
+    return res.returncode, res.stdout, res.stderr
+
+
+def test_a_module_class_reference_goes_through_every_file_command(tmp_path):
+    ref = _write_system(tmp_path, "line_a", "line-a")
+    env = {"HJVERIFY_GRIDS": str(tmp_path / "grids")}
+    rc, out, err = _run(["solve", ref, "--gamma", "1", "--out", "v.npz", "--format", "json"], tmp_path, env)
+    assert rc == 0, err
+    assert json.loads(out)["system"] == "line-a"
+    rc, out, err = _run(["certify", ref, "--samples", "60", "--horizon", "30", "--out", "c.npz", "--format", "json"],
+                        tmp_path, env)
+    assert rc == 0, err
+    assert json.loads(out)["undecided"] == 0
+    # a fresh process cannot know the system from the file alone (a file never chooses what code runs) ...
+    rc, out, err = _run(["validate", "v.npz", "--certificate", "c.npz"], tmp_path, env)
+    assert rc == 2 and "not registered" in err and f"--system {ref}" in err and err.count("\n") == 1
+    # ... and with --system it loads both files back and measures the grid value against the certificate
+    rc, out, err = _run(["validate", "v.npz", "--certificate", "c.npz", "--system", ref, "--format", "json"],
+                        tmp_path, env)
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["samples"] == 60 and res["certificate"]["undecided"] == 0
+    rc, out, err = _run(["plot", "v.npz", "--system", ref, "--out", "figs"], tmp_path, env)
+    assert rc == 0 and list((tmp_path / "figs").glob("*.png")), err
+    rc, out, err = _run(["bench", ref, "--certify", "10"], tmp_path, env)
+    assert rc == 2 and "no benchmark grids" in err  # a system without bench_grids, said in one line
+
+
+def test_artifacts_record_the_system_and_a_stale_cache_is_never_reused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ref = _write_system(tmp_path, "line_b", "line-b", gain="1.0")
+    system = get_system(ref)
+    cache = DiskCache(tmp_path / "cache")
+    from hjverify.solving import SolverSettings
+    from hjverify.solving.grid import Grid
+
+    grid, settings = Grid.for_system(system), SolverSettings(gamma=0.9)
+    first = cache.solution(system, grid, settings)
+    assert first.source and load_solution(first.source).system.describe() == system.describe()
+    meta = json.loads(str(np.load(first.source)["metadata"]))
+    assert meta["system"]["reference"] == ref and meta["system"]["fingerprint"].startswith("sha256:")
+    # the same code: the cached file is reused
+    assert cache.solution(system, grid, settings).sha256 == first.sha256
+    # the user edits the dynamics (no parameter changes): another fingerprint, so the cache is recomputed
+    _write_system(tmp_path, "line_c", "line-b", gain="2.0")  # the same name, other code
+    edited = get_system("line_c:Line")
+    assert edited.fingerprint() != system.fingerprint()
+    again = cache.solution(edited, grid, settings)
+    assert again.sha256 != first.sha256 and not np.array_equal(again.values, first.values)
+    # and the old file, read explicitly, is refused as stale
+    save_solution(first, tmp_path / "old.npz")
+    with pytest.raises(ArtifactError, match="other code of system 'line-b'"):
+        load_solution(tmp_path / "old.npz")
+
+
+def test_a_declared_version_is_the_fingerprint():
+    class Versioned(System):
+        name, action_labels, version = "versioned", ("a",), "3"
+
+        def __init__(self, params=None):
+            self.params, self.state_vars = params, ()
+
+        actions = property(lambda self: np.zeros((1, 1)))
+
+        def step(self, state, action, xp=np):
+            return state
+
+        def margin(self, state, xp=np):
+            return state[..., 0]
+
+    assert Versioned.fingerprint() == "version:3"
+
+
+def test_register_reads_the_name_from_the_class_and_refuses_what_is_not_a_system(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ref = _write_system(tmp_path, "line_d", "line-d")
+    from hjverify.entrypoints import load
+
+    register(load("line_d:Line"))
+    assert "line-d" in available() and get_system("line-d").name == "line-d"
+    with pytest.raises(InputError, match="System subclass"):
+        register(object)
+    with pytest.raises(InputError, match="cannot import module"):
+        get_system("no_such_module_xyz:Thing")
+    with pytest.raises(InputError, match="not a hjverify.systems.System subclass"):
+        get_system("json:JSONDecoder")
+    assert ref == "line_d:Line"
+
+
+def test_the_one_file_example_of_the_architecture_docs_runs_end_to_end(tmp_path):
+    (tmp_path / "mysystems.py").write_text(DOC_EXAMPLE)
+    env = {"HJVERIFY_GRIDS": str(tmp_path / "grids")}
+    rc, out, err = _run(["solve", "mysystems:Brake", "--gamma", "1", "--out", "brake.npz", "--format", "json"],
+                        tmp_path, env)
+    assert rc == 0, err
+    assert 0.3 < json.loads(out)["safe_fraction"] < 0.95
+    rc, out, err = _run(["certify", "mysystems:Brake", "--samples", "200", "--horizon", "100", "--out", "c.npz",
+                         "--format", "json"], tmp_path, env)
+    assert rc == 0, err
+    c = json.loads(out)
+    assert c["undecided"] == 0 and c["safe"] > 50 and c["unsafe"] > 20
+    # no invariant set for ever (the cells cannot see a car stop): the honest answer is fast, and nothing is safe
+    rc, out, err = _run(["certify", "mysystems:Brake", "--samples", "100", "--horizon", "inf", "--out", "ci.npz",
+                         "--format", "json"], tmp_path, env, timeout=120)
+    assert rc == 0, err
+    ci = json.loads(out)
+    assert ci["safe"] == 0 and ci["unsafe"] > 0 and ci["seconds"] < 60
+    rc, out, err = _run(["validate", "brake.npz", "--system", "mysystems:Brake", "--certificate", "c.npz",
+                         "--format", "json"], tmp_path, env)
+    assert rc == 0, err
+    v = json.loads(out)
+    assert v["positive"]["certified_unsafe"]["share"] < 0.05  # the exact (failure-terminal) grid is nearly sound
+
+
+def test_the_one_file_example_of_the_readme_runs_as_written(tmp_path):
+    code, commands = README_EXAMPLE.group(1), README_EXAMPLE.group(2)
+    (tmp_path / "brake.py").write_text(code)
+    env = {"HJVERIFY_GRIDS": str(tmp_path / "grids")}
+    lines = [ln.split() for ln in commands.strip().splitlines()]
+    assert len(lines) == 3 and all(ln[0] == "hjverify" for ln in lines)
+    for argv in lines:
+        rc, out, err = _run([*argv[1:], "--format", "json"], tmp_path, env)
+        assert rc == 0, (argv, err)
+    res = json.loads(out)  # the last command, validate: the grid value measured against the certificate
+    assert res["samples"] == 200 and res["certificate"]["undecided"] == 0
+
+
+def test_certificates_of_a_user_system_are_sound(tmp_path, monkeypatch):
+    """Every witness replays; every refutation withstands an exhaustive search of the action sequences."""
+    monkeypatch.chdir(tmp_path)
+    system = get_system(_write_system(tmp_path, "line_e", "line-e"))
+    states = sample_states(system, 150, seed=4)
+    cert = certify_states(system, states, 25)
+    safe, unsafe = cert.verdict == SAFE, cert.verdict == UNSAFE
+    assert np.all(survived(system, states[safe], cert.witness_actions[safe]) == 25)
+    for i in np.flatnonzero(unsafe)[:40]:  # 2^k sequences, k = the refutation step
+        front = states[i][None]
+        front = front[system.margin(front) >= 0]  # refuted at step 0: failed already
+        for _ in range(int(cert.refuted_by[i])):
+            front = np.concatenate([system.step(front, a) for a in range(2)])
+            front = front[system.margin(front) >= 0]
+        assert len(front) == 0
+    assert not np.any(cert.verdict == UNDECIDED)
+
+
+def test_a_time_limit_leaves_the_open_states_undecided_and_says_so():
+    di = get_system("double-integrator")
+    states = sample_states(di, 400, seed=9)
+    full = certify_states(di, states, 200)
+    cut = certify_states(di, states, 200, CertifySettings(time_limit=1e-6))  # after the strategy's set-up
+    assert cut.info["time_limit"] == {"seconds": 1e-6, "reached": True} and "time_limit" not in full.info
+    assert np.sum(cut.verdict == UNDECIDED) > np.sum(full.verdict == UNDECIDED)
+    # what was decided before the limit is still proven, and agrees with the full run
+    decided = cut.verdict != UNDECIDED
+    assert np.array_equal(cut.verdict[decided], full.verdict[decided])
+    safe = cut.verdict == SAFE
+    assert np.all(survived(di, states[safe], cut.witness_actions[safe]) == 200)
+
+
+def test_for_ever_without_an_invariant_set_is_an_honest_undecided(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mysystems_b.py").write_text(DOC_EXAMPLE.replace('name = "brake"', 'name = "brake-b"'))
+    brake = get_system("mysystems_b:Brake")
+    cert = certify_states(brake, sample_states(brake, 60, seed=1), FOREVER)
+    assert cert.info["invariant_set"] is None and not np.any(cert.verdict == SAFE)
+    assert cert.counts()["unsafe"] > 0 and cert.seconds < 30
+
+
+def test_the_audit_of_a_system_without_an_episode_or_invariant_set_uses_a_finite_horizon(tmp_path, monkeypatch):
+    from hjverify.evaluate.audit import AuditSettings, run_audit
+    from hjverify.evaluate.critics import grid_critic
+    from hjverify.solving import SolverSettings
+    from hjverify.solving.grid import Grid
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mysystems_c.py").write_text(DOC_EXAMPLE.replace('name = "brake"', 'name = "brake-c"'))
+    brake = get_system("mysystems_c:Brake")
+    cache = DiskCache(tmp_path / "cache")
+    grid = Grid.for_system(brake, (41, 21))
+    critic = grid_critic(cache.solution(brake, grid, SolverSettings(gamma=0.9)))
+    rep = run_audit(critic, AuditSettings(samples=120, rollouts=0, slice_points=0), grid=grid, cache=cache)
+    assert rep.certified["horizon"] == 100 and "no certified invariant set" in rep.info["horizon_note"]
+    assert rep.certified["undecided"] == 0  # for 100 steps everything is decided
+
+
+def test_the_example_package_installs_and_is_found_by_its_entry_point(tmp_path):
+    target = tmp_path / "site"
+    res = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+                          "--target", str(target), str(ROOT / "examples" / "dubins_car")],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    env = {"PYTHONPATH": str(target), "HJVERIFY_GRIDS": str(tmp_path / "grids")}
+    rc, out, err = _run(["solve", "dubins", "--grid", "21,21,16", "--gamma", "1", "--out", "d.npz", "--format",
+                         "json"], tmp_path, env)
+    assert rc == 0, err
+    assert json.loads(out)["system"] == "dubins"
+    rc, out, err = _run(["certify", "dubins", "--samples", "40", "--horizon", "30", "--out", "c.npz"], tmp_path, env)
+    assert rc == 0, err
+    # the files load back in a fresh process: the entry point registers the system (no --system needed)
+    rc, out, err = _run(["validate", "d.npz", "--certificate", "c.npz", "--format", "json"], tmp_path, env)
+    assert rc == 0, err
+    assert json.loads(out)["samples"] == 40
