@@ -594,6 +594,27 @@ def test_signals_stop_a_solve_and_keep_the_previous_output(tmp_path, sig, code):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "grids") == ["out.npz"]
 
 
+def test_sigterm_stops_a_long_certification_within_seconds(tmp_path):
+    env = {**os.environ, "HJVERIFY_GRIDS": str(tmp_path / "grids"), "JAX_PLATFORMS": "cpu"}
+    out = tmp_path / "cert.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "hjverify", "certify", "cartpole", "--samples", "3000",
+                             "--horizon", "inf", "--beam", "8192", "--adaptive-runs", "20000", "--out", str(out)],
+                            env=env, stderr=subprocess.PIPE, text=True)  # many minutes of work
+    try:
+        time.sleep(10.0)  # past the imports, inside the proof or the stages
+        assert proc.poll() is None, proc.stderr.read()
+        t0 = time.perf_counter()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=60)
+        waited = time.perf_counter() - t0
+    finally:
+        proc.kill()
+    err = proc.stderr.read().strip()
+    proc.stderr.close()
+    assert rc == 143 and "no partial output" in err.splitlines()[-1], err
+    assert waited < 10 and not out.exists()
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Second round: more hostile inputs (sizes that escape the checks, layouts, encodings, consistency)
 

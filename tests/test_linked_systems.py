@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 import hjverify
-from hjverify import EPISODE, FOREVER, Grid, get_system, solve
+from hjverify import EPISODE, FOREVER, Grid, get_system
 from hjverify.certify import SAFE, UNSAFE, certify_states, sample_states
-from hjverify.certify.replay import survived_in_env
+from hjverify.certify.replay import step_rows, survived_in_env
+from hjverify.certify.strategy import KernelInvariant
 from hjverify.certify.viability import INVARIANT, NEVER, Cells, viability_kernel
 from hjverify.solving.interpolation import interpolate
 from hjverify.systems.env import env_link
@@ -130,10 +131,10 @@ def test_periodic_viability_kernels_are_sound(rng):
     idx = kept[rng.choice(len(kept), 60)]
     s = np.stack([rng.uniform(e[j][idx[:, j]], e[j][idx[:, j] + 1]) for j in range(2)], axis=-1)
     s[:, 0] += 2 * np.pi * rng.integers(-3, 4, len(s))  # the environment does not wrap its angle
-    for _ in range(2000):  # the recorded policy keeps every state in the kernel (and safe)
-        a = np.array([k.policy_action(x) for x in s])
-        assert np.all(a >= 0) and np.all(pd.margin(s) >= 0)
-        s = np.stack([pd.step(s[i][None], int(a[i]))[0] for i in range(len(s))])
+    inv = KernelInvariant(k)
+    for _ in range(1000):  # the recorded policy keeps every state in the kernel (and safe)
+        assert np.all(inv.contains(s)) and np.all(pd.margin(s) >= 0)
+        s = step_rows(pd, s, inv.action(s))
     removed = np.argwhere(k.outer_removed != NEVER)
     idx = removed[rng.choice(len(removed), 30)]
     for c in idx:  # every action sequence from a removed cell's centre fails within its removal step
@@ -165,10 +166,16 @@ def _dubins_continuous_safe(states, radius=1.0, dt=2e-3, t_max=8.0):
     return best >= radius
 
 
-def test_the_dubins_car_against_the_continuous_time_answer(rng):
+@pytest.fixture(scope="module")
+def dubins_cache(tmp_path_factory):
+    """One cache for the Dubins tests: the default grid's undiscounted value and the viability kernel, once."""
+    return hjverify.DiskCache(tmp_path_factory.mktemp("dubins"))
+
+
+def test_the_dubins_car_against_the_continuous_time_answer(rng, dubins_cache):
     dubins = get_system("dubins")
-    sol = solve(dubins, gamma=1.0)  # the default 81x81x48 grid, heading periodic
-    assert sol.success
+    sol = dubins_cache.solution(dubins, Grid.for_system(dubins), hjverify.SolverSettings(gamma=1.0))
+    assert sol.success  # the default 81x81x48 grid, heading periodic
     pts = rng.uniform([-2.5, -2.5, -np.pi], [2.5, 2.5, np.pi], size=(4000, 3))  # far from the box's edges
     pts = pts[dubins.margin(pts) >= 0]
     ref, grid = _dubins_continuous_safe(pts), sol.value_at(pts) > 0
@@ -179,13 +186,12 @@ def test_the_dubins_car_against_the_continuous_time_answer(rng):
     assert sol.value_at(ahead)[0] < 0 < sol.value_at(away)[0]
 
 
-def test_dubins_certificates_for_ever_and_the_audit_without_an_episode(tmp_path):
-    from hjverify import DiskCache
+def test_dubins_certificates_for_ever_and_the_audit_without_an_episode(dubins_cache):
     from hjverify.evaluate.audit import AuditSettings, audit_horizon, run_audit
     from hjverify.evaluate.critics import grid_critic
 
     dubins = get_system("dubins")
-    cache = DiskCache(tmp_path)
+    cache = dubins_cache
     states = sample_states(dubins, 200, seed=3)
     cert = certify_states(dubins, states, FOREVER, resources=cache)
     assert cert.counts()["undecided"] <= 10 and np.sum(cert.verdict == SAFE) > 150

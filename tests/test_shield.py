@@ -45,8 +45,16 @@ def test_without_a_witness_the_shield_passes_actions_through_and_says_so():
     assert not info["shield"]["overridden"]
 
 
+def test_a_reset_outside_the_grid_passes_actions_through():
+    env = SafetyShield(gym.make("hjverify/Kart-v0"))
+    _, info = env.reset(seed=0, options={"state": [3.95, 0.0, 8.0]})  # beyond the grid's e_y box: failed already
+    assert not info["shield"]["guaranteed"] and "pass-through" in info["shield"]["mode"]
+    _, _, _, _, info = env.step(7)
+    assert info["shield"]["action"] == 7 and not info["shield"]["overridden"]
+
+
 def test_shield_refuses_other_environments():
-    with pytest.raises(InputError, match="SafetyShield"):
+    with pytest.raises(InputError, match="SafetyShield .* pass system"):
         SafetyShield(gym.make("MountainCar-v0"))
 
 

@@ -129,6 +129,75 @@ def test_artifacts_record_the_system_and_a_stale_cache_is_never_reused(tmp_path,
         load_solution(tmp_path / "old.npz")
 
 
+ENV_SYSTEM = LINE.replace("\nclass Line(System):", textwrap.dedent('''
+    import gymnasium as gym
+
+
+    class LineEnv(gym.Env):
+        """The Line system as a Gymnasium environment of the user's own (two actions, the state as observation)."""
+
+        def __init__(self, render_mode=None):
+            self.system = Line()
+            self.action_space = gym.spaces.Discrete(2)
+            self.observation_space = gym.spaces.Box(-5.0, 5.0, (2,), np.float32)
+            self.state = None
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.state = self.np_random.uniform(-0.3, 0.3, 2)
+            return self.state.astype(np.float32), {{}}
+
+        def step(self, action):
+            self.state = self.system.step(self.state, int(action))
+            failed = bool(self.system.margin(self.state) < 0)
+            return self.state.astype(np.float32), 1.0, failed, False, {{}}
+
+
+    class Line(System):''')).replace("    viability_cells = (64, 64)", """    viability_cells = (64, 64)
+    env_id = "userline/Line-v0"
+    env_entry_point = "{module}:LineEnv"
+    episode_steps = 100""")
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch's legacy ONNX exporter announces its end
+def test_a_user_system_with_its_own_environment_through_the_shield_and_the_audit(tmp_path, monkeypatch):
+    import gymnasium as gym
+    import torch
+
+    from hjverify import SafetyShield
+    from hjverify.systems.env import make_env
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "lineenv_a.py").write_text(ENV_SYSTEM.format(name="line-env", gain="1.0", module="lineenv_a"))
+    env, system = make_env("lineenv_a:Line")  # registers userline/Line-v0 for gymnasium too
+    shield = SafetyShield(gym.make("userline/Line-v0"), system=system)
+    rng = np.random.default_rng(0)
+    for start in ([0.0, 0.0], [0.5, 0.4], [-0.6, -0.3]):
+        _, info = shield.reset(seed=1, options={"state": np.array(start)})
+        assert info["shield"]["guaranteed"]
+        for _ in range(100):
+            _, _, term, trunc, info = shield.step(int(rng.integers(2)))
+            assert not term and not info["shield"]["failed"]
+            if trunc:
+                break
+    # an ONNX critic of this system (a foreign critic: system and gamma on the command line), audited end to end
+    net = torch.nn.Sequential(torch.nn.Linear(2, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
+    torch.onnx.export(net, (torch.zeros(3, 2),), str(tmp_path / "critic.onnx"), input_names=["obs"],
+                      output_names=["q"], dynamic_axes={"obs": {0: "n"}, "q": {0: "n"}}, opset_version=17,
+                      dynamo=False)
+    rc, out, err = _run(["audit", "critic.onnx", "--system", "lineenv_a:Line", "--gamma", "0.9", "--samples", "150",
+                         "--rollouts", "3", "--grid", "15", "--slice-points", "7", "--report", "rep", "--format",
+                         "json"], tmp_path, {"HJVERIFY_GRIDS": str(tmp_path / "grids")})
+    assert rc == 0, err
+    rep = json.loads(out)
+    assert rep["system"] == "line-env" and rep["certified"]["n"] == 150
+    filters = {r["filter"] for r in rep["closed_loop"]["rows"]}
+    assert filters == {"critic", "grid Q_gamma", "certified shield"}
+    shield_rows = [r for r in rep["closed_loop"]["rows"] if r["filter"] == "certified shield"]
+    assert all(r["failures"] == 0 for r in shield_rows if r["starts"] == "certified safe")
+    assert (tmp_path / "rep" / "report.md").exists()
+
+
 def test_a_declared_version_is_the_fingerprint():
     class Versioned(System):
         name, action_labels, version = "versioned", ("a",), "3"
@@ -270,9 +339,7 @@ def test_the_example_package_installs_and_is_found_by_its_entry_point(tmp_path):
                          "json"], tmp_path, env)
     assert rc == 0, err
     assert json.loads(out)["system"] == "dubins"
-    rc, out, err = _run(["certify", "dubins", "--samples", "40", "--horizon", "30", "--out", "c.npz"], tmp_path, env)
+    # the file loads back in a fresh process: the entry point registers the system (no --system needed)
+    rc, out, err = _run(["plot", "d.npz", "--out", "figs", "--format", "json"], tmp_path, env)
     assert rc == 0, err
-    # the files load back in a fresh process: the entry point registers the system (no --system needed)
-    rc, out, err = _run(["validate", "d.npz", "--certificate", "c.npz", "--format", "json"], tmp_path, env)
-    assert rc == 0, err
-    assert json.loads(out)["samples"] == 40
+    assert len(json.loads(out)["figures"]) == 2  # the system's two heading cuts

@@ -41,7 +41,7 @@ class Dubins(System):
     action_labels = ("turn right", "straight", "turn left")
     plot = PlotSpec(axes=(0, 1), cuts={2: (0.0, np.pi / 2)})
     verdict_slice = ((0, 1), {2: 0.0})
-    viability_cells = (160, 160, 64)
+    viability_cells = (128, 128, 64)
 
     def __init__(self, params: DubinsParams | None = None):
         self.params = params or DubinsParams()
