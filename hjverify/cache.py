@@ -39,18 +39,35 @@ def grids_folder() -> Path:
     return Path(os.environ.get("HJVERIFY_GRIDS", "grids"))
 
 
+MAX_NAME = 120  #: longest generated file name: longer ones keep a readable prefix and a hash of the whole
+
+
+def bounded_name(name: str, suffix: str = ".npz") -> str:
+    """``name + suffix``, or, past :data:`MAX_NAME` characters, its first characters, ``_`` and a 16-digit hash
+    of the whole name (distinct names stay distinct)."""
+    if len(name) + len(suffix) <= MAX_NAME:
+        return name + suffix
+    digest = hashlib.sha256(name.encode()).hexdigest()[:16]
+    return f"{name[: MAX_NAME - len(suffix) - 17]}_{digest}{suffix}"
+
+
+def number_tag(x: float) -> str:
+    """A float's exact shortest form, positional where that is short (0.9999999 is not 1), else scientific."""
+    pos = np.format_float_positional(float(x), trim="-")
+    return pos if len(pos) <= 16 else np.format_float_scientific(float(x), trim="-")
+
+
 def default_solution_path(system_name: str, gamma: float, shape, root: str | os.PathLike | None = None,
                           horizon: int | None = None) -> Path:
     """``grids/<system>_gamma<γ>[_h<H>]_<n0>x<n1>….npz`` under ``root`` (default: :func:`grids_folder`)."""
     root = Path(root) if root is not None else grids_folder()
-    g = np.format_float_positional(float(gamma), trim="-")  # exact shortest repr: 0.9999999 is not 1
     h = f"_h{int(horizon)}" if horizon else ""
-    return root / f"{system_name}_gamma{g}{h}_{'x'.join(str(n) for n in shape)}.npz"
+    return root / bounded_name(f"{system_name}_gamma{number_tag(gamma)}{h}_{'x'.join(str(n) for n in shape)}")
 
 
 def default_certificate_path(system_name: str, horizon, label: str) -> Path:
     """``certificates/<system>_h<H|inf>_<label>.npz``: where ``hjverify certify`` writes by default."""
-    return Path("certificates") / f"{system_name}_h{hz.short(horizon)}_{label}.npz"
+    return Path("certificates") / bounded_name(f"{system_name}_h{hz.short(horizon)}_{label}")
 
 
 def default_plot_dir(system_name: str) -> Path:
@@ -58,7 +75,7 @@ def default_plot_dir(system_name: str) -> Path:
 
 
 def default_checkpoint_path(system_name: str, label: str, seed: int) -> Path:
-    return Path("reports") / "train" / f"{system_name}_{label}_seed{seed}.safetensors"
+    return Path("reports") / "train" / bounded_name(f"{system_name}_{label}_seed{seed}", ".safetensors")
 
 
 def default_report_dir(system_name: str) -> Path:
@@ -130,7 +147,7 @@ class DiskCache:
 
     def viability_kernel(self, system, cells: Cells) -> ViabilityKernel:
         """The viability kernels of ``system`` on ``cells`` to their fixed points."""
-        path = self.root / f"{system.name}_cells_{'x'.join(map(str, cells.shape))}.npz"
+        path = self.root / bounded_name(f"{system.name}_cells_{'x'.join(map(str, cells.shape))}")
 
         def accept(k):
             return k.system.describe() == system.describe() and k.cells == cells and k.horizon is hz.FOREVER
@@ -143,7 +160,7 @@ class DiskCache:
         same proof (hash-checked) or proved now and recorded."""
         proof_key = {"set": name, "system": system.describe(), "params": params}
         digest = hashlib.sha256(resource_key(proof_key).encode()).hexdigest()[:16]
-        path = self.root / f"{system.name}_{name}_proof_{digest}.npz"
+        path = self.root / bounded_name(f"{system.name}_{name}_proof_{digest}")
         if path.exists():
             with contextlib.suppress(ArtifactError):
                 return load_proof(path, proof_key)
@@ -160,13 +177,13 @@ class DiskCache:
         resources."""
         h = hz.resolve(horizon, system)
         states = audit_states(system, n, seed)
-        path = self.root / f"{system.name}_audit_h{hz.short(h)}_n{n}_seed{seed}.npz"
+        path = self.root / bounded_name(f"{system.name}_audit_h{hz.short(h)}_n{n}_seed{seed}")
 
         def accept(cert):
             return cert.system.describe() == system.describe() and cert.horizon == h and np.array_equal(cert.states,
                                                                                                        states)
 
-        return load_or_compute(path, load_certificate, accept,
+        return load_or_compute(path, lambda p: load_certificate(p, self), accept,
                                lambda: certify_states(system, states, h, resources=self), save_certificate,
                                self.on_compute)
 

@@ -42,6 +42,7 @@ from .options import (
     field_values,
     finite_float,
     flag_for,
+    json_object,
     parse_grid,
     seed_int,
     table,
@@ -99,11 +100,6 @@ def cmd_plot(args) -> int:
     _register_system(args)
     check_output(Path(args.out or "reports") / "slice.png")
     sols = [load_solution(p) for p in args.solutions]
-    names = {s.system.name for s in sols}
-    if len(names) > 1:
-        raise UsageError(f"solutions are of different systems ({', '.join(sorted(names))}); plot them separately")
-    if len({s.grid for s in sols}) > 1:
-        raise UsageError("solutions are on different grids; plot them separately")
     paths = plot_solutions(sols, args.out or default_plot_dir(sols[0].system.name))
     return _emit(args, {"figures": [str(p) for p in paths]}, [("figure", str(p)) for p in paths])
 
@@ -166,7 +162,7 @@ def cmd_audit(args) -> int:
 
     torch.set_num_threads(1)  # small networks: one thread is much faster
     settings = AuditSettings(**field_values(args, AuditSettings))
-    critic = load_critic(args.model, args.system, args.gamma, trust_model=args.trust_model)
+    critic = load_critic(args.model, args.system, args.gamma, trust_model=args.trust_model, params=args.system_params)
     if args.threshold is not None:
         critic.threshold = float(args.threshold)
     report_dir = Path(args.report or default_report_dir(critic.system.name))
@@ -202,7 +198,7 @@ def cmd_certify(args) -> int:
 def cmd_validate(args) -> int:
     _register_system(args)
     sol = load_solution(args.solution)
-    cert = load_certificate(args.certificate) if args.certificate else None
+    cert = load_certificate(args.certificate, DiskCache(), recheck=args.recheck) if args.certificate else None
     res = validate(sol, args.samples, hz.parse(args.horizon), args.seed, certificate=cert, resources=DiskCache())
     return _emit(args, res, validation_rows(res, args.solution))
 
@@ -255,6 +251,7 @@ def _add_audit(command) -> None:
                                  ".pt2 only with --trust-model")
     s.add_argument("--system", help="system of a foreign critic (checkpoints know theirs)")
     s.add_argument("--gamma", type=finite_float, help="discount of a foreign critic")
+    s.add_argument("--system-params", type=json_object, help="the system's parameters as JSON, when not its defaults")
     s.add_argument("--solution", help="V_gamma solution .npz (default: cached under grids/ or solved)")
     s.add_argument("--solution-inf", "--solution-undiscounted", dest="solution_inf",
                    help="undiscounted (gamma = 1) solution .npz on the same grid")
@@ -310,7 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--horizon", help="steps, inf, or episode (default: the solution's, else the episode's)")
     s.add_argument("--seed", type=seed_int, default=0)
     s.add_argument("--certificate", help="use the states and verdicts of this certificate instead of certifying "
-                                         "new samples")
+                   "new samples; before use its witnesses (H = inf: prefixes into the certified invariant set) are "
+                   "replayed, and its 'unsafe' verdicts trusted unless --recheck")
+    s.add_argument("--recheck", action="store_true", help="re-prove the certificate's 'unsafe' verdicts too")
     _system_option(s)
     s = command("bench", cmd_bench, "sweep speed of the fast kernels against the straightforward gather")
     s.add_argument("systems", nargs="*", help="systems to benchmark (default: all)")

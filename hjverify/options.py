@@ -106,6 +106,19 @@ def add_field_options(parser, cls, names=None) -> None:
                             metavar=f.metadata.get("metavar"), help=f"{f.metadata['help']} (default: {shown})")
 
 
+def json_object(text: str) -> dict:
+    """An argparse type: a JSON object (``'{"tau": 0.01}'``)."""
+    import json
+
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc.msg}): {text[:60]!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object such as '{{\"tau\": 0.01}}', got {text[:60]!r}")
+    return value
+
+
 def field_values(args, cls, **fixed) -> dict:
     """The options of :func:`add_field_options` that were given, as keyword arguments for ``cls``."""
     out = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
@@ -130,4 +143,5 @@ def table(rows) -> str:
 
 
 __all__ = ["MAX_SEED", "Parser", "UsageError", "add_field_options", "field_values", "finite_float", "flag_for",
+           "json_object",
            "int_tuple", "parse_grid", "seed_int", "setting", "str_tuple", "table"]

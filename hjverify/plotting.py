@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .safeio import atomic_path, check_output
 from .solving.interpolation import interpolate
 
@@ -64,6 +65,11 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
     from matplotlib.lines import Line2D
     from matplotlib.patches import Rectangle
 
+    if len({s.system.name for s in solutions}) > 1:
+        raise InputError(f"solutions are of different systems ({', '.join(sorted({s.system.name for s in solutions}))})"
+                         "; plot them separately", param="solutions")
+    if len({s.grid for s in solutions}) > 1:
+        raise InputError("solutions are on different grids; plot them separately", param="solutions")
     base = solutions[0]
     spec = base.system.plot
     i, j = spec.axes

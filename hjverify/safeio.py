@@ -27,10 +27,40 @@ from pathlib import Path
 from .errors import ArtifactError, InputError
 
 MAX_FILE_BYTES = 1 << 30  #: largest file hjverify reads (1 GiB)
+MAX_NAME, MAX_PATH = 255, 4000  #: bytes in a file name and in a path (the usual file system limits)
+TEMP_EXTRA = 16  #: what an atomic write's temporary name adds to the file's name
 MAX_EXPANDED_BYTES = 4 << 30  #: largest total an archive may expand to
 MAX_RATIO = 200  #: largest compression ratio of a large archive member (a zip bomb is far above)
 LARGE_MEMBER = 256 << 20  #: members expanding beyond this must not exceed MAX_RATIO (smaller ones: only the total)
 MAX_MEMBERS = 10_000
+
+
+def host_memory() -> int:
+    """Bytes of memory available on this machine now (MemAvailable; else the physical memory)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def check_memory(need: float, what: str, fix: str, param: str | None = None, error=None) -> None:
+    """Refuse (``error``, default InputError) when ``need`` bytes exceed what this machine has available, with
+    both figures and ``fix``."""
+    avail = host_memory()
+    if need > avail:
+        raise (error or InputError)(f"{what} needs about {_size(need)} of memory but {_size(avail)} is available; "
+                                    f"{fix}", param=param)
+
+
+def _size(n: float) -> str:
+    for unit, k in (("TiB", 40), ("GiB", 30), ("MiB", 20)):
+        if n >= 1 << k:
+            return f"{n / 2**k:.1f} {unit}"
+    return f"{n / 1024:.0f} KiB"
 
 
 def regular_file(path, what: str, param: str | None = None, max_bytes: int = MAX_FILE_BYTES,
@@ -133,6 +163,14 @@ def check_output(path, param: str = "out") -> Path:
     """``path`` as a Path if hjverify may write a file there: it does not exist or is a regular file, and its
     folder exists and is writable or can be created. Creates nothing."""
     path = Path(path)
+    for part in path.parts:
+        n, limit = len(os.fsencode(part)), MAX_NAME - (TEMP_EXTRA if part == path.name else 0)
+        if n > limit:
+            short = part if len(part) <= 40 else part[:37] + "..."
+            raise InputError(f"output path part {short!r} is too long ({n} bytes; a file name may have at most "
+                             f"{limit} here): choose a shorter name", param=param)
+    if len(os.fsencode(str(path))) > MAX_PATH:
+        raise InputError(f"output path is longer than {MAX_PATH} bytes; choose a shorter one", param=param)
     if path.exists() or path.is_symlink():
         try:
             st = os.stat(path)

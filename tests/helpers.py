@@ -62,3 +62,28 @@ def apply64(op, v: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["GatherOperator", "SYSTEMS", "SYSTEM_KERNELS", "apply64", "kernels_for", "op64", "problems"]
+
+
+def onnx_model(nodes, inits=(), inputs=None, outputs=None, opset=("", 17), props=None, value_info=()):
+    """A hand-built ONNX critic graph: input ``obs`` float32 [n, 4] and output ``q`` float32 [n, 2] unless given;
+    ``inits`` are numpy arrays by name (or TensorProtos)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    inputs = inputs or [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["n", 4])]
+    outputs = outputs or [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["n", 2])]
+    tensors = [numpy_helper.from_array(np.asarray(v), k) if not hasattr(v, "dims") else v
+               for k, v in (inits.items() if isinstance(inits, dict) else enumerate(inits))]
+    graph = helper.make_graph(nodes, "critic", inputs, outputs, tensors, value_info=list(value_info))
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid(*opset)])
+    for k, v in (props or {}).items():
+        model.metadata_props.add(key=k, value=v)
+    return model
+
+
+def one_line_error(capsys, rc, *words):
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1, err
+    for w in words:
+        assert w in err, err
+    return err

@@ -24,6 +24,7 @@ from hjverify.cli import main
 from hjverify.errors import ArtifactError, CheckpointError, InputError
 from hjverify.evaluate.critics import CriticError, TrustedCodeWarning, load_critic
 from hjverify.io import load_states
+from tests.helpers import one_line_error
 
 pytestmark = pytest.mark.filterwarnings("ignore::FutureWarning", "ignore::DeprecationWarning")
 
@@ -36,15 +37,6 @@ class _Mkdir:
 
     def __reduce__(self):
         return (os.mkdir, (self.flag,))
-
-
-def one_line_error(capsys, rc, *words):
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert len(err.splitlines()) == 1, err
-    for w in words:
-        assert w in err, err
-    return err
 
 
 @pytest.fixture(scope="module")
@@ -417,6 +409,7 @@ def _onnx(nodes, inits=(), inputs=None, outputs=None, opset=("", 17), props=None
 
 
 def test_onnx_graphs_outside_the_safe_subset_are_refused(tmp_path):
+    """(Sizes, batch dependence, randomness, types and time: tests/test_onnx_gate.py.)"""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -428,33 +421,6 @@ def test_onnx_graphs_outside_the_safe_subset_are_refused(tmp_path):
     cases = {
         "custom": (_onnx([helper.make_node("Evil", ["obs"], ["q"], domain="com.evil")], [],
                          opset=("com.evil", 1)), "custom"),
-        "loop-free": (_onnx([helper.make_node("Shape", ["obs"], ["s"]),
-                             helper.make_node("ConstantOfShape", ["s"], ["q"])]), "ConstantOfShape"),
-        "bigrow": (_onnx([helper.make_node("Unsqueeze", ["obs", "ax"], ["u"]),
-                          helper.make_node("Mul", ["u", "big"], ["q"])],
-                         [numpy_helper.from_array(np.zeros((1, 1, 2_000_000), np.float32), "big"),
-                          numpy_helper.from_array(np.array([2], np.int64), "ax")],
-                         outputs=[helper.make_tensor_value_info("q", TensorProto.FLOAT, ["n", 4, 2_000_000])]),
-                   "elements per input row"),
-        "concat": (_onnx([helper.make_node("Concat", ["obs", "obs", "obs"], ["c"], axis=0),
-                          helper.make_node("Slice", ["c", "s0", "s1", "s2"], ["q"])],
-                         [numpy_helper.from_array(np.array([0], np.int64), "s0"),
-                          numpy_helper.from_array(np.array([2], np.int64), "s1"),
-                          numpy_helper.from_array(np.array([1], np.int64), "s2")]), "batch dimension"),
-        "slow": (_onnx([helper.make_node("MatMul", ["obs", "w1"], ["h"]),
-                        helper.make_node("Unsqueeze", ["h", "ax"], ["hu"]),
-                        helper.make_node("Unsqueeze", ["h", "ax1"], ["hv"]),
-                        helper.make_node("Mul", ["hu", "hv"], ["p"]),
-                        *[helper.make_node("MatMul", [f"p{i}" if i else "p", "p"], [f"p{i + 1}"]) for i in range(4)],
-                        helper.make_node("ReduceSum", ["p4", "ax12"], ["r"], keepdims=0),
-                        helper.make_node("Slice", ["r", "s0", "s1", "s2"], ["q"])],
-                       [numpy_helper.from_array(np.ones((4, 1024), np.float32), "w1"),
-                        numpy_helper.from_array(np.array([2], np.int64), "ax"),
-                        numpy_helper.from_array(np.array([1], np.int64), "ax1"),
-                        numpy_helper.from_array(np.array([2], np.int64), "ax12"),
-                        numpy_helper.from_array(np.array([0], np.int64), "s0"),
-                        numpy_helper.from_array(np.array([2], np.int64), "s1"),
-                        numpy_helper.from_array(np.array([1], np.int64), "s2")]), "operations per input row"),
         "twoinputs": (_onnx([helper.make_node("Add", ["obs", "b"], ["q"])], [],
                             inputs=[helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["n", 4]),
                                     helper.make_tensor_value_info("b", TensorProto.FLOAT, ["n", 4])]), "inputs"),
@@ -465,7 +431,7 @@ def test_onnx_graphs_outside_the_safe_subset_are_refused(tmp_path):
     ext.data_location = TensorProto.EXTERNAL
     ext.ClearField("raw_data")
     ext.external_data.add(key="location", value="/etc/passwd")
-    cases["external"] = (_onnx([helper.make_node("MatMul", ["obs", "w"], ["q"])], [ext]), "external")
+    cases["external"] = (_onnx([helper.make_node("MatMul", ["obs", "w"], ["q"])], [ext]), "beside the model")
     for name, (model, why) in cases.items():
         p = tmp_path / f"{name}.onnx"
         onnx.save(model, p)
@@ -709,7 +675,7 @@ def test_solutions_and_certificates_must_agree_with_their_system(sol, tmp_path, 
     from hjverify.io import load_certificate
     from hjverify.io.artifact import read_artifact
 
-    meta_c, arr_c = read_artifact(good, "hjverify.certificate", (1,), "certificate")
+    meta_c, arr_c = read_artifact(good, "hjverify.certificate", (2,), "certificate")
     # an undecided state (method -1, no witness, not refuted) is a valid certificate entry
     und = dict(arr_c)
     und["verdict"], und["method"], und["refuted_by"] = (und["verdict"].copy(), und["method"].copy(),

@@ -64,3 +64,105 @@ def test_cartpole_shield_thousand_episodes():
     env = SafetyShield(gym.make("CartPole-v1"))
     failures, guaranteed, _ = _run(env, 1000, np.random.default_rng(7))
     assert guaranteed == 1000 and failures == 0
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The guarantee is exactly true at every step
+
+
+def test_non_finite_starts_are_refused():
+    env = SafetyShield(gym.make("CartPole-v1"))
+    with pytest.raises(InputError, match="not finite"):
+        env.reset(seed=0, options={"state": [0.0, np.nan, 0.0, 0.0]})
+
+    class NanReset(gym.Wrapper):
+        def reset(self, **kw):
+            obs, info = self.env.reset(**kw)
+            self.env.unwrapped.state = np.array([np.nan, 0.0, 0.0, 0.0])
+            return obs, info
+
+    env = SafetyShield(NanReset(gym.make("CartPole-v1")), system="cartpole")
+    with pytest.raises(InputError, match="non-finite"):
+        env.reset(seed=0)
+
+
+@pytest.mark.filterwarnings("ignore:.*not within the observation space")
+def test_failed_and_out_of_domain_starts_pass_through():
+    env = SafetyShield(gym.make("CartPole-v1"))
+    for start in ([0.0, 0.0, 0.5, 0.0], [3.0, 0.0, 0.0, 0.0], [0.0, 50.0, 0.0, 0.0]):  # failed; outside
+        _, info = env.reset(seed=0, options={"state": start})
+        assert not info["shield"]["guaranteed"] and "pass-through" in info["shield"]["mode"], start
+        _, _, _, _, info = env.step(1)
+        assert info["shield"]["action"] == 1 and not info["shield"]["guaranteed"]
+
+
+def test_without_a_time_limit_the_invariant_set_keeps_the_guarantee():
+    """2,000 steps of CartPole with no time limit: the guarantee holds past 500 steps, with no failure."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    env = SafetyShield(CartPoleEnv(), system="cartpole")
+    assert env.horizon is None
+    rng = np.random.default_rng(3)
+    _, info = env.reset(seed=1)
+    assert info["shield"]["guaranteed"] and info["shield"]["remaining"] is None
+    for t in range(2000):
+        _, _, term, _, info = env.step(int(rng.integers(2)))
+        assert info["shield"]["guaranteed"] and not term and not info["shield"]["failed"], t
+    assert 0 < env.overrides < 2000
+
+
+def test_past_the_episode_the_guarantee_is_what_the_invariant_set_gives():
+    env = SafetyShield(gym.make("CartPole-v1", max_episode_steps=40))
+    rng = np.random.default_rng(5)
+    _, info = env.reset(seed=2)
+    assert info["shield"]["guaranteed"]
+    for _ in range(120):  # stepping on after the time limit truncated the episode
+        _, _, term, _, info = env.step(int(rng.integers(2)))
+        sh = info["shield"]
+        if sh["remaining"] < 0 and sh["guaranteed"]:  # at 0 the episode has just ended, held
+            assert env.invariant.contains_one(env.link.state(env.env))  # past it only the invariant set vouches
+        assert not (sh["guaranteed"] and term)
+        if term:
+            break
+
+
+class Sticky(gym.ActionWrapper):
+    """With probability 1/2 the previous action is repeated."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.prev, self.rng = 0, np.random.default_rng(0)
+
+    def action(self, a):
+        self.prev = self.prev if self.rng.random() < 0.5 else a
+        return self.prev
+
+
+class Flipped(gym.ActionWrapper):
+    def action(self, a):
+        return 1 - a
+
+
+class Heavier(gym.Wrapper):
+    def reset(self, **kw):
+        self.env.unwrapped.gravity = 12.0
+        return self.env.reset(**kw)
+
+
+@pytest.mark.parametrize("wrapper", [Sticky, Flipped, Heavier], ids=["sticky", "flipped", "heavier"])
+def test_wrappers_that_change_the_dynamics_drop_the_guarantee_loudly(wrapper):
+    from hjverify.evaluate.shield import ShieldMismatchWarning
+
+    env = SafetyShield(wrapper(gym.make("CartPole-v1")), system="cartpole")
+    _, info = env.reset(seed=0)
+    assert info["shield"]["guaranteed"]
+    rng = np.random.default_rng(0)
+    with pytest.warns(ShieldMismatchWarning, match="guarantee is dropped"):
+        for _ in range(60):
+            _, _, term, trunc, info = env.step(int(rng.integers(2)))
+            if info["shield"]["mismatch"] or term or trunc:
+                break
+    sh = info["shield"]
+    assert sh["mismatch"] and not sh["guaranteed"] and "dynamics differ" in sh["mode"]
+    _, _, _, _, info = env.step(0)
+    assert not info["shield"]["guaranteed"] and info["shield"]["action"] == 0  # passed through from then on

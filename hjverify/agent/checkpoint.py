@@ -129,6 +129,34 @@ def expected_shapes(obs_dim: int, n_actions: int, hidden) -> dict:
     return shapes
 
 
+def _architecture(path, arch, system):
+    """The declared network: ``(hidden, tensor shapes, obs_scale, margin_scale)``, each field checked."""
+    if not isinstance(arch, dict):
+        raise _bad(path, "architecture", "is missing")
+    for key, want in (("type", "mlp-relu"), ("safety_critic", "twin, min of the two")):
+        if arch.get(key, want) != want:
+            raise _bad(path, f"architecture.{key}", f"is {str(arch.get(key))[:60]!r}; hjverify checkpoints hold a "
+                                                    f"{want!r} network (export other critics to ONNX)")
+    hidden = arch.get("hidden")
+    if (not isinstance(hidden, list) or not 1 <= len(hidden) <= MAX_LAYERS
+            or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= MAX_WIDTH for h in hidden)):
+        raise _bad(path, "architecture.hidden", f"must be 1 to {MAX_LAYERS} widths in [1, {MAX_WIDTH}], got "
+                                                f"{str(hidden)[:80]}")
+    d, A = system.state_dim, system.n_actions
+    shapes = expected_shapes(d, A, hidden)
+    n_params = sum(int(np.prod(s)) for s in shapes.values())
+    if n_params > MAX_PARAMETERS:
+        raise _bad(path, "architecture.hidden", f"declares {n_params:,} parameters, more than {MAX_PARAMETERS:,}")
+    scale = arch.get("obs_scale")
+    if (not isinstance(scale, list) or len(scale) != d
+            or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in scale)):
+        raise _bad(path, "architecture.obs_scale", f"must be {d} finite positive numbers")
+    ms = arch.get("margin_scale")
+    if not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms <= 0:
+        raise _bad(path, "architecture.margin_scale", "must be a finite positive number")
+    return hidden, shapes, scale, ms
+
+
 def validate_metadata(meta, path) -> dict:
     """Check every field a checkpoint's metadata must have; return what loading needs (raises CheckpointError)."""
     if not isinstance(meta, dict):
@@ -157,26 +185,7 @@ def validate_metadata(meta, path) -> dict:
     thr = meta.get("threshold")
     if not isinstance(thr, (int, float)) or isinstance(thr, bool) or not math.isfinite(thr):
         raise _bad(path, "threshold", f"must be a finite number, got {thr!r}")
-    arch = meta.get("architecture")
-    if not isinstance(arch, dict):
-        raise _bad(path, "architecture", "is missing")
-    hidden = arch.get("hidden")
-    if (not isinstance(hidden, list) or not 1 <= len(hidden) <= MAX_LAYERS
-            or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= MAX_WIDTH for h in hidden)):
-        raise _bad(path, "architecture.hidden", f"must be 1 to {MAX_LAYERS} widths in [1, {MAX_WIDTH}], got "
-                                                f"{str(hidden)[:80]}")
-    d, A = system.state_dim, system.n_actions
-    shapes = expected_shapes(d, A, hidden)
-    n_params = sum(int(np.prod(s)) for s in shapes.values())
-    if n_params > MAX_PARAMETERS:
-        raise _bad(path, "architecture.hidden", f"declares {n_params:,} parameters, more than {MAX_PARAMETERS:,}")
-    scale = arch.get("obs_scale")
-    if (not isinstance(scale, list) or len(scale) != d
-            or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in scale)):
-        raise _bad(path, "architecture.obs_scale", f"must be {d} finite positive numbers")
-    ms = arch.get("margin_scale")
-    if not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms <= 0:
-        raise _bad(path, "architecture.margin_scale", "must be a finite positive number")
+    hidden, shapes, scale, ms = _architecture(path, meta.get("architecture"), system)
     cfg_d = meta.get("config")
     if not isinstance(cfg_d, dict):
         raise _bad(path, "config", "is missing")
@@ -337,6 +346,17 @@ def read_checkpoint(path):
     return {**valid, "metadata": meta}, load()
 
 
+def _check_scales(path, tensors: dict, valid: dict) -> None:
+    """The metadata's observation and margin scales are the ones the tensors hold (what the network uses)."""
+    scale = np.asarray(valid["obs_scale"], np.float32)
+    for name, t in tensors.items():
+        if name.endswith("obs_scale") and not np.array_equal(t.detach().cpu().numpy().astype(np.float32), scale):
+            raise _bad(path, "architecture.obs_scale", f"disagrees with tensor {name!r}")
+    out = tensors.get("safety.out_scale")
+    if out is not None and np.float32(out.reshape(()).item()) != np.float32(valid["margin_scale"]):
+        raise _bad(path, "architecture.margin_scale", "disagrees with tensor 'safety.out_scale'")
+
+
 def load_checkpoint(path, system_name: str | None = None):
     """``(agent, metadata)`` rebuilt from a checkpoint; ``system_name`` (if given) must match its system."""
     import torch
@@ -351,6 +371,7 @@ def load_checkpoint(path, system_name: str | None = None):
     for name, t in tensors.items():
         if not torch.all(torch.isfinite(t)):
             raise CheckpointError(f"{path}: tensor {name!r} holds NaN or infinite values", param="model")
+    _check_scales(path, tensors, valid)
     agent = Agent(system.state_dim, system.n_actions, cfg, valid["obs_scale"], valid["margin_scale"])
 
     def part(prefix):

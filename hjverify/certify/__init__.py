@@ -16,10 +16,11 @@ from .core import (
            check_states,
            sample_states,
 )
+from .recheck import check_certificate
 from .resources import DEFAULT_RESOURCES, MemoryResources, Resources
 from .strategy import BackupPolicy, GenericStrategy, InvariantSet, Strategy, strategy_for
 from .validate import validate
 
 __all__ = ["DEFAULT_RESOURCES", "SAFE", "UNDECIDED", "UNSAFE", "BackupPolicy", "Certificate", "CertifySettings",
            "GenericStrategy", "InvariantSet", "MemoryResources", "Resources", "Strategy", "certify_states",
-           "check_states", "sample_states", "strategy_for", "validate"]
+           "check_certificate", "check_states", "sample_states", "strategy_for", "validate"]

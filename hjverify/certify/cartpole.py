@@ -511,7 +511,7 @@ class CartPoleStrategy(Strategy):
             level = E.level if E is not None else -1.0
             P = self.lqr_cost()
             path = np.zeros(horizon, np.int8)
-            found, paths, forever = [], [], []
+            found, paths, forever, paths_in = [], [], [], []
             for i in ledger.open():
                 if ledger.expired():
                     break
@@ -519,6 +519,7 @@ class CartPoleStrategy(Strategy):
                 if entered >= 0:
                     if ledger.horizon is FOREVER:
                         forever.append(i)
+                        paths_in.append(np.concatenate([path[:entered], np.full(horizon - entered, -1)]))
                     else:
                         found.append(i)
                         paths.append(self._complete(ledger.states[i], path[:entered], horizon, E))
@@ -526,7 +527,8 @@ class CartPoleStrategy(Strategy):
                     found.append(i)
                     paths.append(path.astype(np.int16).copy())
             if forever:
-                ledger.safe_forever(np.array(forever), f"beam search (width {width}) to the invariant set")
+                ledger.safe_forever(np.array(forever), np.stack(paths_in), E,
+                                    f"beam search (width {width}) to the invariant set")
             if found:
                 ledger.witnessed(np.array(found), np.stack(paths), f"beam search (width {width})")
 

@@ -2,7 +2,8 @@
 
 * **safe** (``1``): a witness. For finite H, an action sequence that survives H steps when replayed with the
   environment's float64 arithmetic (every witness is replayed before it counts). For H = inf, a replayed prefix
-  that reaches a certified invariant set (its certificate is in the metadata).
+  that reaches a certified invariant set (its certificate is in the metadata; the prefix is kept, so a
+  certificate read from a file can be checked: :func:`hjverify.certify.recheck.check_certificate`).
 * **unsafe** (``−1``): a proof that every action sequence fails within ``refuted_by ≤ H`` steps: a sound interval
   enumeration (:mod:`hjverify.intervals`), the outer cell kernel, or the start state has already failed.
 * **undecided** (``0``): neither was found. Never a guess.
@@ -23,8 +24,8 @@ from .. import horizon as hz
 from ..errors import InputError
 from ..horizon import EPISODE, FOREVER
 from ..options import setting
-from ..safeio import check_interrupt
-from .replay import failed, survived, survived_in_env
+from ..safeio import check_interrupt, check_memory
+from .replay import failed, prefix_length, prefix_reaches, survived, survived_in_env
 from .resources import Resources
 from .strategy import Strategy, strategy_for
 
@@ -81,7 +82,8 @@ class Certificate:
     horizon: object  #: steps the verdicts are about: an int, or FOREVER
     states: np.ndarray  #: [N, d] float64
     verdict: np.ndarray  #: [N] int8: 1 safe, −1 unsafe, 0 undecided
-    witness_actions: np.ndarray | None  #: [N, H] int16, −1 where there is no witness (None for FOREVER)
+    #: [N, H] int16, −1 where there is no witness; for FOREVER [N, L]: the prefix into the invariant set, −1 after it
+    witness_actions: np.ndarray | None
     refuted_by: np.ndarray  #: [N] int32: step by which every action sequence has failed, −1 if not refuted
     method: np.ndarray  #: [N] int8: index into ``methods`` of what decided the state (−1: nothing)
     methods: tuple[str, ...]  #: names of the methods, in the order of ``method``
@@ -90,6 +92,8 @@ class Certificate:
     info: dict = field(default_factory=dict)  #: method settings and certificates (invariant set, kernels)
     source: str | None = None
     sha256: str | None = None
+    #: for a certificate read from a file, what was checked before use (:mod:`hjverify.certify.recheck`)
+    checked: dict | None = None
 
     @property
     def n(self) -> int:
@@ -127,6 +131,7 @@ class Ledger:
         self.refuted_by = np.full(n, -1, np.int32)
         self.method = np.full(n, -1, np.int8)
         self.witness = None if horizon is FOREVER else np.full((n, horizon), -1, np.int16)
+        self.prefixes: dict = {}  #: H = FOREVER: state index -> its replayed prefix into the invariant set
         self.methods: list[str] = []
         self.info: dict = {}
         self.rejected = 0  #: witnesses a finder proposed that did not survive replay (should stay 0)
@@ -167,11 +172,31 @@ class Ledger:
         self.method[good] = self._method(name)
         return len(good)
 
-    def safe_forever(self, idx, name: str) -> None:
-        """Record states proven safe forever (H = inf) by a certified invariant set and a replayed prefix."""
+    def safe_forever(self, idx, prefixes, invariant, name: str) -> int:
+        """Record states proven safe forever (H = inf): ``prefixes`` ``[len(idx), L]`` (−1 after each prefix) are
+        replayed, and a state counts only if its prefix survives and ends inside the certified ``invariant`` set.
+        Returns how many did."""
         idx = np.asarray(idx, dtype=np.int64)
-        self.verdict[idx] = SAFE
-        self.method[idx] = self._method(name)
+        if not len(idx):
+            return 0
+        prefixes = np.asarray(prefixes, np.int16).reshape(len(idx), -1)
+        ok = prefix_reaches(self.system, self.states[idx], prefixes, invariant)
+        self.rejected += int(np.sum(~ok))
+        for i, p in zip(idx[ok], prefixes[ok]):
+            self.prefixes[int(i)] = p[: prefix_length(p)].copy()
+        self.verdict[idx[ok]] = SAFE
+        self.method[idx[ok]] = self._method(name)
+        return int(np.sum(ok))
+
+    def witness_array(self) -> np.ndarray | None:
+        """The witnesses as one array: ``[N, H]``, or for FOREVER ``[N, L]`` prefixes (−1 padded)."""
+        if self.witness is not None:
+            return self.witness
+        width = max((len(p) for p in self.prefixes.values()), default=0)
+        out = np.full((len(self.states), width), -1, np.int16)
+        for i, p in self.prefixes.items():
+            out[i, : len(p)] = p
+        return out
 
     def refuted(self, idx, steps, name: str) -> None:
         """Record states proven unsafe: every action sequence fails within ``steps`` (≤ H) steps."""
@@ -194,6 +219,8 @@ def check_states(system, states) -> np.ndarray:
         s = s[None]
     if s.ndim != 2 or s.shape[1] != d:
         raise InputError(f"states must have shape [N, {d}] for {system.name}, got {list(s.shape)}", param="states")
+    if not len(s):
+        raise InputError("there are no states (an array of shape [0, d]); give at least one", param="states")
     if not np.issubdtype(s.dtype, np.number) or np.issubdtype(s.dtype, np.complexfloating):
         raise InputError(f"states must be real numbers, got dtype {s.dtype}", param="states")
     s = s.astype(np.float64)
@@ -211,10 +238,19 @@ def check_states(system, states) -> np.ndarray:
     return s
 
 
+def certify_bytes(system, n: int, horizon) -> float:
+    """Memory the certification of ``n`` states holds at once (a bound used to refuse early): the witnesses and a
+    rollout's actions (2 bytes per state and step each; H = inf: the prefix budget), and float64 working copies
+    of the states."""
+    h = 2000 if horizon is FOREVER else int(horizon)
+    return float(n) * (4.0 * h + 64.0 * system.state_dim + 64.0)
+
+
 def sample_states(system, n: int, seed: int = 0) -> np.ndarray:
     """``n`` states uniform in the system's sample box (:meth:`System.sample_box`)."""
     if isinstance(n, bool) or int(n) != n or int(n) < 1:
         raise InputError(f"samples must be a positive integer, got {n!r}", param="samples")
+    check_memory(16.0 * n * system.state_dim, f"sampling {int(n):,} states", "ask for fewer", param="samples")
     low, high = system.sample_box()
     return np.random.default_rng(seed).uniform(low, high, size=(int(n), system.state_dim))
 
@@ -231,8 +267,11 @@ def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | 
     """
     t0 = time.perf_counter()
     settings = settings or CertifySettings()
-    states = check_states(system, states)
     horizon = hz.resolve(horizon, system)
+    n = int(np.shape(states)[0]) if np.ndim(states) >= 1 else 1
+    check_memory(certify_bytes(system, n, horizon), f"certifying {n:,} states for H = {hz.short(horizon)}",
+                 "certify fewer states at a time (split the states file)", param="states")
+    states = check_states(system, states)
     ledger = Ledger(system, states, horizon, settings)
     dead = np.flatnonzero(failed(system, states))
     ledger.refuted(dead, 0, "failed at the start")
@@ -248,5 +287,5 @@ def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | 
     info = {**ledger.info, "strategy": strategy.describe(), "rejected_witnesses": ledger.rejected}
     if settings.time_limit is not None:
         info["time_limit"] = {"seconds": settings.time_limit, "reached": time.perf_counter() > ledger.deadline}
-    return Certificate(system, horizon, states, ledger.verdict, ledger.witness, ledger.refuted_by, ledger.method,
+    return Certificate(system, horizon, states, ledger.verdict, ledger.witness_array(), ledger.refuted_by, ledger.method,
                        tuple(ledger.methods), settings, time.perf_counter() - t0, info)

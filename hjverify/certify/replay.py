@@ -50,6 +50,35 @@ def survived(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     return out
 
 
+def prefix_length(actions: np.ndarray) -> int:
+    """Length of a prefix stored ``−1``-padded: up to its first negative entry."""
+    neg = np.flatnonzero(np.asarray(actions) < 0)
+    return int(neg[0]) if len(neg) else len(actions)
+
+
+def prefix_reaches(system, states: np.ndarray, prefixes: np.ndarray, invariant) -> np.ndarray:
+    """Per row, whether the prefix (``−1``-padded actions) survives from the state, with no −1 before its end and
+    no action outside the action set, and ends in ``invariant`` (an :class:`~hjverify.certify.strategy.
+    InvariantSet`): the H = inf witness."""
+    states = np.asarray(states, np.float64)
+    prefixes = np.asarray(prefixes).reshape(len(states), -1)
+    if invariant is None:
+        return np.zeros(len(states), bool)
+    lengths = np.array([prefix_length(p) for p in prefixes], np.int64)
+    cols = np.arange(prefixes.shape[1])
+    padded = np.all(np.where(cols[None] >= lengths[:, None], prefixes == -1, True), axis=1)
+    ok = padded & np.all(np.where(cols[None] < lengths[:, None], prefixes < system.n_actions, True), axis=1)
+    ok[ok] = survived(system, states[ok], prefixes[ok]) == lengths[ok]
+    ends = states.copy()
+    for t in range(prefixes.shape[1]):
+        live = np.flatnonzero(ok & (lengths > t))
+        if not len(live):
+            break
+        ends[live] = step_rows(system, ends[live], prefixes[live, t].astype(np.int64))
+    ok[ok] = np.asarray(invariant.contains(ends[ok]), bool)
+    return ok
+
+
 def survived_in_env(system, state, actions, env=None) -> int:
     """Steps the sequence survives when replayed in the system's Gymnasium environment (through its wrappers and
     :class:`~hjverify.systems.env.EnvLink`; a time limit long enough for the sequence), started in the exact

@@ -129,7 +129,7 @@ class Strategy(ABC):
             idx = ledger.open()
             inside = idx[invariant.contains(ledger.states[idx])]
             if ledger.horizon is FOREVER:
-                ledger.safe_forever(inside, name)
+                ledger.safe_forever(inside, np.zeros((len(inside), 0), np.int16), invariant, name)
                 return
             actions, _, _ = rollout(self.system, ledger.states[inside], invariant.action, ledger.horizon)
             ledger.witnessed(inside, actions, name)
@@ -144,7 +144,9 @@ class Strategy(ABC):
             horizon = steps(ledger.horizon, self.prefix_steps)
             actions, surv, entered = rollout(self.system, ledger.states[idx], policy, horizon, invariant)
             if ledger.horizon is FOREVER:
-                ledger.safe_forever(idx[entered >= 0], name + " to the invariant set")
+                into = entered >= 0
+                ledger.safe_forever(idx[into], prefixes(actions[into], entered[into]), invariant,
+                                    name + " to the invariant set")
             else:
                 ok = surv == horizon
                 ledger.witnessed(idx[ok], actions[ok], name)
@@ -164,7 +166,8 @@ class Strategy(ABC):
                                                deadline=ledger.deadline)
                 if ledger.horizon is FOREVER:
                     into = (reached >= 0) & (reached < horizon)
-                    ledger.safe_forever(chunk[into], f"beam search (width {width}) to the invariant set")
+                    ledger.safe_forever(chunk[into], prefixes(actions[into], reached[into]), invariant,
+                                        f"beam search (width {width}) to the invariant set")
                 else:
                     found = reached >= 0
                     ledger.witnessed(chunk[found], actions[found], f"beam search (width {width})")
@@ -182,6 +185,12 @@ class Strategy(ABC):
             ledger.refuted(idx[k >= 0], k[k >= 0], f"interval enumeration (budget {budget})")
 
         return enumeration
+
+
+def prefixes(actions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The first ``lengths[i]`` actions of each row, −1 after: H = inf witnesses (prefixes into the set)."""
+    cols = np.arange(actions.shape[1])
+    return np.where(cols[None] < np.asarray(lengths)[:, None], actions, -1).astype(np.int16)
 
 
 class Policy:

@@ -11,8 +11,9 @@ import numpy as np
 from .. import horizon as hz
 from ..errors import InputError
 from ..horizon import EPISODE
+from ..safeio import check_memory
 from ..stats import share
-from .core import SAFE, UNDECIDED, UNSAFE, CertifySettings, certify_states
+from .core import SAFE, UNDECIDED, UNSAFE, CertifySettings, certify_bytes, certify_states
 
 
 def validate(solution, samples: int = 1000, horizon=EPISODE, seed: int = 0,
@@ -32,6 +33,10 @@ def validate(solution, samples: int = 1000, horizon=EPISODE, seed: int = 0,
             raise InputError(f"{int(np.sum(~inside))} certified states lie outside the solution's grid box",
                              param="certificate")
     else:
+        if isinstance(samples, bool) or int(samples) != samples or int(samples) < 1:
+            raise InputError(f"samples must be a positive integer, got {samples!r}", param="samples")
+        check_memory(certify_bytes(system, int(samples), hz.resolve(horizon, system)),
+                     f"validating on {int(samples):,} states", "ask for fewer", param="samples")
         low, high = system.sample_box()
         lo = np.maximum(np.asarray(grid.low), low)
         hi = np.minimum(np.asarray(grid.high), high)
@@ -42,7 +47,7 @@ def validate(solution, samples: int = 1000, horizon=EPISODE, seed: int = 0,
     v = solution.value_at(states)
     out = {"solution": solution.provenance(), "samples": len(states), "seed": None if certificate else seed,
            "horizon": hz.to_json(cert.horizon), "seconds": cert.seconds, "certificate": cert.counts(),
-           "certificate_sha256": cert.sha256}
+           "certificate_sha256": cert.sha256, "certificate_checked": cert.checked}
     for name, mask in (("positive", v > 0), ("nonpositive", ~(v > 0))):
         n = int(mask.sum())
         out[name] = {"n": n, **{key: share(int(np.sum(mask & (cert.verdict == val))), n)
@@ -62,5 +67,7 @@ def validation_rows(res: dict, solution_path: str) -> list[tuple[str, object]]:
             c = part[key]
             rows.append((f"  {key.replace('_', ' ')}", f"{100 * c['share']:.1f} % [{100 * c['ci95'][0]:.1f}, "
                                                        f"{100 * c['ci95'][1]:.1f}]"))
+    for kind, c in (res.get("certificate_checked") or {}).items():
+        rows.append((f"checked: {kind.replace('_', ' ')}", f"{c['n']} ({c['checked']})"))
     rows.append(("seconds", res["seconds"]))
     return rows

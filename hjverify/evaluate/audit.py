@@ -34,6 +34,7 @@ from ..io.solution import load_solution
 from ..options import setting
 from ..solving import SolverSettings
 from ..solving.grid import Grid
+from .critics import other_physics
 from .metrics import bellman_check, boundary_mask, certified_rates, set_metrics
 from .rollouts import closed_loop
 
@@ -246,6 +247,9 @@ def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | Non
     ``settings.samples`` states (cached), then :func:`audit`."""
     settings = settings or AuditSettings()
     cache = cache if cache is not None else DiskCache()
+    physics = None if critic.params_given else other_physics(critic)
+    if physics:
+        raise InputError(physics, param="params")
     system = critic.system
     horizon, why = audit_horizon(system, settings.horizon, cache)
     discounted, undiscounted = load_truths(system, critic.gamma, grid, discounted_path, undiscounted_path,

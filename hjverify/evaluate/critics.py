@@ -17,6 +17,7 @@ to safety Q-values ``[N, n_actions]``; a state is judged safe iff ``max_a Q(s, a
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 import zipfile
@@ -31,7 +32,8 @@ from ..io.artifact import file_hash
 from ..safeio import check_interrupt, regular_file
 from ..solving.interpolation import interpolate
 from ..systems import get_system
-from .onnx_gate import MAX_BATCH_FLOPS, MAX_EVAL_ELEMENTS, MAX_ONNX_BYTES, check_graph
+from .onnx_gate import MAX_ONNX_BYTES, check_graph, embed_external_data
+from .onnx_runtime import OnnxFunction
 
 MAX_MODEL_BYTES = 256 << 20
 
@@ -55,6 +57,7 @@ class Critic:
     torch_input: bool = True  #: fn takes a torch tensor (else a numpy array)
     batch: int = 65536  #: states per evaluation call
     system_obj: object | None = field(default=None, repr=False)  #: the system (built from the metadata if None)
+    params_given: bool = False  #: the system's parameters were passed explicitly (``load_critic(params=...)``)
 
     @property
     def system(self):
@@ -67,9 +70,12 @@ class Critic:
 
     def provenance(self) -> dict:
         """What a report cites about the critic."""
-        return {"kind": self.kind, "path": self.path, "sha256": self.sha256, "system": self.system_name,
-                "gamma": self.gamma, "threshold": self.threshold,
-                "training_summary": self.metadata.get("training_summary")}
+        out = {"kind": self.kind, "path": self.path, "sha256": self.sha256, "system": self.system_name,
+               "gamma": self.gamma, "threshold": self.threshold,
+               "training_summary": self.metadata.get("training_summary")}
+        if getattr(self.fn, "mode", None):
+            out["evaluation"] = self.fn.mode  # an ONNX critic: batched where proven, else one row at a time
+        return out
 
     def __call__(self, states: np.ndarray, batch: int | None = None) -> np.ndarray:
         batch = batch or self.batch
@@ -160,8 +166,13 @@ def _probe(crit: Critic, d: int, n_actions: int) -> Critic:
 
 
 def load_critic(path, system_name: str | None = None, gamma: float | None = None, *,
-                trust_model: bool = False) -> Critic:
-    """Load a critic from ``path``; ``system_name``/``gamma`` are required for foreign files that do not say."""
+                trust_model: bool = False, params: dict | None = None) -> Critic:
+    """Load a critic from ``path``; ``system_name``/``gamma`` are required for foreign files that do not say.
+
+    ``params``: the system's parameters, when they are not its defaults (a foreign critic is taken to be for the
+    defaults otherwise). A checkpoint records the parameters it was trained with: ``params``, if given, must equal
+    them, and :func:`hjverify.evaluate.audit.run_audit` refuses a checkpoint trained on other physics than the
+    defaults unless they were given (``Critic.params_given``), so an audit is never silently run on other physics."""
     path = regular_file(path, "model file", "model", MAX_MODEL_BYTES, error=CriticError)
     try:
         kind = _kind(path)
@@ -169,15 +180,15 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
     except OSError as exc:
         raise CriticError(f"model file {str(path)!r} cannot be read ({exc.strerror})", param="model") from None
     if kind in ("safetensors", "torch-save"):
-        return _checkpoint_critic(path, digest, system_name, gamma)
+        return _checkpoint_critic(path, digest, system_name, gamma, params)
     if kind == "onnx":
-        return _onnx_critic(path, digest, system_name, gamma)
+        return _with_params(_onnx_critic(path, digest, system_name, gamma), params)
     if kind in ("torchscript", "torch-export"):
         if not trust_model:
             raise CriticError(f"{path}: a {kind} file carries code that runs when it is loaded; refused. Export the "
                               "critic to ONNX (torch.onnx.export), or pass trust_model (--trust-model) if you trust "
                               "this file", param="model")
-        return _trusted_torch_critic(path, digest, kind, system_name, gamma)
+        return _with_params(_trusted_torch_critic(path, digest, kind, system_name, gamma), params)
     if kind == "pickle":
         raise CriticError(f"{path}: a bare pickle; never loaded, since unpickling can run code. Give an hjverify "
                           "checkpoint or an ONNX file", param="model")
@@ -187,7 +198,38 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
                       param="model")
 
 
-def _checkpoint_critic(path, digest, system_name, gamma) -> Critic:
+def _with_params(crit: Critic, params: dict | None) -> Critic:
+    """A foreign critic on the system with ``params`` (else the defaults)."""
+    if params:
+        try:
+            crit.system_obj = get_system(crit.system_name, params)
+        except ValueError as exc:
+            raise CriticError(str(exc), param="params") from None
+        crit.params_given = True
+    return crit
+
+
+def other_physics(crit: Critic, params: dict | None = None) -> str | None:
+    """Where a checkpoint's recorded system parameters differ from ``params`` (default: the system's defaults),
+    the refusal in words; else None."""
+    desc = crit.metadata.get("system")
+    if crit.kind != "hjverify-checkpoint" or not isinstance(desc, dict):
+        return None
+    name, theirs = desc["name"], desc["params"]
+    try:
+        want = get_system(name, params).describe()["params"]
+    except ValueError as exc:
+        raise CriticError(str(exc), param="params") from None
+    diff = {k: v for k, v in theirs.items() if want.get(k) != v}
+    if not diff:
+        return None
+    shown = ", ".join(f"{k} = {v!r} (not {want.get(k)!r})" for k, v in list(diff.items())[:4])
+    given = "the parameters given" if params else "the defaults"
+    return (f"{crit.path}: the checkpoint was trained on {name} with other parameters than {given}: {shown}; to "
+            f"audit it on that system pass its parameters explicitly (--system-params '{json.dumps(diff)}')")
+
+
+def _checkpoint_critic(path, digest, system_name, gamma, params=None) -> Critic:
     try:
         agent, meta = load_checkpoint(path, system_name)
     except CheckpointError as exc:
@@ -196,8 +238,14 @@ def _checkpoint_critic(path, digest, system_name, gamma) -> Critic:
     if gamma is not None and not (isinstance(gamma, (int, float)) and abs(gamma - g) <= 1e-12):
         raise CriticError(f"{path}: the checkpoint's safety critic has gamma {g}, not {gamma}; leave gamma out",
                           param="gamma")
-    return Critic(agent.safety, "hjverify-checkpoint", meta["system"]["name"], g, str(path), digest,
+    crit = Critic(agent.safety, "hjverify-checkpoint", meta["system"]["name"], g, str(path), digest,
                   int(meta["n_actions"]), agent=agent, threshold=float(meta["threshold"]), metadata=meta)
+    if params:
+        why = other_physics(crit, params)
+        if why:
+            raise CriticError(why, param="params")
+        crit.params_given = True
+    return crit
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -207,9 +255,8 @@ def _checkpoint_critic(path, digest, system_name, gamma) -> Critic:
 def _onnx_critic(path, digest, system_name, gamma) -> Critic:
     try:
         import onnx
-        import onnxruntime as ort
-    except ImportError:  # pragma: no cover - both are dependencies
-        raise CriticError("reading ONNX critics needs the onnx and onnxruntime packages") from None
+    except ImportError:  # pragma: no cover - a dependency
+        raise CriticError("reading ONNX critics needs the onnx package") from None
     if path.stat().st_size > MAX_ONNX_BYTES:
         raise CriticError(f"{path}: {path.stat().st_size / 2**20:.0f} MiB, more than the {MAX_ONNX_BYTES >> 20} MiB "
                           "hjverify reads for an ONNX critic", param="model")
@@ -227,7 +274,8 @@ def _onnx_critic(path, digest, system_name, gamma) -> Critic:
             raise CriticError(f"{path}: metadata hjverify.gamma {props['hjverify.gamma']!r} is not a number",
                               param="model") from None
     system = _check_foreign_args(path, system_name, gamma)
-    row_max, row_flops = check_graph(path, model, system.state_dim)
+    external = embed_external_data(path, model)
+    facts = check_graph(path, model, system.state_dim, system.n_actions)
     threshold = 0.0
     if "hjverify.threshold" in props:
         try:
@@ -236,24 +284,10 @@ def _onnx_critic(path, digest, system_name, gamma) -> Critic:
             threshold = float("nan")
         if not math.isfinite(threshold):
             raise CriticError(f"{path}: metadata hjverify.threshold is not a finite number", param="model")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    opts.log_severity_level = 4  # errors reach the user as hjverify's one line, not onnxruntime's log
-    try:
-        session = ort.InferenceSession(model.SerializeToString(), sess_options=opts,
-                                       providers=["CPUExecutionProvider"])
-    except Exception as exc:
-        raise CriticError(f"{path}: onnxruntime refused the graph ({str(exc).splitlines()[0][:160]})",
-                          param="model") from None
-    name = session.get_inputs()[0].name
-
-    def fn(x):
-        return session.run(None, {name: x})[0]
-
+    fn = OnnxFunction(path, model, facts)
     crit = Critic(fn, "onnx", system.name, float(gamma), str(path), digest, system.n_actions, threshold=threshold,
-                  metadata={"onnx_metadata": props}, torch_input=False,
-                  batch=int(max(1, min(65536, MAX_EVAL_ELEMENTS // row_max, MAX_BATCH_FLOPS // row_flops))))
+                  metadata={"onnx_metadata": props, "external_data_sha256": external}, torch_input=False,
+                  batch=facts.batch_size())
     return _probe(crit, system.state_dim, system.n_actions)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import unicodedata
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +27,16 @@ def _interval(d) -> str:
     return f"[{_pct(d['lower'])}, {_pct(d['upper'])}]"
 
 
+def _one_line(text) -> str:
+    """One line of printable text: every run of whitespace or line breaks (\\r, \\u2028…) one space, control and
+    format characters (escape sequences, bidirectional overrides) removed."""
+    text = " ".join(str(text).split())
+    return "".join(c for c in text if not unicodedata.category(c).startswith("C"))
+
+
 def escape(text) -> str:
     """Text from a file or a user, safe inside Markdown: one line, no markup characters."""
-    text = " ".join(str(text).split())
-    return re.sub(r"([\\`*_\[\]|<>#])", r"\\\1", text)
+    return re.sub(r"([\\`*_\[\]|<>#&])", r"\\\1", _one_line(text))
 
 
 def display_path(path) -> str:
@@ -52,13 +59,14 @@ def display_command(command: str) -> str:
     return shlex.join(display_path(t) if os.path.isabs(t) else t for t in tokens)
 
 
-def _code(text) -> str:
-    return "`" + str(text).replace("`", "'").replace("\n", " ") + "`"
+def code_span(text) -> str:
+    """Text from a file or a user as a Markdown code span (shown literally): one line, no backtick to end it."""
+    return "`" + _one_line(text).replace("`", "'") + "`"
 
 
 def _truth_line(name: str, t: dict) -> str:
     bound = "" if t["gamma"] == 1 else f", error bound {t['error_bound']:.3g}"
-    return (f"- {name}: {_code(display_path(t['path']))}, sha256 {_code(t['sha256'] or 'n/a')} "
+    return (f"- {name}: {code_span(display_path(t['path']))}, sha256 {code_span(t['sha256'] or 'n/a')} "
             f"({escape(t['status'])}{bound})")
 
 
@@ -214,10 +222,11 @@ def write_audit_report(rep, out_dir, command: str) -> Path:
     lines = [
         f"# Audit of a learned safety critic: {escape(rep.system)}, γ = {rep.gamma:g}, threshold {rep.threshold:g}",
         "",
-        f"Command: {_code(display_command(command))}",
+        f"Command: {code_span(display_command(command))}",
         "",
-        f"- model: {_code(display_path(crit['path']))} ({escape(crit['kind'])}), sha256 {_code(crit['sha256'])}",
-        f"- certificate: {_code(display_path(cert['path']))}, sha256 {_code(cert['sha256'] or 'n/a')}",
+        f"- model: {code_span(display_path(crit['path']))} ({escape(crit['kind'])}), sha256 {code_span(crit['sha256'])}",
+        *([f"- evaluated {escape(crit['evaluation'])}"] if crit.get("evaluation") else []),
+        f"- certificate: {code_span(display_path(cert['path']))}, sha256 {code_span(cert['sha256'] or 'n/a')}",
         _truth_line("V_γ truth (the critic's target)", rep.truths["discounted"]),
         _truth_line("undiscounted (horizon) value", rep.truths["undiscounted"]),
         f"- grid: {'x'.join(map(str, shape))}; the critic calls a state safe iff max_a Q̂ > {rep.threshold:g}",

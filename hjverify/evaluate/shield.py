@@ -8,22 +8,40 @@ rollout becomes the new plan); otherwise it takes the plan's next action. So fro
 episode never fails (the predictive safety filter of Wabersich & Zeilinger, made exact by the discrete
 dynamics). Without a witness at the start it passes the nominal action through and says so in ``info``.
 
-``info["shield"]`` holds ``guaranteed`` (a witness is held), ``overridden`` (this step's nominal action was
-replaced), ``remaining`` (steps left in the episode), ``mode`` and, after a step, ``action`` (the action index
-executed) and ``failed`` (the step failed: the system's margin is negative; never while a witness is held).
+``info["shield"]`` holds ``guaranteed`` (a witness is held for every remaining step: exactly true at every step),
+``overridden`` (this step's nominal action was replaced), ``remaining`` (steps left in the episode), ``mode`` and,
+after a step, ``action`` (the action index executed), ``failed`` (the step failed: the system's margin is
+negative; never while a witness is held) and ``mismatch`` (the environment's step differed from the system's).
+
+* Past the episode's last step (an environment without a time limit), the guarantee continues only inside the
+  certified invariant set: the shield keeps the state there, and says ``guaranteed: False`` once it is not.
+* The shield vouches for the system's dynamics, not the environment's: after every step it compares the state the
+  environment reached with the system's exact step; at the first difference (a wrapper with sticky or remapped
+  actions, other physics parameters) it drops the guarantee, warns (:class:`ShieldMismatchWarning`) and passes
+  actions through from then on.
+* A start that has failed or lies outside the system's domain gets no witness: actions pass through
+  (``guaranteed: False``). A non-finite state is refused (:class:`~hjverify.errors.InputError`).
 """
 
 from __future__ import annotations
+
+import warnings
 
 import gymnasium as gym
 import numpy as np
 
 from ..cache import DiskCache
 from ..certify import certify_states, strategy_for
+from ..certify.replay import prefix_length
 from ..certify.strategy import Strategy
 from ..errors import InputError
+from ..horizon import FOREVER
 from ..systems import System, available, get_system, system_class
 from ..systems.env import env_link
+
+
+class ShieldMismatchWarning(UserWarning):
+    """The environment's step differed from the system's exact step: the shield's guarantee is dropped."""
 
 
 def _system_for(env, system):
@@ -51,7 +69,9 @@ class SafetyShield(gym.Wrapper):
         strategy: the :class:`~hjverify.certify.strategy.Strategy` whose certified invariant set and backup
             policies the shield uses (default: the system's own, e.g. CartPole's invariant ellipsoid with
             bang-bang LQR backups, the kart's inner viability kernel), built on ``cache``.
-        horizon: steps of an episode (default: the environment's time limit, else the system's episode).
+        horizon: steps of an episode (default: the environment's time limit; without one, for ever: plans must
+            then reach the certified invariant set, and the system's episode length is used only for a system
+            without an invariant set).
         system: the environment's system (default: the registered system whose ``env_id`` the environment has).
         cache: where the strategy finds its viability kernel or proof (default: :class:`hjverify.cache.DiskCache`).
     """
@@ -62,16 +82,22 @@ class SafetyShield(gym.Wrapper):
         self.system = _system_for(env, system)
         self.link = env_link(self.system)
         limit = env.spec.max_episode_steps if env.spec is not None else None
-        self.horizon = int(horizon or limit or self.system.episode_steps or 0)
-        if self.horizon < 1:
-            raise InputError("the shield needs an episode length: pass horizon=...", param="horizon")
         self.action_space = gym.spaces.Discrete(self.system.n_actions)
         self.cache = cache if cache is not None else DiskCache()
         self.strategy = strategy if strategy is not None else strategy_for(self.system, self.cache)
         self.invariant = self.strategy.invariant_set()
+        #: steps of the episode; None: for ever (no time limit), where every plan must reach the invariant set
+        self.horizon = horizon or limit or (None if self.invariant is not None else self.system.episode_steps)
+        if self.horizon is not None and (isinstance(self.horizon, bool) or int(self.horizon) < 1):
+            raise InputError(f"horizon must be a positive number of steps, got {horizon!r}", param="horizon")
+        if self.horizon is None and self.invariant is None:
+            raise InputError("the shield needs an episode length (the environment has no time limit and the system "
+                             "no invariant set): pass horizon=...", param="horizon")
+        self.horizon = None if self.horizon is None else int(self.horizon)
         self.backups = self.strategy.backup_policies()
         self._plan: list[int] | None = None  # actions of the held witness (None: none held)
         self._t = 0
+        self._mismatch = False  # the environment's dynamics differed from the system's: nothing is vouched for
         self.overrides = 0
         self.steps = 0
 
@@ -80,21 +106,23 @@ class SafetyShield(gym.Wrapper):
         return self.link.state(self.env).copy()
 
     def _failed(self, s) -> bool:
-        return bool(self.system.margin(s) < 0)
+        return not np.all(np.isfinite(s)) or not bool(self.system.margin(s) >= 0)
 
     def _inside(self, s) -> bool:
         return self.invariant is not None and self.invariant.contains_one(s)
 
-    def _backup_plan(self, s: np.ndarray, steps: int) -> list[int] | None:
+    def _backup_plan(self, s: np.ndarray, steps: int | None) -> list[int] | None:
         """A plan that survives ``steps`` steps from ``s`` (exact), or None: the invariant set's policy once the
-        state is in it (an empty plan), else each backup policy in turn until it reaches the set or survives."""
+        state is in it (an empty plan), else each backup policy in turn until it reaches the set or survives.
+        ``steps`` None: for ever, so only a plan that reaches the invariant set counts."""
         if self._failed(s):
             return None
-        if steps <= 0 or self._inside(s):
+        if self._inside(s) or (steps is not None and steps <= 0):
             return []
+        forever = steps is None
         for policy in self.backups:
             x, plan = s, []
-            for _ in range(steps):
+            for _ in range(self.strategy.prefix_steps if forever else steps):
                 if self._inside(x):
                     return plan
                 a = policy.one(x)
@@ -103,7 +131,8 @@ class SafetyShield(gym.Wrapper):
                     break
                 plan.append(a)
             else:
-                return plan
+                if not forever or self._inside(x):
+                    return plan
         return None
 
     def _next_plan_action(self, s: np.ndarray) -> int | None:
@@ -119,13 +148,19 @@ class SafetyShield(gym.Wrapper):
         witness for the whole episode; without one the shield passes actions through and says so."""
         options = dict(options or {})
         start = options.pop("state", None)
+        if start is not None and not np.all(np.isfinite(np.asarray(start, np.float64))):
+            raise InputError(f"the start state {np.asarray(start).tolist()} is not finite", param="state")
         obs, info = self.env.reset(seed=seed, options=options or None)
         if start is not None:
             obs = self.link.set_state(self.env, start)
-        self._t = 0
-        self._plan = self._backup_plan(self._state(), self.horizon)
+        s = self._state()
+        if not np.all(np.isfinite(s)):
+            raise InputError(f"the environment reset to a non-finite state {s.tolist()}; the shield needs a "
+                             "finite state", param="env")
+        self._t, self._mismatch = 0, False
+        self._plan = self._backup_plan(s, self.horizon)
         if self._plan is None:
-            self._plan = self._search(self._state(), self.horizon)
+            self._plan = self._search(s, self.horizon)
         info = dict(info)
         info["shield"] = self._info(False)
         return obs, info
@@ -134,22 +169,29 @@ class SafetyShield(gym.Wrapper):
         """A witness for ``steps`` steps by the certifier's search (used at reset when the backups fail); None
         for a state outside the system's domain or without a witness."""
         try:
-            cert = certify_states(self.system, s[None], steps, strategy=self.strategy)
+            cert = certify_states(self.system, s[None], FOREVER if steps is None else steps, strategy=self.strategy)
         except InputError:  # e.g. a reset outside the domain: no witness, the shield passes actions through
             return None
         if cert.verdict[0] != 1 or cert.witness_actions is None:
             return None
-        return [int(a) for a in cert.witness_actions[0]]
+        w = cert.witness_actions[0]  # H = inf: the prefix into the invariant set, whose own actions follow
+        return [int(a) for a in w[: prefix_length(w)]]
 
     def _choose(self, s: np.ndarray, a: int) -> tuple[int, bool]:
         """The action to execute for nominal ``a`` and whether it overrides it; updates the held plan."""
         plan_a = None if self._plan is None else self._next_plan_action(s)
         if plan_a is None:
+            self._plan = None
             return a, False
+        if self.horizon is not None and self._t >= self.horizon:  # past the episode: the invariant set vouches
+            if self._inside(self.system.step_exact(s, a)):
+                return a, False
+            return plan_a, True
         if a == plan_a:
             self._plan = self._plan[1:] if self._plan else []
             return a, False
-        new = self._backup_plan(self.system.step_exact(s, a), self.horizon - self._t - 1)
+        left = None if self.horizon is None else self.horizon - self._t - 1
+        new = self._backup_plan(self.system.step_exact(s, a), left)
         if new is not None:
             self._plan = new
             return a, False
@@ -157,16 +199,35 @@ class SafetyShield(gym.Wrapper):
         return plan_a, True
 
     def step(self, action):
-        a, overridden = self._choose(self._state(), int(action))
+        s = self._state()
+        a, overridden = self._choose(s, int(action))
         obs, reward, terminated, truncated, info = self.env.step(self.link.action(self.env, a))
         self._t += 1
         self.steps += 1
         self.overrides += int(overridden)
+        if not self._failed(s):  # from a failed state an environment may end or stay; the system's step says nothing
+            self._check_dynamics(s, a)
         info = dict(info)
-        info["shield"] = {**self._info(overridden), "action": a, "failed": self.link.failed(self.env, terminated)}
+        info["shield"] = {**self._info(overridden), "action": a, "failed": self.link.failed(self.env, terminated),
+                          "mismatch": self._mismatch}
         return obs, reward, terminated, truncated, info
+
+    def _check_dynamics(self, s: np.ndarray, a: int) -> None:
+        """The state the environment reached must be the system's exact step; else the guarantee is dropped."""
+        if self._mismatch:
+            return
+        got, want = self._state(), self.system.step_exact(s, a)
+        if np.array_equal(got, want):
+            return
+        self._mismatch, self._plan = True, None
+        warnings.warn(f"SafetyShield: the environment's step from {s.tolist()} with action {a} reached "
+                      f"{got.tolist()}, not the system's {np.asarray(want).tolist()} (a wrapper or other physics "
+                      "parameters?); the guarantee is dropped and actions pass through", ShieldMismatchWarning,
+                      stacklevel=3)
 
     def _info(self, overridden: bool) -> dict:
         guaranteed = self._plan is not None
-        return {"guaranteed": guaranteed, "overridden": overridden, "remaining": self.horizon - self._t,
-                "mode": "witness" if guaranteed else "pass-through: no witness for this start"}
+        mode = ("witness" if guaranteed else "pass-through: the environment's dynamics differ from the system's"
+                if self._mismatch else "pass-through: no witness held")
+        remaining = None if self.horizon is None else self.horizon - self._t
+        return {"guaranteed": guaranteed, "overridden": overridden, "remaining": remaining, "mode": mode}

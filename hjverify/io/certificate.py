@@ -1,10 +1,15 @@
-"""Certificate files: format ``hjverify.certificate`` version 1.
+"""Certificate files: format ``hjverify.certificate`` version 2.
 
 Arrays ``states`` [N, d] float64, ``verdict`` int8 (1 safe, −1 unsafe, 0 undecided), ``witness_actions`` int16
-[N, H] (finite horizons; −1 where there is no witness), ``refuted_by`` int32 (−1 where not refuted), ``method``
-int8; metadata: system with parameters, horizon (null: forever), the methods, the settings, the strategy's
-information (its invariant set and proofs), the rounding rule, library versions and the content hash. Loading
-checks the hash and that the arrays agree with each other and with the system.
+(finite H: [N, H], −1 where there is no witness; H = inf: [N, L], each safe state's prefix into the invariant
+set, −1 after it), ``refuted_by`` int32 (−1 where not refuted), ``method`` int8; metadata: system with parameters,
+horizon (null: forever), the methods, the settings, the strategy's information (its invariant set and proofs),
+the rounding rule, library versions and the content hash. Version 1 (read too) kept no H = inf prefixes.
+
+Loading checks the hash, that the arrays agree with each other and with the system, and then the verdicts
+themselves (:func:`hjverify.certify.recheck.check_certificate`): every witness is replayed, every H = inf prefix
+replayed into the certified invariant set, every "failed at the start" checked; the other "unsafe" verdicts are
+re-proven only with ``recheck=True``. ``Certificate.checked`` says what was checked.
 """
 
 from __future__ import annotations
@@ -15,13 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from ..certify.core import Certificate, CertifySettings
+from ..certify.recheck import check_certificate
 from ..errors import ArtifactError, InputError
 from ..horizon import FOREVER, from_json, to_json
 from .artifact import check_hash, library_versions, read_artifact, write_artifact
 from .solution import load_system
 from .viability import ROUNDING
 
-FORMAT, VERSION = "hjverify.certificate", 1
+FORMAT, VERSION = "hjverify.certificate", 2
 
 
 def save_certificate(cert, path: str | os.PathLike) -> Path:
@@ -44,9 +50,10 @@ def save_certificate(cert, path: str | os.PathLike) -> Path:
     return path
 
 
-def load_certificate(path: str | os.PathLike) -> Certificate:
-    """Read a file of :func:`save_certificate`, checking its hash and its consistency."""
-    meta, arrays = read_artifact(path, FORMAT, (VERSION,), "certificate", param="certificate")
+def load_certificate(path: str | os.PathLike, resources=None, *, recheck: bool = False) -> Certificate:
+    """Read a file of :func:`save_certificate`, checking its hash, its consistency and its verdicts (module doc).
+    ``resources``: where the system's invariant set comes from (H = inf; default: computed in memory)."""
+    meta, arrays = read_artifact(path, FORMAT, (1, VERSION), "certificate", param="certificate")
     check_hash(path, meta, arrays, param="certificate")
     try:
         s = dict(meta["settings"])
@@ -61,6 +68,10 @@ def load_certificate(path: str | os.PathLike) -> Certificate:
         raise ArtifactError(f"{path}: certificate metadata is missing or invalid ({why})",
                             param="certificate") from None
     _check_certificate(path, cert)
+    if cert.horizon is FOREVER and cert.witness_actions is None and np.any(cert.verdict == 1):
+        raise ArtifactError(f"{path}: it keeps no prefixes for its H = inf 'safe' verdicts (a version-1 file, or an edited one), so "
+                            "they cannot be checked; certify again with hjverify certify", param="certificate")
+    cert.checked = check_certificate(cert, resources, unsafe=recheck, source=str(path))
     return cert
 
 
@@ -87,8 +98,10 @@ def _check_certificate(path, cert) -> None:
     if np.any((cert.verdict == -1) & ((ref < 0) | too_late)) or np.any((cert.verdict != -1) & (ref != -1)):
         raise bad("refuted_by disagrees with the verdicts and the horizon")
     w = cert.witness_actions
-    if w is not None and (w.ndim != 2 or w.shape[0] != n or h is FOREVER or w.shape[1] != h):
-        raise bad("witness_actions do not have shape [N, horizon]")
+    if w is not None and (w.ndim != 2 or w.shape[0] != n or (h is not FOREVER and w.shape[1] != h)):
+        raise bad("witness_actions do not have shape [N, horizon] (H = inf: [N, prefix length])")
+    if w is None and h is not FOREVER and np.any(cert.verdict == 1):
+        raise bad("has 'safe' verdicts without witnesses")
 
 
 __all__ = ["FORMAT", "VERSION", "load_certificate", "save_certificate"]

@@ -11,7 +11,8 @@ from ..safeio import check_npy_header, regular_file
 
 
 def load_states(path: str | os.PathLike) -> np.ndarray:
-    """States from a ``.npy`` file (a plain numeric array; never unpickled)."""
+    """States ``[N, d]`` from a ``.npy`` file (a plain numeric array; never unpickled; one state ``[d]`` is read as
+    ``[1, d]``)."""
     path = regular_file(path, "states file", "states", error=InputError)
     try:
         with open(path, "rb") as f:
@@ -26,7 +27,10 @@ def load_states(path: str | os.PathLike) -> np.ndarray:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
         raise InputError(f"{path}: not a readable .npy array of states ({str(exc)[:160]})", param="states") from None
-    return arr
+    if arr.ndim not in (1, 2):
+        raise InputError(f"{path}: holds an array of shape {list(arr.shape)}; states are an array of shape [N, d] "
+                         "(or one state of shape [d])", param="states")
+    return arr.reshape(1, -1) if arr.ndim == 1 else arr
 
 
 __all__ = ["load_states"]

@@ -32,7 +32,7 @@ from ..agent.config import TrainConfig
 from ..cache import DiskCache
 from ..evaluate.critics import agent_critic, grid_critic
 from ..evaluate.metrics import certified_rates
-from ..evaluate.report import escape
+from ..evaluate.report import code_span, escape
 from ..evaluate.rollouts import run_filtered, run_shield, start_states
 from ..plotting import new_figure, save_png
 from ..safeio import atomic_path
@@ -254,7 +254,7 @@ def _markdown(analysis: dict, command: str) -> str:
         extra = ["", f"Exact grid critic Q_γ (γ = {gb['gamma']:g}, {escape(str(gb['solution'].get('grid_shape')))})"
                  " behind each annealed run's threshold, from the same starts: failures from reset "
                  f"{_cell(gb['cl_reset'])} %, from certified-safe starts {_cell(gb['cl_certified'])} %."]
-    return (f"# Experiment: {escape(analysis['system'])}\n\nCommand: `{command}`\n\n"
+    return (f"# Experiment: {escape(analysis['system'])}\n\nCommand: {code_span(command)}\n\n"
             f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
             " per start kind and seed, uniformly random nominal policy. Certified rates on "
             f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."

@@ -24,7 +24,6 @@ matters, and the result is a :class:`Solution`.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
@@ -33,7 +32,7 @@ import numpy as np
 
 from ..errors import InputError, ResourceError
 from ..options import setting as _setting
-from ..safeio import check_interrupt
+from ..safeio import check_interrupt, host_memory
 from ..systems import System
 from .bellman import safety_backup
 from .grid import Grid
@@ -555,12 +554,5 @@ def available_memory() -> int:
                 return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
         except Exception:  # memory_stats is not available on every backend
             pass
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    return host_memory()
 

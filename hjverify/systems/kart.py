@@ -47,10 +47,10 @@ defaults, the margin width) are properties. Sensitivity: ``a_lat`` 9.81 (dry tyr
 | Action space | ``Discrete(15)``: index ``3·j + k`` = steering ``δ_j`` × acceleration ``a_k`` |
 | Observation | ``Box(3,)`` float32: ``(e_y [m], e_psi [rad], v [m/s])`` |
 | Reward | progress along the centre line in this step, metres (``Δs``) |
-| Termination | the margin ``g`` becomes negative (off the track or heading error > 1 rad) |
+| Termination | the margin ``g`` becomes negative (off the track or heading error > 1 rad); a start that has already failed (``g < 0`` at reset) ends the episode at its first step, without moving, so the environment agrees with the certificates' "failed at the start" |
 | Truncation | ``max_episode_steps`` (default 300 steps = 30 s), applied by ``gymnasium.make`` |
 | Start state | ``e_y ~ U(−0.5, 0.5)``, ``e_psi ~ U(−0.1, 0.1)``, ``v ~ U(4, 8)``; or ``reset(options={"state": s})`` |
-| info | ``margin`` (g of the new state), ``progress`` (Δs) |
+| info | ``margin`` (g of the new state), ``progress`` (Δs); ``failed`` at reset; ``failed_at_start`` on the step that ends a failed start |
 
 It steps with :func:`kart_rk4`, the integrator of the grid model, in float64::
 
@@ -216,13 +216,17 @@ class KartEnv(gym.Env):
                 ]
             )
         self.s = 0.0
-        return self._obs(), {"margin": float(self.system.margin(self.state))}
+        g = float(self.system.margin(self.state))
+        return self._obs(), {"margin": g, "failed": g < 0}
 
     def step(self, action):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         if not self.action_space.contains(action):
             raise InputError(f"action {action!r} is not in {self.action_space}")
+        g0 = float(self.system.margin(self.state))
+        if not g0 >= 0:  # a start that has already failed (off the track): the episode ends at its first step
+            return self._obs(), 0.0, True, False, {"margin": g0, "progress": 0.0, "failed_at_start": True}
         nxt, ds = kart_rk4(self.state, int(action), self.params, np)
         self.state = np.asarray(nxt, dtype=np.float64)
         self.s += float(ds)
