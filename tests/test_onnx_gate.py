@@ -206,6 +206,35 @@ def test_the_spot_check_has_no_tolerance_a_file_could_scale(tmp_path):
     assert "differed from the batch" in c.fn._spot_check(STATES, nudged)
 
 
+def test_a_batch_size_moved_by_a_computed_gather_is_still_tainted(tmp_path):
+    """Gather(Shape, Identity([1, 0]))[1] is N: positions computed at run time may move any element anywhere."""
+    nodes = [H("Shape", ["obs"], ["s"]), H("Identity", ["perm_c"], ["perm"]), H("Gather", ["s", "perm"], ["sp"]),
+             H("Gather", ["sp", "one"], ["n"]), H("Cast", ["n"], ["nf"], to=TensorProto.FLOAT),
+             H("MatMul", ["obs", "w"], ["h"]), H("Add", ["h", "nf"], ["q"])]
+    inits = {"perm_c": np.array([1, 0], I64), "one": np.array([1], I64)}
+    _refused(tmp_path, "gather", onnx_model(nodes, {**W, **inits}), "values depend on the batch size")
+
+
+def test_opset_9_slices_with_attribute_bounds_are_understood(tmp_path):
+    nodes = [H("Slice", ["obs"], ["s"], starts=[0], ends=[2], axes=[1]), H("MatMul", ["s", "w2"], ["q"])]
+    c = _load(tmp_path, "slice9", onnx_model(nodes, {"w2": np.ones((2, 2), np.float32)}, opset=("", 9)))
+    assert c.fn.mode.startswith("batched")
+    np.testing.assert_allclose(c(STATES), (STATES[:, :2].sum(1, keepdims=True) * np.ones(2)), rtol=1e-6)
+
+
+def test_work_that_grows_with_an_attribute_is_counted(tmp_path):
+    """LRN sums over `size` neighbours per element: 2^28 of them is far past the bound, however small the tensor."""
+    nodes = [H("Unsqueeze", ["obs", "ax"], ["u"]), H("LRN", ["u"], ["l"], size=2 ** 28 + 1),
+             H("Squeeze", ["l", "ax"], ["r"]), H("MatMul", ["r", "w"], ["q"])]
+    _refused(tmp_path, "lrn", onnx_model(nodes, {**W, "ax": np.array([2, 3], I64)}), "operations per input row")
+
+
+def test_operators_without_a_cost_bound_are_refused(tmp_path):
+    nodes = [H("Unsqueeze", ["obs", "ax"], ["u"]), H("ImageDecoder", ["u"], ["img"]), H("MatMul", ["obs", "w"], ["q"])]
+    _refused(tmp_path, "decoder", onnx_model(nodes, {**W, "ax": np.array([2], I64)}, opset=("", 20)),
+             "no bound on the work of operator ImageDecoder")
+
+
 def test_work_that_depends_on_the_values_read_is_refused(tmp_path):
     nodes = [H("Unsqueeze", ["obs", "ax"], ["u"]), H("Unsqueeze", ["u", "ax"], ["img"]),
              H("MaxRoiPool", ["img", "rois"], ["p"], pooled_shape=[1, 1]), H("Flatten", ["p"], ["f"]),
@@ -273,7 +302,7 @@ def test_only_numeric_tensors_and_float_outputs(tmp_path):
         _refused(tmp_path, f"out_{name}", onnx_model(nodes, W, outputs=out), f"element type {name}")
     seq = [H("SequenceConstruct", ["obs"], ["sq"]), H("SequenceAt", ["sq", "z"], ["d"]),
            H("MatMul", ["d", "w"], ["q"])]
-    _refused(tmp_path, "sequence", onnx_model(seq, {**W, "z": np.array(0, I64)}), "not a tensor")
+    _refused(tmp_path, "sequence", onnx_model(seq, {**W, "z": np.array(0, I64)}), "sequences")
     out64 = [helper.make_tensor_value_info("q", TensorProto.DOUBLE, ["n", 2])]
     nodes = [H("MatMul", ["obs", "w"], ["h"]), H("Cast", ["h"], ["q"], to=TensorProto.DOUBLE)]
     c = _load(tmp_path, "f64", onnx_model(nodes, W, outputs=out64))

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import CriticError
-from .onnx_rows import row_proof, taint_reaching_output
+from .onnx_rows import ELEMENTWISE, row_proof, taint_reaching_output
 from .onnx_shapes import constant_values, refine
 
 MAX_ONNX_NODES = 10_000
@@ -47,6 +47,22 @@ RANDOM_OPERATORS = frozenset({"RandomNormal", "RandomNormalLike", "RandomUniform
 #: Operators whose work depends on the values they read (regions of interest, adaptive sampling, box lists), so
 #: that no size bound bounds their time.
 DATA_COST_OPERATORS = frozenset({"MaxRoiPool", "RoiAlign", "NonMaxSuppression", "TfIdfVectorizer"})
+#: Operators whose work hjverify bounds by the elements they read and write (a small constant per element)...
+LINEAR_COST_OPERATORS = ELEMENTWISE | frozenset("""
+    ArgMax ArgMin BatchNormalization BitCast BlackmanWindow CenterCropPad Col2Im Compress Concat Constant
+    ConstantOfShape CumProd CumSum DepthToSpace DequantizeLinear Dropout DynamicQuantizeLinear Expand EyeLike Flatten
+    Gather GatherElements GatherND GlobalAveragePool GlobalLpPool GlobalMaxPool GroupNormalization HammingWindow
+    HannWindow Hardmax InstanceNormalization LayerNormalization LogSoftmax LpNormalization MaxUnpool
+    MeanVarianceNormalization MelWeightMatrix OneHot Pad QuantizeLinear RMSNormalization Range ReduceL1 ReduceL2
+    ReduceLogSum ReduceLogSumExp ReduceMax ReduceMean ReduceMin ReduceProd ReduceSum ReduceSumSquare Reshape
+    ReverseSequence Scatter ScatterElements ScatterND Shape Size Slice Softmax SpaceToDepth Split Squeeze Swish
+    SwiGLU Tile Transpose Trilu Unsqueeze AffineGrid NegativeLogLikelihoodLoss SoftmaxCrossEntropyLoss
+""".split())
+#: ... and those whose cost :func:`_node_flops` models from their attributes and the sizes of their operands.
+MODELLED_COST_OPERATORS = frozenset("""
+    MatMul MatMulInteger QLinearMatMul Gemm Conv ConvInteger QLinearConv ConvTranspose DeformConv MaxPool AveragePool
+    LpPool LRN Det Einsum LSTM GRU RNN TopK Resize Upsample GridSample DFT STFT
+""".split())
 #: Tensor element types accepted anywhere in the graph (onnx.TensorProto codes): floats, integers, bool.
 NUMERIC_TYPES = frozenset({1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 16})
 OUTPUT_TYPES = frozenset({1, 11})  #: float32, float64
@@ -208,6 +224,10 @@ def _check_node(bad, node, constants) -> None:
         raise bad(f"{where} draws random numbers; a critic must be a deterministic function")
     if node.op_type in DATA_COST_OPERATORS:
         raise bad(f"{where} does work that depends on the values it reads, which no size bound limits")
+    if node.op_type not in LINEAR_COST_OPERATORS | MODELLED_COST_OPERATORS | RANDOM_OPERATORS:
+        raise bad(f"{where}: hjverify has no bound on the work of operator {node.op_type} (it bounds "
+                  f"{len(LINEAR_COST_OPERATORS | MODELLED_COST_OPERATORS)} standard operators; control flow, "
+                  "sequences, strings and attention are not among them)")
     if node.op_type == "Dropout" and len(node.input) > 2 and node.input[2]:
         mode = constants.get(node.input[2])
         if mode is None or bool(np.any(mode)):
@@ -341,6 +361,12 @@ def _node_flops(node, shapes: dict) -> float:
     base = float(sum(size) + sum(outs))
     op = node.op_type
     ins = [shapes.get(i) for i in node.input]
+    if op == "LRN":  # each element sums over `size` neighbours
+        return base * float(next((a.i for a in node.attribute if a.name == "size"), 1))
+    if op == "QLinearMatMul" and ins and ins[0]:
+        return base + sum(outs) * float(ins[0][-1] or 1)
+    if op == "QLinearConv" and len(ins) > 3 and ins[3]:
+        return base + sum(outs) * float(np.prod(ins[3][1:], dtype=np.float64))
     if op in ("MatMul", "MatMulInteger", "Gemm") and ins and ins[0]:
         trans_a = any(a.name == "transA" and a.i for a in node.attribute)
         a = ins[0]
@@ -364,7 +390,9 @@ def _node_flops(node, shapes: dict) -> float:
     if op in ("LSTM", "GRU", "RNN") and len(ins) > 2 and ins[0] and ins[1] and ins[2]:
         per_step = float(np.prod(ins[1], dtype=np.float64) + np.prod(ins[2], dtype=np.float64))
         return base + size[0] / max(ins[0][-1] or 1, 1) * per_step
-    return base * (8.0 if op in ("TopK", "GridSample", "STFT", "DFT") else 1.0)
+    if op in ("DFT", "STFT"):  # n log n along the transformed axis (at most every axis of the input)
+        return base * (8.0 + 2.0 * float(np.log2(max(2.0, max(size + outs)))))
+    return base * {"TopK": 32.0, "GridSample": 64.0}.get(op, 1.0)
 
 
 def _einsum_flops(node, ins) -> float:

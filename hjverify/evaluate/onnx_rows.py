@@ -136,18 +136,40 @@ def _vector_taint(node, ins, shapes, consts):
         idx = np.asarray(consts[node.input[1]]).astype(np.int64)
         n = len(arrs[0])
         return arrs[0][np.where(idx < 0, idx + n, idx)] if np.all((idx >= -n) & (idx < n)) else None
-    if op == "Slice" and all(i in consts for i in node.input[1:3]):
-        start, end = int(np.ravel(consts[node.input[1]])[0]), int(np.ravel(consts[node.input[2]])[0])
-        step = int(np.ravel(consts[node.input[4]])[0]) if len(node.input) > 4 and node.input[4] in consts else 1
-        return arrs[0][slice(start, end, step)] if len(node.input) <= 4 or node.input[4] in consts else None
+    if op == "Slice":
+        bounds = slice_bounds(node, consts)
+        if bounds is not None and len(bounds[0]) == 1:
+            (start,), (end,), _, (step,) = bounds
+            return arrs[0][slice(int(start), int(end), int(step))]
     out = shapes.get(node.output[0])
-    if out is not None and len(out) <= 1 and (not out or out[0] is not None):
-        size = out[0] if out else 1
+    if out is None or len(out) > 1 or (out and out[0] is None):
+        return None
+    size = out[0] if out else 1
+    if op in ELEMENTWISE:  # position by position (with broadcasting)
         try:
             return np.logical_or.reduce([np.broadcast_to(a, (size,)) for a in arrs])
         except ValueError:
             return None
-    return None
+    # anything else (a Gather or Slice with computed positions, a reduction, …) may move any element anywhere
+    return np.full(size, any(bool(np.any(a)) for a in arrs))
+
+
+def slice_bounds(node, consts):
+    """``(starts, ends, axes, steps)`` of a Slice whose bounds are known before running (inputs from opset 10,
+    attributes before), or ``None``."""
+    if len(node.input) < 3:  # opset 1-9: attributes
+        attr = {a.name: list(a.ints) for a in node.attribute}
+        if "starts" not in attr or "ends" not in attr:
+            return None
+        starts, ends = attr["starts"], attr["ends"]
+        return starts, ends, attr.get("axes", list(range(len(starts)))), [1] * len(starts)
+    names = list(node.input[1:5]) + [""] * (5 - len(node.input))
+    if any(n and n not in consts for n in names) or not names[0] or not names[1]:
+        return None
+    starts, ends = (list(np.ravel(consts[n]).astype(np.int64)) for n in names[:2])
+    axes = list(np.ravel(consts[names[2]]).astype(np.int64)) if names[2] else list(range(len(starts)))
+    steps = list(np.ravel(consts[names[3]]).astype(np.int64)) if names[3] else [1] * len(starts)
+    return starts, ends, axes, steps
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -273,18 +295,18 @@ def _slice_rule(node, shapes, ins, consts, opset, b_out, r_out):
     b, r = _axis_of(shapes, node.input[0])
     if any(ins[1:]):
         return "slices with bounds computed from the input"
-    if len(node.input) < 4 or not node.input[3]:
-        axes = list(range((shapes.get(node.input[1]) or [0])[0] or 0))
-    elif node.input[3] in consts:
-        axes = [_norm(int(a), r) for a in np.ravel(consts[node.input[3]])]
-    else:
+    bounds = slice_bounds(node, consts)
+    if bounds is None:
+        if len(node.input) > 3 and node.input[3] and node.input[3] in consts:
+            axes = [_norm(int(a), r) for a in np.ravel(consts[node.input[3]])]
+            return "slices along the batch axis" if b in axes else None
         return "slices along axes not known before running"
+    starts, _, axes, steps = bounds
+    axes = [_norm(int(a), r) for a in axes]
     if b not in axes:
         return None
     k = axes.index(b)
-    start = consts.get(node.input[1])
-    step = consts.get(node.input[4]) if len(node.input) > 4 and node.input[4] else np.ones(len(axes), np.int64)
-    if start is None or step is None or int(np.ravel(start)[k]) != 0 or int(np.ravel(step)[k]) != 1:
+    if int(starts[k]) != 0 or int(steps[k]) != 1:
         return "slices along the batch axis"
     return None
 

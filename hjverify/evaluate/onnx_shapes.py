@@ -147,6 +147,13 @@ def _div(x, y):
     return (x[0] // d, x[1] // d) if x[0] % d == 0 and x[1] % d == 0 else None
 
 
+def _mod(x, y):
+    """``x mod y`` for fixed integers (the sign of the divisor, as ONNX's integer Mod with fmod = 0)."""
+    if x is None or y is None or x[0] or y[0] or y[1] == 0:
+        return None
+    return (0, x[1] % y[1])
+
+
 def _cmp(x, y):
     """Sign of x - y when it is the same for every N >= 1, else None."""
     if x is None or y is None:
@@ -222,6 +229,7 @@ def _vector_op(node, args):
         step = args[4][0][1] if len(args) > 4 and args[4] else 1
         return a0[slice(args[1][0][1], args[2][0][1], step)] if step else None
     binary = {"Add": _add, "Sub": lambda x, y: _add(x, _neg(y)), "Mul": _mul, "Div": _div, "Equal": _equal,
+              "Mod": _mod,
               "Max": lambda x, y: x if _cmp(x, y) in (0, 1) else y if _cmp(x, y) == -1 else None,
               "Min": lambda x, y: x if _cmp(x, y) in (0, -1) else y if _cmp(x, y) == 1 else None}
     if op in binary and len(args) == 2 and all(a is not None for a in args):
