@@ -7,7 +7,10 @@ earlier process computed. A cached file is used only if it loads (format, versio
 same problem (system and parameters, grid, settings); anything else is recomputed and rewritten. An unwritable
 folder is not an error: the result is returned unsaved.
 
-The default paths of every command's outputs are here too, so the command line holds no policy of its own.
+The default paths of every command's outputs are here too, so the command line holds no policy of its own:
+cached results under :func:`grids_folder`, everything else a command writes under :func:`runs_folder`
+(``$HJVERIFY_RUNS``, else ``./runs``; git-ignored, so a user's runs never replace the reference results the
+documentation cites under ``reports/``).
 """
 
 from __future__ import annotations
@@ -39,6 +42,11 @@ def grids_folder() -> Path:
     return Path(os.environ.get("HJVERIFY_GRIDS", "grids"))
 
 
+def runs_folder() -> Path:
+    """Where commands write by default: ``$HJVERIFY_RUNS``, or ``./runs``."""
+    return Path(os.environ.get("HJVERIFY_RUNS", "runs"))
+
+
 MAX_NAME = 120  #: longest generated file name: longer ones keep a readable prefix and a hash of the whole
 
 
@@ -66,24 +74,28 @@ def default_solution_path(system_name: str, gamma: float, shape, root: str | os.
 
 
 def default_certificate_path(system_name: str, horizon, label: str) -> Path:
-    """``certificates/<system>_h<H|inf>_<label>.npz``: where ``hjverify certify`` writes by default."""
-    return Path("certificates") / bounded_name(f"{system_name}_h{hz.short(horizon)}_{label}")
+    """``runs/certificates/<system>_h<H|inf>_<label>.npz``: where ``hjverify certify`` writes by default."""
+    return runs_folder() / "certificates" / bounded_name(f"{system_name}_h{hz.short(horizon)}_{label}")
 
 
 def default_plot_dir(system_name: str) -> Path:
-    return Path("reports") / system_name
+    """``runs/<system>/``: ``hjverify plot``'s figures."""
+    return runs_folder() / system_name
 
 
 def default_checkpoint_path(system_name: str, label: str, seed: int) -> Path:
-    return Path("reports") / "train" / bounded_name(f"{system_name}_{label}_seed{seed}", ".safetensors")
+    """``runs/train/<system>_<label>_seed<S>.safetensors``: ``hjverify train``'s checkpoint."""
+    return runs_folder() / "train" / bounded_name(f"{system_name}_{label}_seed{seed}", ".safetensors")
 
 
 def default_report_dir(system_name: str) -> Path:
-    return Path("reports") / f"audit_{system_name}"
+    """``runs/audit_<system>/``: ``hjverify audit``'s report."""
+    return runs_folder() / f"audit_{system_name}"
 
 
 def default_experiment_dir(system_name: str) -> Path:
-    return Path("reports") / f"experiment_{system_name}"
+    """``runs/experiment_<system>/``: ``hjverify experiment``'s report."""
+    return runs_folder() / f"experiment_{system_name}"
 
 
 def load_or_compute(path: Path, load, accept, compute, save, on_compute=None):
@@ -130,9 +142,16 @@ class DiskCache:
     :class:`hjverify.certify.resources.Resources`. ``on_compute(path)`` is called before anything is computed
     (the command line uses it to say so)."""
 
-    def __init__(self, root: str | os.PathLike | None = None, on_compute: Callable[[Path], None] | None = None):
+    def __init__(self, root: str | os.PathLike | None = None, on_compute: Callable[[Path], None] | None = None,
+                 certify_progress: Callable[[int, int, str], None] | None = None):
         self._root = None if root is None else Path(root)
         self.on_compute = on_compute
+        self.certify_progress = certify_progress  #: ``(done, total, stage)`` while a certificate is computed
+
+    def _certify(self, system, states, h) -> Certificate:
+        report = self.certify_progress
+        progress = None if report is None else (lambda stage, n_open: report(len(states) - n_open, len(states), stage))
+        return certify_states(system, states, h, resources=self, progress=progress)
 
     @property
     def root(self) -> Path:
@@ -172,9 +191,24 @@ class DiskCache:
             return {**stats, "path": str(path), "sha256": sha}
         return stats
 
+    def certificate_of(self, system, states, horizon, label: str) -> Certificate:
+        """The certificate of ``states`` for ``horizon`` (e.g. the audit's picture slice), cached under ``label``
+        and a hash of the states; certified with this cache's resources."""
+        h = hz.resolve(horizon, system)
+        states = np.ascontiguousarray(states, np.float64)
+        digest = hashlib.sha256(states.tobytes()).hexdigest()[:16]
+        path = self.root / bounded_name(f"{system.name}_{label}_h{hz.short(h)}_{digest}")
+
+        def accept(cert):
+            return (cert.system.describe() == system.describe() and cert.horizon == h
+                    and np.array_equal(cert.states, states))
+
+        return load_or_compute(path, lambda p: load_certificate(p, self), accept,
+                               lambda: self._certify(system, states, h), save_certificate, self.on_compute)
+
     def certified_sample(self, system, n: int, seed: int = 0, horizon=EPISODE) -> Certificate:
         """The certificate of :func:`audit_states` (``n`` states, ``seed``), cached; certified with this cache's
-        resources."""
+        resources (``certify_progress`` hears how far it is)."""
         h = hz.resolve(horizon, system)
         states = audit_states(system, n, seed)
         path = self.root / bounded_name(f"{system.name}_audit_h{hz.short(h)}_n{n}_seed{seed}")
@@ -184,10 +218,9 @@ class DiskCache:
                                                                                                        states)
 
         return load_or_compute(path, lambda p: load_certificate(p, self), accept,
-                               lambda: certify_states(system, states, h, resources=self), save_certificate,
-                               self.on_compute)
+                               lambda: self._certify(system, states, h), save_certificate, self.on_compute)
 
 
 __all__ = ["DiskCache", "audit_states", "default_certificate_path", "default_checkpoint_path",
            "default_experiment_dir", "default_plot_dir", "default_report_dir", "default_solution_path",
-           "grids_folder", "load_or_compute"]
+           "grids_folder", "load_or_compute", "runs_folder"]

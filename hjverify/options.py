@@ -70,13 +70,15 @@ def str_tuple(text: str) -> tuple[str, ...]:
 
 
 def parse_grid(text: str | None):
-    """``--grid``: one node count for every axis, or a comma-separated count per axis."""
+    """``--grid``: one node count for every axis, or a count per axis separated by commas or ``x`` (``31,31,41,41``
+    or ``31x31x41x41``, the form file names use)."""
     if text is None:
         return None
     try:
-        sizes = [int(t) for t in text.split(",")]
+        sizes = [int(t) for t in text.lower().replace("x", ",").split(",")]
     except ValueError:
-        raise UsageError(f"--grid {text!r} is not a node count or a comma-separated list of counts") from None
+        raise UsageError(f"--grid {text!r} is not a node count or a list of counts such as 31,31,41,41 or "
+                         "31x31x41x41") from None
     if any(n < 2 for n in sizes):
         raise UsageError(f"--grid {text!r}: every axis needs at least 2 nodes")
     return sizes[0] if len(sizes) == 1 else sizes
@@ -86,9 +88,11 @@ _PARSERS = {"float": finite_float, "int": int, "str": str, "int | None": int, "f
             "str | None": str, "tuple[int, ...]": int_tuple, "tuple[str, ...]": str_tuple}
 
 
-def add_field_options(parser, cls, names=None) -> None:
+def add_field_options(parser, cls, names=None, defaults=None, defaults_from: str = "") -> None:
     """Add ``--field-name`` options for the fields ``names`` (default: all) of dataclass ``cls``; unset options
-    stay absent from the namespace, so the dataclass's own defaults apply."""
+    stay absent from the namespace, so the dataclass's own defaults apply. ``defaults`` (field -> value) are the
+    defaults the command really uses (a recipe's), shown in the help as ``default (defaults_from): value``."""
+    defaults = defaults or {}
     for f in fields(cls):
         if (names is not None and f.name not in names) or "help" not in f.metadata:
             continue
@@ -99,11 +103,12 @@ def add_field_options(parser, cls, names=None) -> None:
             continue
         choices = f.metadata.get("choices")
         choices = choices() if callable(choices) else choices
-        default = f.default if f.default is not MISSING else None
+        default = defaults.get(f.name, f.default if f.default is not MISSING else None)
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        where = f" {defaults_from}" if f.name in defaults and defaults_from else ""
         kind = seed_int if f.name == "seed" else f.metadata.get("parse") or _PARSERS[str(f.type)]
         parser.add_argument(flag, dest=f.name, type=kind, choices=choices, default=argparse.SUPPRESS,
-                            metavar=f.metadata.get("metavar"), help=f"{f.metadata['help']} (default: {shown})")
+                            metavar=f.metadata.get("metavar"), help=f"{f.metadata['help']} (default{where}: {shown})")
 
 
 def json_object(text: str) -> dict:

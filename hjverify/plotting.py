@@ -7,6 +7,7 @@ with matplotlib's object API (``Figure`` + ``FigureCanvasAgg``), so nothing here
 from __future__ import annotations
 
 import itertools
+import json
 from pathlib import Path
 
 import numpy as np
@@ -49,18 +50,32 @@ def new_figure(figsize):
     return fig
 
 
-def save_png(fig, path: Path) -> Path:
-    """Write ``fig`` as a PNG (110 dpi) to ``path``, atomically."""
+def save_png(fig, path: Path, data: dict | None = None) -> Path:
+    """Write ``fig`` as a PNG (110 dpi) to ``path``, atomically. ``data`` (what the figure shows: its legend
+    and the numbers behind it) is stored as JSON in the PNG's ``Description`` text chunk, so a test or a user can
+    read back what was drawn (:func:`figure_data`)."""
+    meta = {"Software": "hjverify"}
+    if data is not None:
+        meta["Description"] = json.dumps(data, default=float)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format="png", metadata=meta)
     return path
+
+
+def figure_data(path) -> dict:
+    """The ``data`` a figure was saved with (:func:`save_png`), read back from the PNG."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return json.loads(im.text.get("Description", "{}"))
 
 
 def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> list[Path]:
     """Save one PNG per cut: the zero level sets of every solution (same system and grid axes).
 
-    ``extra`` is an optional list of ``(label, values_on_grid)`` drawn the same way (e.g. a learned critic).
-    Returns the paths written.
+    ``extra`` is an optional list of ``(label, values_on_grid)`` or ``(label, values_on_grid, level)`` drawn the
+    same way at its level (default 0; a learned critic at its deployed threshold). A layer without a boundary in
+    a slice says so in the legend (all safe / none safe there). Returns the paths written.
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Rectangle
@@ -74,8 +89,8 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
     spec = base.system.plot
     i, j = spec.axes
     names, units = base.system.state_names, base.system.state_units
-    layers = [(lab, s, s.values) for lab, s in zip(labels or [label(s) for s in solutions], solutions)]
-    layers += [(lab, base, vals) for lab, vals in extra or []]
+    layers = [(lab, s, s.values, 0.0) for lab, s in zip(labels or [label(s) for s in solutions], solutions)]
+    layers += [(e[0], base, e[1], float(e[2]) if len(e) > 2 else 0.0) for e in extra or []]
     cut_axes = sorted(spec.cuts)
     out_dir = Path(out_dir)
     check_output(out_dir / "slice.png")  # the folder can be made and written: before any figure is drawn
@@ -87,13 +102,19 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
         fig = new_figure((5.2, 4.2))
         ax = fig.add_subplot()
         ax.contourf(X, Y, slice_values(base, g_full, cut) < 0, levels=[0.5, 1.5], colors=["0.85"])
-        handles = []
-        for n, (lab, sol, vals) in enumerate(layers):
-            vs = slice_values(sol, vals, cut)
+        handles, legend = [], []
+        for n, (lab, sol, vals, level) in enumerate(layers):
+            vs = slice_values(sol, vals, cut) - level
             c = _COLORS[n % len(_COLORS)]
-            if np.nanmax(vs) > 0 and np.nanmin(vs) < 0:
+            drawn = bool(np.nanmax(vs) > 0 and np.nanmin(vs) < 0)
+            if drawn:
                 ax.contour(X, Y, vs, levels=[0.0], colors=[c], linewidths=1.6)
-            handles.append(Line2D([], [], color=c, label=f"{lab}: {np.mean(vs > 0):.0%} safe"))
+            at = f" > {level:g}" if level else ""
+            note = "" if drawn else " (no boundary here)"
+            text = f"{lab}{at}: {np.mean(vs > 0):.1%} safe{note}"
+            handles.append(Line2D([], [], color=c, label=text))
+            legend.append({"label": lab, "level": level, "safe_fraction": float(np.mean(vs > 0)), "drawn": drawn,
+                           "text": text})
         handles.append(Rectangle((0, 0), 1, 1, color="0.85", label="failure set g < 0"))
         ax.legend(handles=handles, fontsize=7, loc="upper right")
         ax.set_xlabel(f"{names[i]} [{units[i]}]")
@@ -102,5 +123,6 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
         ax.set_title(f"{base.system.name}: zero level sets, {title}", fontsize=9)
         fig.tight_layout()
         stem = "_".join(f"{names[k]}{v:+g}" for k, v in cut.items()) or "plane"
-        paths.append(save_png(fig, out_dir / f"{base.system.name}_{names[i]}-{names[j]}_{stem}.png"))
+        paths.append(save_png(fig, out_dir / f"{base.system.name}_{names[i]}-{names[j]}_{stem}.png",
+                              {"cut": {names[k]: v for k, v in cut.items()}, "legend": legend}))
     return paths

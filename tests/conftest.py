@@ -27,5 +27,7 @@ def _session_grids(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def _grids_in_tmp(tmp_path, monkeypatch):
-    """Never write into the project's grids/ from tests."""
+    """Never write into the project's grids/ or runs/ from tests; progress lines only where a test asks."""
     monkeypatch.setenv("HJVERIFY_GRIDS", str(tmp_path / "grids"))
+    monkeypatch.setenv("HJVERIFY_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("HJVERIFY_PROGRESS", "none")

@@ -123,7 +123,7 @@ def test_truths_are_checked_before_use(truths, tmp_path):
     with pytest.raises(InputError, match="horizon"):
         check_truth(undiscounted, cp, 1.0, 500, "V")
     other = get_system("cartpole", {"force_mag": 5.0})
-    with pytest.raises(InputError, match="critic for"):
+    with pytest.raises(InputError, match="does not match the critic: cartpole with other parameters: force_mag"):
         check_truth(discounted, other, 0.9, None, "V")
     short = solve(cp, discounted.grid, gamma=0.9, max_iterations=2)
     with pytest.raises(InputError, match="did not converge"):
@@ -181,6 +181,26 @@ def test_malicious_pickle_refused_runs_nothing(tmp_path):
     assert not flag.exists()
 
 
+def _figures_say_what_the_report_says(rep_dir, out):
+    """Read back what each figure drew: the critic at the deployed threshold, a missing contour said, every
+    closed-loop row with its certified starts, the shield's failures over those alone."""
+    from hjverify.plotting import figure_data
+
+    thr = out["threshold"]
+    pic = figure_data(rep_dir / "critic_vs_certified.png")
+    assert pic["threshold"] == thr and f"threshold {thr:g}" in pic["legend"][0]
+    if not pic["critic_drawn"]:
+        assert "no boundary here" in pic["legend"][0]
+    for png in (rep_dir / "slices").glob("*.png"):
+        layer = next(e for e in figure_data(png)["legend"] if e["label"] == "learned critic")
+        assert layer["level"] == thr and (layer["drawn"] or "no boundary" in layer["text"])
+    for row in out["closed_loop"]["rows"]:
+        if row["filter"] == "certified shield":  # counted over the certified starts alone, and never fails there
+            assert row["failures"] == 0 and row["episodes"] == row["certified_starts"]
+        else:
+            assert 0 <= row["certified_starts"] <= row["episodes"]
+
+
 def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, truths):
     from hjverify.agent.checkpoint import save_checkpoint
     from hjverify.agent.config import TrainConfig
@@ -206,6 +226,7 @@ def test_audit_cli_json_on_a_checkpoint_and_a_coarse_grid(tmp_path, capsys, trut
     assert "Certified rates" in text and text.index("Certified rates") < text.index("Grid comparisons")
     assert str(tmp_path) not in text  # paths relative or by name
     assert (tmp_path / "rep" / "critic_vs_certified.png").exists()
+    _figures_say_what_the_report_says(tmp_path / "rep", out)
     assert any("empty" in w for w in out["info"]["truth_warnings"])
     # an empty horizon value is a computed answer: the audit runs without the flag and says so
     rc = main(["audit", str(ck), "--solution", str(sg), "--solution-inf", str(si), "--samples", "120",

@@ -543,7 +543,8 @@ def test_signals_stop_a_solve_and_keep_the_previous_output(tmp_path, sig, code):
     env = {**os.environ, "HJVERIFY_GRIDS": str(tmp_path / "grids"), "JAX_PLATFORMS": "cpu"}
     proc = subprocess.Popen([sys.executable, "-m", "hjverify", "solve", "cartpole", "--grid", "41",  # minutes
                              "--gamma", "0.9999", "--tol", "1e-10", "--dtype", "float64",
-                             "--max-iterations", "1000000", "--out", str(out)], env=env, stderr=subprocess.PIPE,
+                             "--max-iterations", "1000000", "--out", str(out), "--force"], env=env,
+                            stderr=subprocess.PIPE,
                             text=True)
     try:
         time.sleep(8.0)  # past the imports, inside the sweeps

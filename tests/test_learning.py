@@ -143,3 +143,27 @@ def test_train_cli_tiny(tmp_path, capsys):
 def test_train_kart_tiny():
     r = train("kart", TrainConfig(episodes=2, learning_starts=10, batch_size=8, max_episode_steps=30))
     assert len(r.log) == 2 and r.env_steps > 0
+
+
+def test_a_run_without_updates_warns_and_a_failed_threshold_check_fails_the_command(tmp_path, monkeypatch, capsys):
+    from hjverify.agent.config import RECIPES
+    from hjverify.learning import train as train_module
+
+    res = train("cartpole", TrainConfig(**{**RECIPES["paper"], "episodes": 2, "seed": 3}))
+    assert res.gradient_updates == 0 and res.env_steps < 256
+    assert any("no gradient updates" in w for w in res.warnings())
+    assert res.threshold_verified is None  # the paper's fixed threshold has no check to fail
+    failed = {"rule": "certified+closed-loop", "threshold": 0.044, "episodes": 30, "failures": 30, "verified": False,
+              "tried": []}
+    monkeypatch.setattr(train_module, "train", lambda *a, **k: (setattr(res, "threshold_choice", failed), res)[1])
+    out = tmp_path / "c.safetensors"
+    rc = main(["train", "cartpole", "--episodes", "2", "--out", str(out), "--format", "json"])
+    cap = capsys.readouterr()
+    data = json.loads(cap.out)
+    assert rc == 1 and out.is_file()  # written for inspection, but the command fails
+    assert data["threshold_verified"] is False and data["gradient_updates"] == 0 and len(data["warnings"]) == 2
+    assert "WARNING: no gradient updates" in cap.err and "closed-loop check failed" in cap.err
+    assert main(["train", "cartpole", "--episodes", "2", "--out", str(out), "--force",
+                 "--allow-unverified-threshold"]) == 0
+    text = capsys.readouterr().out
+    assert "CHECK FAILED, 30 of 30 check episodes failed" in text and "gradient updates" in text

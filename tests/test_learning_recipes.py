@@ -188,3 +188,16 @@ def test_experiment_quick_runs_end_to_end(tmp_path, capsys):
         assert (tmp_path / "exp" / f).exists()
     text = (tmp_path / "exp" / "experiment.md").read_text()
     assert "certified false-safe" in text and "certified shield" in text
+    from hjverify.plotting import figure_data
+
+    fig = figure_data(tmp_path / "exp" / "experiment.png")  # what was drawn, read back from the picture
+    agents = json.loads((tmp_path / "exp" / "experiment.json").read_text())["agents"]
+    assert set(fig["return"]) == set(agents)
+    for f, curve in fig["return"].items():  # a curve equal to one already drawn is labelled with it, not hidden
+        if "same_as" in curve:
+            assert agents[f]["return_mean"] == agents[curve["same_as"]]["return_mean"]
+        else:
+            assert np.allclose(curve["mean"], agents[f]["return_mean"])
+    for v in fig["monitor"].values():
+        assert all(0 <= x <= 100 for x in v["upper"] + v["lower"])
+    assert fig["bars"]["cl_reset"] == {f: a["cl_reset"]["mean"] for f, a in out["agents"].items()}

@@ -1,14 +1,16 @@
 """Progress lines: the contraction's prediction of the remaining sweeps, silence off a terminal."""
 
 import io
+import json
 import math
+import os
 import subprocess
 import sys
 
 import pytest
 
-from hjverify import Grid, get_system, solve
-from hjverify.progress import Bar, SolveProgress, enabled, sweeps_left
+from hjverify import Grid, get_system, progress, solve
+from hjverify.progress import Bar, SolveProgress, enabled, mode, set_mode, sweeps_left
 from hjverify.solving.solver import SolverSettings
 
 
@@ -22,12 +24,43 @@ def test_sweeps_left_is_the_first_k_whose_predicted_bound_meets_the_tolerance(ga
     assert sweeps_left(change, 1.0, tol) == 0  # no contraction, no prediction
 
 
-def test_nothing_is_drawn_off_a_terminal():
+def test_nothing_is_drawn_with_progress_off():
     buf = io.StringIO()
-    assert not enabled(buf)
-    with Bar("x", total=3, stream=buf) as bar:
-        bar.set(2, total=3, note="n")
-    assert buf.getvalue() == ""
+    set_mode("none")
+    try:
+        assert not enabled(buf)
+        with Bar("x", total=3, stream=buf) as bar:
+            bar.set(2, total=3, note="n")
+        assert buf.getvalue() == ""
+    finally:
+        set_mode(None)
+
+
+def test_off_a_terminal_progress_is_plain_lines_at_most_every_ten_seconds(monkeypatch):
+    monkeypatch.setenv("HJVERIFY_PROGRESS", "auto")
+    buf = io.StringIO()
+    assert mode(buf) == "plain"
+    clock = [0.0]
+    monkeypatch.setattr(progress.time, "monotonic", lambda: clock[0])
+    with Bar("certify", total=100, unit="state", stream=buf) as bar:
+        for k in range(100):
+            clock[0] += 0.5  # 50 s of work in all
+            bar.set(k + 1, undecided=100 - k)
+    lines = buf.getvalue().splitlines()
+    assert 4 <= len(lines) <= 5 and all(line.startswith("hjverify: certify: ") for line in lines), lines
+    assert "20/100 states, undecided 81" in lines[0]
+
+
+def test_a_command_off_a_terminal_says_each_stage_on_stderr_and_keeps_stdout_clean(tmp_path):
+    env = {**os.environ, "HJVERIFY_PROGRESS": "auto", "HJVERIFY_GRIDS": str(tmp_path / "g")}
+    res = subprocess.run([sys.executable, "-m", "hjverify", "solve", "double-integrator", "--grid", "21",
+                          "--format", "json", "--out", str(tmp_path / "s.npz")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "hjverify: solve (at " in res.stderr and "hjverify: save (at " in res.stderr
+    data = json.loads(res.stdout)  # stdout is the JSON alone
+    assert set(data["timing"]) == {"solve", "save", "total"}
+    assert data["timing"]["total"] >= data["timing"]["solve"] + data["timing"]["save"]
 
 
 def test_a_solve_on_a_terminal_shows_the_bound_against_the_target_and_the_sweeps_left():
@@ -49,3 +82,16 @@ def test_the_command_line_is_silent_on_stderr_when_it_is_not_a_terminal(tmp_path
                         "--out", str(tmp_path / "di.npz")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stderr == ""
+
+
+def test_a_cache_reports_how_far_a_certificate_it_computes_is(tmp_path):
+    from hjverify import DiskCache
+
+    heard = []
+    cache = DiskCache(tmp_path, certify_progress=lambda done, total, stage: heard.append((done, total, stage)))
+    cert = cache.certified_sample(get_system("double-integrator"), 40, seed=1)
+    assert heard and all(total == 40 and 0 <= done <= 40 for done, total, _ in heard)
+    assert heard[-1][0] == 40 - int((cert.verdict == 0).sum())
+    heard.clear()
+    cache.certified_sample(get_system("double-integrator"), 40, seed=1)  # cached: nothing to report
+    assert heard == []

@@ -126,8 +126,9 @@ def test_functions_are_short():
     assert not long, "functions over the limit: " + ", ".join(long)
 
 
-def test_the_command_line_module_is_thin():
-    assert len((ROOT / "cli.py").read_text().splitlines()) <= 350
+def test_the_command_line_modules_are_thin():
+    for f in (ROOT / "cli").glob("*.py"):
+        assert len(f.read_text().splitlines()) <= 350, f.name
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["solve", "cartpol"], ["audit", "--help"], ["solve", "cartpole",

@@ -59,11 +59,11 @@ def test_huge_samples_and_states_are_refused_with_the_figure(tmp_path, capsys, m
     from hjverify import safeio
 
     np.save(tmp_path / "many.npy", np.zeros((200_000, 4), np.float32))
-    monkeypatch.setattr(safeio, "host_memory", lambda: 64 << 20)  # a machine with 64 MiB free
-    one_line_error(capsys, main(["certify", "cartpole", "--states", str(tmp_path / "many.npy"), "--out",
-                                 str(tmp_path / "c.npz")]), "MiB is available")
+    with monkeypatch.context() as m:
+        m.setattr(safeio, "host_memory", lambda: 64 << 20)  # a machine with 64 MiB free
+        one_line_error(capsys, main(["certify", "cartpole", "--states", str(tmp_path / "many.npy"), "--out",
+                                     str(tmp_path / "c.npz")]), "MiB is available")
     sol = tmp_path / "di.npz"
-    monkeypatch.undo()
     assert main(["solve", "double-integrator", "--grid", "11", "--out", str(sol)]) == 0
     capsys.readouterr()
     one_line_error(capsys, main(["validate", str(sol), "--samples", str(10 ** 10)]), "TiB")

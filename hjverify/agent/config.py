@@ -48,7 +48,8 @@ class TrainConfig:
     safety_lr: float = _option(1e-3, "Adam learning rate of the safety critics")
     batch_size: int = _option(256, "minibatch size")
     buffer_size: int = _option(100_000, "replay capacity (transitions)")
-    learning_starts: int = _option(64, "environment steps of uniform random nominal actions before updates begin")
+    learning_starts: int = _option(64, "environment steps of uniform random nominal actions before updates begin "
+                                   "(updates also wait until the replay holds batch_size transitions)")
     tau: float = _option(0.005, "Polyak averaging rate of all target networks")
     target_entropy_scale: float = _option(0.75, "target entropy = scale * log(n_actions); < 0.98 for few actions")
     updates_per_step: int = _option(1, "gradient updates per environment step")

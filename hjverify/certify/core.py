@@ -115,7 +115,7 @@ class Certificate:
         s = self.summary()
         return [("system", s["system"]), ("horizon", hz.short(self.horizon)), ("states", s["n"]),
                 ("safe (witness)", s["safe"]), ("unsafe (refuted)", s["unsafe"]), ("undecided", s["undecided"]),
-                ("seconds", s["seconds"]), ("states / s", s["states_per_second"]),
+                ("certification seconds", s["seconds"]), ("states / s", s["states_per_second"]),
                 *[(f"  by {k}", v) for k, v in s["decided_by"].items()]]
 
 

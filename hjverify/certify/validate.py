@@ -13,6 +13,7 @@ from ..errors import InputError
 from ..horizon import EPISODE
 from ..safeio import check_memory
 from ..stats import share
+from ..systems import difference
 from .core import SAFE, UNDECIDED, UNSAFE, CertifySettings, certify_bytes, certify_states
 
 
@@ -24,8 +25,8 @@ def validate(solution, samples: int = 1000, horizon=EPISODE, seed: int = 0,
     system, grid = solution.system, solution.grid
     if certificate is not None:
         if certificate.system.describe() != system.describe():
-            raise InputError("the certificate is for another system or other parameters than the solution",
-                             param="certificate")
+            raise InputError(f"the certificate does not match the solution: "
+                             f"{difference(certificate.system, system)} (the certificate's first)", param="certificate")
         cert = certificate
         states = cert.states
         inside = grid.contains(states)
@@ -46,7 +47,8 @@ def validate(solution, samples: int = 1000, horizon=EPISODE, seed: int = 0,
         cert = certify_states(system, states, horizon, settings, resources=resources)
     v = solution.value_at(states)
     out = {"solution": solution.provenance(), "samples": len(states), "seed": None if certificate else seed,
-           "horizon": hz.to_json(cert.horizon), "seconds": cert.seconds, "certificate": cert.counts(),
+           "horizon": hz.to_json(cert.horizon), "certificate_seconds": cert.seconds,
+           "certificate": cert.counts(),
            "certificate_sha256": cert.sha256, "certificate_checked": cert.checked}
     for name, mask in (("positive", v > 0), ("nonpositive", ~(v > 0))):
         n = int(mask.sum())
@@ -69,5 +71,5 @@ def validation_rows(res: dict, solution_path: str) -> list[tuple[str, object]]:
                                                        f"{100 * c['ci95'][1]:.1f}]"))
     for kind, c in (res.get("certificate_checked") or {}).items():
         rows.append((f"checked: {kind.replace('_', ' ')}", f"{c['n']} ({c['checked']})"))
-    rows.append(("seconds", res["seconds"]))
+    rows.append(("certificate seconds (when it was made)", res["certificate_seconds"]))
     return rows

@@ -32,8 +32,10 @@ from ..errors import InputError
 from ..horizon import EPISODE, FOREVER
 from ..io.solution import load_solution
 from ..options import setting
+from ..progress import Stages
 from ..solving import SolverSettings
 from ..solving.grid import Grid
+from ..systems import difference
 from .critics import other_physics
 from .metrics import bellman_check, boundary_mask, certified_rates, set_metrics
 from .rollouts import closed_loop
@@ -70,8 +72,8 @@ def check_truth(sol, system, gamma: float, horizon, what: str, allow_unconverged
     values, or (unless ``allow_unconverged``) an iteration stopped before its stop rule. Returns warnings (an
     empty safe set is a computed answer, not an error, but it is reported)."""
     if sol.system.describe() != system.describe():
-        raise InputError(f"{what} {sol.source or ''} is for {sol.system!r}, the critic for {system!r}",
-                         param="solution")
+        raise InputError(f"{what} {sol.source or ''} does not match the critic: {difference(sol.system, system)} "
+                         "(the solution's first)", param="solution")
     if abs(sol.gamma - gamma) > 1e-12:
         raise InputError(f"{what} {sol.source or ''} has gamma {sol.gamma}, expected {gamma}", param="solution")
     if check_horizon and sol.horizon != horizon:
@@ -170,7 +172,10 @@ class AuditReport:
                 ("false-unsafe rate (certified)", interval(c["false_unsafe_rate"]))]
         for row in (self.closed_loop or {}).get("rows", []):
             rows.append((f"closed loop: {row['filter']}, {row['starts']}, {row['nominal']}",
-                         f"{row['failures']}/{row['episodes']} failed, shield rate {100 * row['shield_rate']:.1f} %"))
+                         f"{row['failures']}/{row['episodes']} failed"
+                         f"{' of the certified starts' if 'uncertified_starts_failed' in row else ''}, "
+                         f"{row.get('certified_starts', '?')} starts certified, "
+                         f"shield rate {100 * row['shield_rate']:.1f} %"))
         return rows + [("Bellman residual", self.contraction["bellman_residual"]),
                        ("error bound r/(1-gamma)", self.contraction["error_bound"])]
 
@@ -197,15 +202,20 @@ def verdict_slice(system, critic, n: int = 41, horizon=EPISODE, cache=None) -> d
     states[:, i], states[:, j] = u.reshape(-1), v.reshape(-1)
     for k, val in fixed.items():
         states[:, k] = val
-    cert = certify_states(system, states, horizon, resources=cache)
+    cached = getattr(cache, "certificate_of", None)  # a DiskCache keeps the slice's verdicts for the next audit
+    cert = (cached(system, states, horizon, f"slice{n}") if cached is not None
+            else certify_states(system, states, horizon, resources=cache))
     return {"axes": [i, j], "fixed": {str(k): v for k, v in fixed.items()}, "n": n, "horizon": hz.to_json(cert.horizon),
             "states": states, "verdict": cert.verdict, "critic": critic(states).max(axis=1)}
 
 
 def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100, seed: int = 0,
-          allow_unconverged: bool = False, slice_points: int = 41, cache=None) -> AuditReport:
+          allow_unconverged: bool = False, slice_points: int = 41, cache=None, stages: Stages | None = None
+          ) -> AuditReport:
     """Measure ``critic`` against ``certificate`` (certified states inside the constraint set), in the closed
-    loop, and against the grid truths ``discounted`` (V_γ at its own γ) and ``undiscounted`` (γ = 1)."""
+    loop, and against the grid truths ``discounted`` (V_γ at its own γ) and ``undiscounted`` (γ = 1). ``stages``
+    times each stage (announcing it as it starts); the report's ``info["timing"]`` has the times."""
+    stages = stages if stages is not None else Stages(False)
     cache = cache if cache is not None else DiskCache()
     system = discounted.system
     if discounted.grid != undiscounted.grid:
@@ -213,38 +223,46 @@ def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100,
     if abs(discounted.gamma - critic.gamma) > 1e-12:
         raise InputError(f"solution has gamma {discounted.gamma}, the critic {critic.gamma}", param="solution")
     if certificate.system.describe() != system.describe():
-        raise InputError("the certificate is for another system or other parameters", param="certificate")
+        raise InputError(f"the certificate does not match the solution: {difference(certificate.system, system)} "
+                         "(the certificate's first)", param="certificate")
     warnings = (check_truth(discounted, system, critic.gamma, None, "discounted truth", allow_unconverged)
                 + check_truth(undiscounted, system, 1.0, None, "undiscounted truth", allow_unconverged,
                               check_horizon=False))
     thr = float(critic.threshold)
-    certified = certified_rates(critic(certificate.states).max(axis=1) > thr, certificate)
     grid = discounted.grid
     nodes = grid.states(np.float64).reshape(-1, grid.ndim)
-    q_hat = critic(nodes)
+    with stages(f"critic on the certified sample and the {len(nodes):,} grid nodes"):
+        certified = certified_rates(critic(certificate.states).max(axis=1) > thr, certificate)
+        q_hat = critic(nodes)
     v_hat = q_hat.max(axis=1)
     truths = {"discounted": discounted, "undiscounted": undiscounted}
     agreement = {k: grid_agreement(v_hat, q_hat, sol, certificate, thr) for k, sol in truths.items()}
     loop = None
     if rollouts and system.env_id is not None:
-        loop = closed_loop(critic, discounted, certificate, rollouts, seed=seed, cache=cache)
-    contraction = bellman_check(q_hat, discounted)
-    picture = verdict_slice(system, critic, slice_points, certificate.horizon, cache) if slice_points else None
+        with stages(f"closed loop ({rollouts} episodes per row)"):
+            loop = closed_loop(critic, discounted, certificate, rollouts, seed=seed, cache=cache)
+    with stages("Bellman residual"):
+        contraction = bellman_check(q_hat, discounted)
+    picture = None
+    if slice_points:
+        with stages(f"picture ({slice_points}x{slice_points} certified slice)"):
+            picture = verdict_slice(system, critic, slice_points, certificate.horizon, cache)
     return AuditReport(
         system.name, critic.gamma, thr, certified, loop, agreement, contraction,
         critic=critic.provenance(), truths={k: s.provenance() for k, s in truths.items()},
         allow_unconverged=allow_unconverged,
         info={"nodes": len(nodes), "nodes_inside_constraints": int(np.sum(discounted.margin >= 0)),
-              "truth_warnings": warnings},
+              "truth_warnings": warnings, "timing": stages.timing()},
         critic_values=v_hat.reshape(grid.shape), solutions=truths, certificate=certificate,
         verdict_slice=picture,
     )
 
 
 def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | None = None, discounted_path=None,
-              undiscounted_path=None, cache: DiskCache | None = None) -> AuditReport:
+              undiscounted_path=None, cache: DiskCache | None = None, stages: Stages | None = None) -> AuditReport:
     """The whole audit of ``critic``: its truths (:func:`load_truths`), the certified sample of
-    ``settings.samples`` states (cached), then :func:`audit`."""
+    ``settings.samples`` states (cached), then :func:`audit`; ``stages`` as there."""
+    stages = stages if stages is not None else Stages(False)
     settings = settings or AuditSettings()
     cache = cache if cache is not None else DiskCache()
     physics = None if critic.params_given else other_physics(critic)
@@ -252,11 +270,14 @@ def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | Non
         raise InputError(physics, param="params")
     system = critic.system
     horizon, why = audit_horizon(system, settings.horizon, cache)
-    discounted, undiscounted = load_truths(system, critic.gamma, grid, discounted_path, undiscounted_path,
-                                           cache=cache, allow_unconverged=settings.allow_unconverged)
-    cert = cache.certified_sample(system, settings.samples, settings.seed, horizon)
+    with stages("grid truths (V_gamma and V_inf)"):
+        discounted, undiscounted = load_truths(system, critic.gamma, grid, discounted_path, undiscounted_path,
+                                               cache=cache, allow_unconverged=settings.allow_unconverged)
+    with stages(f"certified sample ({settings.samples:,} states)"):
+        cert = cache.certified_sample(system, settings.samples, settings.seed, horizon)
     rep = audit(critic, discounted, undiscounted, cert, rollouts=settings.rollouts, seed=settings.seed,
-                allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache)
+                allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache,
+                stages=stages)
     if why:
         rep.info["horizon_note"] = why
     return rep

@@ -96,10 +96,13 @@ def _closed_loop(cl) -> list[str]:
         f"{cl['threshold']:g})",
         "",
         "Same starts and nominal seeds in every row of a block. Zero failures: the bound ln(1/β)/N with "
-        f"β = {cl['beta']:g} (and the scenario bound ε).",
+        f"β = {cl['beta']:g} (and the scenario bound ε). *Certified* counts the starts proven safe for the "
+        "episode; the certified shield vouches only for those, so its failures are counted over them (its "
+        "pass-through episodes from the other starts are in the last column).",
         "",
-        "| starts | nominal | filter | failures | rate [95 % CI] | shield rate | mean length | bound if 0 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| starts | nominal | filter | certified | failures | rate [95 % CI] | shield rate | mean length | bound if 0 |"
+        " uncertified starts failed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in cl["rows"]:
         ci = r["failure_rate_ci95"]
@@ -107,9 +110,10 @@ def _closed_loop(cl) -> list[str]:
         if "zero_failure_bound" in r:
             eps = r["scenario_epsilon"]
             bound = f"{_pct(r['zero_failure_bound'])} (ε {_pct(eps) if eps < 1 else 'vacuous'})"
-        lines.append(f"| {r['starts']} | {r['nominal']} | {r['filter']} | {r['failures']}/{r['episodes']} | "
+        lines.append(f"| {r['starts']} | {r['nominal']} | {r['filter']} | {r.get('certified_starts', '–')} | "
+                     f"{r['failures']}/{r['episodes']} | "
                      f"{_pct(r['failure_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {_pct(r['shield_rate'])} | "
-                     f"{r['mean_length']:.1f} | {bound} |")
+                     f"{r['mean_length']:.1f} | {bound} | {r.get('uncertified_starts_failed', '')} |")
     return lines + [""]
 
 
@@ -167,24 +171,34 @@ def _verdict_picture(rep, out_dir: Path) -> Path | None:
         ax.scatter(S[m, i], S[m, j], s=14, color=c, marker="s", linewidths=0)
     U, W = S[:, i].reshape(n, n), S[:, j].reshape(n, n)
     crit = sl["critic"].reshape(n, n) - rep.threshold
-    if crit.min() < 0 < crit.max():
+    crit_drawn = bool(crit.min() < 0 < crit.max())
+    if crit_drawn:
         ax.contour(U, W, crit, levels=[0.0], colors=["k"], linewidths=1.8)
     vg = rep.solutions["discounted"].value_at(S).reshape(n, n)
-    if np.nanmin(vg) < 0 < np.nanmax(vg):
+    grid_drawn = bool(np.nanmin(vg) < 0 < np.nanmax(vg))
+    if grid_drawn:
         ax.contour(U, W, vg, levels=[0.0], colors=["tab:blue"], linewidths=1.2, linestyles="--")
+    crit_safe = float(np.mean(crit > 0))
+    crit_label = (f"critic: max Q̂ = threshold {rep.threshold:g} ({crit_safe:.1%} of the slice safe)" if crit_drawn
+                  else f"critic: no boundary here, max Q̂ {'>' if crit_safe else '≤'} threshold {rep.threshold:g} "
+                       "everywhere")
     names, units = system.state_names, system.state_units
     ax.set(xlabel=f"{names[i]} [{units[i]}]", ylabel=f"{names[j]} [{units[j]}]")
     fixed = ", ".join(f"{names[int(k)]} = {v:g}" for k, v in sl["fixed"].items())
     h = "forever" if sl["horizon"] is None else f"{sl['horizon']} steps"
     ax.set_title(f"critic vs certified verdicts (safe for {h}){', ' + fixed if fixed else ''}", fontsize=8)
-    handles = [Line2D([], [], color="k", label="critic: max Q̂ = threshold"),
-               Line2D([], [], color="tab:blue", ls="--", label="grid V_γ = 0"),
+    handles = [Line2D([], [], color="k", label=crit_label),
+               Line2D([], [], color="tab:blue", ls="--", label="grid V_γ = 0" + ("" if grid_drawn else
+                                                                                   " (no boundary here)")),
                Line2D([], [], color="tab:green", marker="s", ls="", label="certified safe"),
                Line2D([], [], color="tab:red", marker="s", ls="", label="certified unsafe"),
                Line2D([], [], color="0.6", marker="s", ls="", label="undecided")]
     ax.legend(handles=handles, fontsize=7, loc="upper right")
     fig.tight_layout()
-    return save_png(fig, out_dir / "critic_vs_certified.png")
+    counts = {name: int(np.sum(sl["verdict"] == v)) for v, name in ((1, "safe"), (-1, "unsafe"), (0, "undecided"))}
+    return save_png(fig, out_dir / "critic_vs_certified.png",
+                    {"legend": [h.get_label() for h in handles], "threshold": rep.threshold,
+                     "critic_safe_fraction": crit_safe, "critic_drawn": crit_drawn, "verdicts": counts})
 
 
 def _error_histogram(rep, out_dir: Path) -> Path:
@@ -214,7 +228,7 @@ def write_audit_report(rep, out_dir, command: str) -> Path:
     check_report_folder(out_dir)
     picture = _verdict_picture(rep, out_dir)
     slices = plot_solutions([rep.solutions["discounted"], rep.solutions["undiscounted"]], out_dir / "slices",
-                            extra=[("learned critic", rep.critic_values)])
+                            extra=[("learned critic", rep.critic_values, rep.threshold)])
     _error_histogram(rep, out_dir)
     crit = rep.critic
     shape = rep.truths["discounted"]["grid_shape"]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..certify import SAFE
+from ..certify import SAFE, certify_states
 from ..safeio import check_interrupt
 from ..stats import clopper_pearson, scenario_epsilon, zero_failure_bound
 from ..systems.env import env_link
@@ -109,12 +109,22 @@ def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, ca
     return failed, steps, overrides, total
 
 
-def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, beta) -> dict:
+def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, beta, certified=None,
+         only_certified=False) -> dict:
+    """One closed-loop row. ``certified``: which starts are certified safe for the episode; the row says how
+    many, and with ``only_certified`` (the shield, which vouches only where it holds a witness) its failure count
+    is over those starts alone, the others' failures reported beside it."""
+    certified = np.ones(len(failed), bool) if certified is None else np.asarray(certified, bool)
+    extra = {"certified_starts": int(certified.sum())}
+    if only_certified:
+        extra["uncertified_starts_failed"] = int(np.sum(failed[~certified]))
+        failed, steps = failed[certified], steps[certified]
     n, k = len(failed), int(np.sum(failed))
     lo, hi = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
     row = {"filter": filter_name, "starts": starts_name, "nominal": nominal, "episodes": n, "failures": k,
            "failure_rate": k / n if n else float("nan"), "failure_rate_ci95": [lo, hi],
-           "shield_rate": overrides / max(total, 1), "mean_length": float(np.mean(steps)) if n else float("nan")}
+           "shield_rate": overrides / max(total, 1), "mean_length": float(np.mean(steps)) if n else float("nan"),
+           **extra}
     if n and k == 0:
         row["zero_failure_bound"] = zero_failure_bound(n, beta)
         row["scenario_epsilon"] = scenario_epsilon(n, beta)
@@ -123,7 +133,9 @@ def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, bet
 
 def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: float = 1e-6,
                 filters=("critic", "grid Q_gamma", "certified shield"), cache=None) -> dict:
-    """The closed-loop table: every start kind × nominal policy × filter, with the same starts and seeds."""
+    """The closed-loop table: every start kind × nominal policy × filter, with the same starts and seeds. The
+    starts of each kind are certified for the episode (the "certified safe" ones already are); every row says how
+    many of its starts were certified, and the shield's row counts failures over those alone."""
     system = discounted.system
     horizon = system.episode_steps
     grid_q = grid_critic(discounted)
@@ -135,20 +147,23 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
         counts[starts_name] = len(starts)
         if not len(starts):
             continue
+        certified = (np.ones(len(starts), bool) if starts_name == "certified safe" else
+                     certify_states(system, starts, horizon, resources=cache).verdict == SAFE)
         for nominal in nominals:
             check_interrupt()
             run_seed = seed + 1000 * s_i
             if "critic" in filters:
                 rows.append(_row("critic", starts_name, nominal,
                                  *run_filtered(system, critic, critic.threshold, starts, nominal, critic, run_seed,
-                                                horizon), beta))
+                                                horizon), beta, certified))
             if "grid Q_gamma" in filters:
                 rows.append(_row("grid Q_gamma", starts_name, nominal,
                                  *run_filtered(system, grid_q, critic.threshold, starts, nominal, critic, run_seed,
-                                                horizon), beta))
+                                                horizon), beta, certified))
             if "certified shield" in filters:
                 rows.append(_row("certified shield", starts_name, nominal,
-                                 *run_shield(system, starts, nominal, critic, run_seed, horizon, cache), beta))
+                                 *run_shield(system, starts, nominal, critic, run_seed, horizon, cache), beta,
+                                 certified, only_certified=True))
     return {"episodes": episodes, "horizon": horizon, "beta": beta, "threshold": critic.threshold,
             "start_counts": counts, "rows": rows}
 

@@ -204,36 +204,59 @@ def analyse(exp: dict, seed: int = 0) -> dict:
 
 
 def _figure(analysis: dict, path: Path) -> Path:
-    """Return over training, the monitor's certified false-safe rate, training failures and closed-loop failures."""
+    """Return over training, the monitor's certified false-safe rate, training failures and closed-loop failures,
+    in a 2 × 2 layout; configurations whose return curves coincide are drawn once, labelled together. The values
+    drawn are stored in the PNG (:func:`hjverify.plotting.figure_data`)."""
     agents = analysis["agents"]
     names = list(agents)
-    fig = new_figure((16, 3.8))
-    axes = fig.subplots(1, 4)
+    fig = new_figure((12, 8))
+    axes = fig.subplots(2, 2).ravel()
+    data: dict = {"return": {}, "monitor": {}, "bars": {}}
+    drawn: list = []  # (curve, [labels]) of the return curves drawn
     for f, a in agents.items():
-        ep = np.arange(1, len(a["return_mean"]) + 1)
-        axes[0].plot(ep, a["return_mean"], color=COLORS[f], label=LABELS[f])
-        axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=COLORS[f], alpha=0.2)
+        curve = np.asarray(a["return_mean"], float)
+        same = next((d for d in drawn if d[0].shape == curve.shape and np.array_equal(d[0], curve)), None)
+        if same is not None:
+            same[1].append(LABELS[f])
+            data["return"][f] = {"same_as": same[2]}
+            continue
+        drawn.append((curve, [LABELS[f]], f))
+        ep = np.arange(1, len(curve) + 1)
+        axes[0].plot(ep, curve, color=COLORS[f], lw=1.4)
+        axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=COLORS[f], alpha=0.15)
+        data["return"][f] = {"mean": curve.tolist()}
         if "monitor" in a:
-            axes[1].plot(a["monitor"]["episodes"], a["monitor"]["false_safe_upper"], "o-", color=COLORS[f],
-                         label=f"{LABELS[f]}: upper")
-            axes[1].plot(a["monitor"]["episodes"], a["monitor"]["false_safe_lower"], "o--", color=COLORS[f],
-                         label="lower")
-    axes[0].set(xlabel="episode", ylabel="return", title="Return (mean over seeds, 95% bootstrap band)")
-    axes[1].set(xlabel="episode", ylabel="%", title="Certified false-safe rate during training (monitor)")
+            mon = a["monitor"]
+            axes[1].plot(mon["episodes"], mon["false_safe_upper"], "o-", color=COLORS[f], label=f"{LABELS[f]}: upper")
+            axes[1].plot(mon["episodes"], mon["false_safe_lower"], "o--", color=COLORS[f], label="lower")
+            data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
+    from matplotlib.lines import Line2D
+
+    axes[0].legend(handles=[Line2D([], [], color=COLORS[f], label=" = ".join(labs)) for _, labs, f in drawn],
+                   fontsize=7)
+    axes[0].set(xlabel="episode", ylabel="return")
+    axes[0].set_title("Return (mean over seeds, 95 % bootstrap band)", fontsize=9)
+    top = max((max(v["upper"] + v["lower"]) for v in data["monitor"].values()), default=0.0)
+    axes[1].set_ylim(0, 100 if top > 50 else max(1.0, 1.1 * top))  # a rate: never drawn above 100 %
+    axes[1].set(xlabel="episode", ylabel="%")
+    axes[1].set_title("Certified false-safe rate during training (monitor)", fontsize=9)
+    if data["monitor"]:
+        axes[1].legend(fontsize=7)
     x = np.arange(len(names))
     for ax, key, title in ((axes[2], "failures_per_100", "Failures per 100 training episodes"),
-                           (axes[3], "cl_reset", "Closed loop (random nominal), failures from reset %")):
+                           (axes[3], "cl_reset", "Closed loop, random nominal: failures from reset (%)")):
         vals = [agents[f][key] for f in names]
         ax.bar(x, [v["mean"] for v in vals], color=[COLORS[f] for f in names],
                yerr=[[v["mean"] - v["lo"] for v in vals], [v["hi"] - v["mean"] for v in vals]], capsize=5)
         ax.set_xticks(x, names, fontsize=8)
-        ax.set(title=title)
-    axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=7)
+        ax.set_title(title, fontsize=9)
+        if key == "cl_reset":
+            ax.set_ylim(0, min(100.0, max(1.0, 1.15 * max(v["hi"] for v in vals))))
+        data["bars"][key] = {f: v["mean"] for f, v in zip(names, vals)}
     fig.suptitle(f"{analysis['system']}: {analysis['seeds']} seeds x {analysis['episodes']} episodes per "
                  "configuration", fontsize=10)
     fig.tight_layout()
-    return save_png(fig, path)
+    return save_png(fig, path, data)
 
 
 def _cell(v, digits=1) -> str:

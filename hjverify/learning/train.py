@@ -15,6 +15,7 @@ from ..agent.config import TrainConfig
 from ..agent.networks import margin_scale, obs_scale
 from ..evaluate.filter import least_restrictive
 from ..evaluate.shield import SafetyShield
+from ..progress import Stages
 from ..safeio import atomic_path, check_interrupt
 from ..systems.env import env_link
 from .replay import ReplayBuffer
@@ -30,6 +31,26 @@ class TrainingResult:
     seconds: float = 0.0
     env_steps: int = 0
     threshold_choice: dict = field(default_factory=dict)  #: the deployed threshold and how it was chosen
+    gradient_updates: int = 0  #: minibatch updates made (safety critic and SAC); 0 means nothing was learned
+    timing: dict = field(default_factory=dict)  #: wall seconds by stage
+
+    @property
+    def threshold_verified(self) -> bool | None:
+        """Whether the closed-loop check of the threshold passed (None: the rule has no such check)."""
+        return self.threshold_choice.get("verified")
+
+    def warnings(self) -> list[str]:
+        """What a user must not miss: no learning at all, a threshold whose check failed."""
+        out = []
+        if self.gradient_updates == 0:
+            out.append(f"no gradient updates were made: updates start after {self.config.learning_starts} "
+                       f"environment steps and once the replay holds batch_size = {self.config.batch_size} "
+                       f"transitions, and this run had {self.env_steps} steps; train for more episodes")
+        if self.threshold_verified is False:
+            c = self.threshold_choice
+            out.append(f"the threshold's closed-loop check failed: {c['failures']} of {c['episodes']} held-out "
+                       f"episodes failed even at threshold {c['threshold']:.6g}; the filter is not verified")
+        return out
 
     @property
     def threshold(self) -> float:
@@ -63,6 +84,10 @@ class TrainingResult:
             "gamma_safety_final": self.config.final_gamma_safety,
             "threshold": self.threshold,
             "threshold_choice": self.threshold_choice,
+            "threshold_verified": self.threshold_verified,
+            "gradient_updates": self.gradient_updates,
+            "warnings": self.warnings(),
+            "timing": self.timing,
             "monitor": [{"episode": r["episode"], **r["monitor"]} for r in self.log if "monitor" in r],
         }
 
@@ -80,24 +105,35 @@ class TrainingResult:
             ("mean return, first 10", s["mean_return_first10"]), ("mean return, last 10", s["mean_return_last10"]),
             ("failures", s["failures"]), ("shield rate", s["shield_rate"]),
             ("final gamma_safety", s["gamma_safety_final"]),
-            ("threshold", f"{s['threshold']:.6g} ({s['threshold_choice']['rule']})"), ("seconds", s["seconds"]),
-            ("env steps / s", s["steps_per_second"]),
+            ("gradient updates", s["gradient_updates"]),
+            ("threshold", f"{s['threshold']:.6g} ({_threshold_words(s)})"),
+            ("training seconds", s["seconds"]), ("env steps / s", s["steps_per_second"]),
         ]
+
+
+def _threshold_words(s: dict) -> str:
+    rule, ok = s["threshold_choice"]["rule"], s["threshold_verified"]
+    if ok is None:
+        return rule
+    c = s["threshold_choice"]
+    return (f"{rule}: 0 of {c['episodes']} check episodes failed" if ok else
+            f"{rule}: CHECK FAILED, {c['failures']} of {c['episodes']} check episodes failed")
 
 
 def train(
     system, config: TrainConfig | None = None, *, progress: Callable[[dict], None] | None = None,
-    certificates: dict | None = None,
+    certificates: dict | None = None, stages: Stages | None = None,
 ) -> TrainingResult:
     """Train SAC on the environment of ``system`` (a System or a name), behind the least-restrictive filter on the learned critic
     (``filter="lrsf"``), the certified shield (``"shield"``) or nothing (``"none"``). ``progress(record)`` is called
     after each episode with its log record. ``certificates`` (from :func:`training_certificates`) can be passed to
-    share them between runs; otherwise they are loaded or computed as the configuration needs."""
+    share them between runs; otherwise they are loaded or computed as the configuration needs. ``stages`` (a
+    :class:`~hjverify.progress.Stages`) is told each stage as it starts; the result's ``timing`` has them all."""
     from threadpoolctl import threadpool_limits
 
     cfg = config or TrainConfig()
     with threadpool_limits(limits=cfg.torch_threads):  # the numpy updates: BLAS threads only cost here
-        return _train(system, cfg, progress, certificates)
+        return _train(system, cfg, progress, certificates, stages if stages is not None else Stages(False))
 
 
 class _Run:
@@ -119,6 +155,7 @@ class _Run:
         self.fast = self.agent.numpy_updates() if cfg.updates == "numpy" else None
         self.buf = ReplayBuffer(obs_dim, cfg.buffer_size, self.rng)
         self.steps = 0
+        self.updates = 0
         self.threshold = float(cfg.threshold)  # the filter's threshold now (the adaptive rule moves it)
         self.t0 = time.perf_counter()
 
@@ -159,6 +196,7 @@ class _Run:
             ep_len += 1
             if self.steps >= cfg.learning_starts and len(self.buf) >= cfg.batch_size:
                 _updates(self.agent, self.fast, self.buf, cfg, losses)
+                self.updates += cfg.safety_updates_per_step + cfg.updates_per_step
             obs, g = obs2, g2
             if term or trunc:
                 break
@@ -185,25 +223,31 @@ class _Run:
         q_thr = _q_max(self.agent, certs["threshold"].states)
         choice = certified_threshold(q_thr, certs["threshold"], cfg.threshold_epsilon)
         if cfg.threshold_rule == "certified+closed-loop":
-            choice = {**closed_loop_threshold(self.agent, self.system, choice["threshold"], q_thr,
-                                              cfg.threshold_episodes, cfg.seed), "certified": choice}
+            loop = closed_loop_threshold(self.agent, self.system, choice["threshold"], q_thr, cfg.threshold_episodes,
+                                         cfg.seed)
+            choice = {**loop, "verified": loop["failures"] == 0, "certified": choice}
         return choice
 
 
-def _train(system, cfg, progress, certificates) -> TrainingResult:
-    run = _Run(system, cfg, certificates)
+def _train(system, cfg, progress, certificates, stages: Stages) -> TrainingResult:
+    with stages("held-out certificates" if certificates is None else "setup"):
+        run = _Run(system, cfg, certificates)
     res = TrainingResult(run.system.name, cfg, run.agent)
-    for ep in range(cfg.episodes):
-        check_interrupt()
-        rec = run.episode(ep)
-        run.monitor(ep, rec)
-        res.log.append(rec)
-        if progress is not None:
-            progress(rec)
-    res.seconds = time.perf_counter() - run.t0
-    res.env_steps = run.steps
-    res.threshold_choice = run.threshold_choice()
+    with stages(f"training ({cfg.episodes} episodes)"):
+        run.t0 = time.perf_counter()
+        for ep in range(cfg.episodes):
+            check_interrupt()
+            rec = run.episode(ep)
+            run.monitor(ep, rec)
+            res.log.append(rec)
+            if progress is not None:
+                progress(rec)
+        res.seconds = time.perf_counter() - run.t0
+    res.env_steps, res.gradient_updates = run.steps, run.updates
+    with stages("threshold (certified rule and closed-loop check)"):
+        res.threshold_choice = run.threshold_choice()
     run.env.close()
+    res.timing = stages.timing()
     return res
 
 

@@ -263,7 +263,7 @@ class Solution:
                 ("last change", s["last_change"]), ("safe fraction", s["safe_fraction"]),
                 ("constraint fraction", s["constraint_fraction"]),
                 ("safe nodes exiting box", s["box_exit_fraction"]), ("safe nodes on box face", s["box_face_fraction"]),
-                ("seconds", s["seconds"])]
+                ("solve seconds", s["seconds"])]
 
     def provenance(self) -> dict:
         """Where this solution comes from and how good it is: what a report cites."""

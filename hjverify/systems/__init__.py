@@ -8,7 +8,7 @@ as an entry point of the user's package).
 
 from __future__ import annotations
 
-from .base import PlotSpec, StateVar, System
+from .base import PlotSpec, StateVar, System, difference
 from .cartpole import CartPole, CartPoleParams
 from .double_integrator import DoubleIntegrator, DoubleIntegratorParams
 from .kart import Kart, KartParams, kart_rk4
@@ -33,6 +33,7 @@ __all__ = [
     "StateVar",
     "System",
     "available",
+    "difference",
     "get_system",
     "kart_rk4",
     "register",

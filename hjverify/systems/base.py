@@ -198,3 +198,17 @@ def _module_fingerprint(module_name: str) -> str | None:
                 getattr(body[0], "value", None), ast.Constant) and isinstance(body[0].value.value, str):
             body[0] = ast.Pass()
     return "sha256:" + hashlib.sha256(ast.dump(tree).encode()).hexdigest()[:16]
+
+
+def difference(a: System, b: System) -> str:
+    """How two systems differ, in words for an error message: their names, else the parameters that differ
+    (``tau 0.05 against 0.01``), else what else does (their code, state layout or actions)."""
+    da, db = a.describe(), b.describe()
+    if da["name"] != db["name"]:
+        return f"system {da['name']!r} against {db['name']!r}"
+    params = [f"{k} {da['params'].get(k)!r} against {db['params'].get(k)!r}"
+              for k in sorted(set(da["params"]) | set(db["params"])) if da["params"].get(k) != db["params"].get(k)]
+    if params:
+        return f"{da['name']} with other parameters: " + ", ".join(params)
+    other = [k for k in da if da[k] != db.get(k)]
+    return f"{da['name']} with another {', '.join(other) or 'description'}"

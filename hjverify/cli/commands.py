@@ -1,0 +1,276 @@
+"""The commands: each translates its options into one library call and prints the result.
+
+Every command writes its outputs where :mod:`hjverify.cache` says by default (cached results under ``grids/``,
+everything else under ``runs/``), never replaces an existing output without ``--force``, times its stages
+(``args.stages``, a :class:`~hjverify.progress.Stages`; JSON ``timing``) and prints data on stdout only.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .. import bench
+from .. import horizon as hz
+from .._json import dumps
+from ..agent.config import RECIPES, TrainConfig
+from ..cache import (
+    DiskCache,
+    default_certificate_path,
+    default_checkpoint_path,
+    default_experiment_dir,
+    default_plot_dir,
+    default_report_dir,
+    default_solution_path,
+)
+from ..certify import CertifySettings, certify_states, sample_states, validate
+from ..certify.validate import validation_rows
+from ..errors import InputError
+from ..evaluate.audit import AuditSettings, run_audit
+from ..evaluate.critics import load_critic
+from ..evaluate.report import check_report_folder, write_audit_report
+from ..io import load_certificate, load_solution, load_states, save_certificate, save_solution
+from ..learning.settings import ExperimentSettings
+from ..options import UsageError, field_values, parse_grid, table
+from ..plotting import plot_solutions
+from ..progress import Bar, SolveProgress, enabled
+from ..safeio import check_output
+from ..solving import SolverSettings, solve
+from ..solving.grid import Grid
+from ..systems import get_system, system_class, trainable
+
+
+def emit(args, data: dict, rows) -> int:
+    """Print a command's result: ``data`` as JSON (``--format json``, with ``timing``: wall seconds by stage and
+    in total) or ``rows`` as an aligned table ending with the same times."""
+    timing = args.stages.timing()
+    if args.format == "json":
+        print(dumps({**data, "timing": timing}))
+    else:
+        stages = [(f"seconds: {k}", v) for k, v in timing.items() if k != "total"]
+        print(table([*rows, *stages, ("wall seconds", timing["total"])]))
+    return 0
+
+
+def fresh(args, path, param: str = "out") -> Path:
+    """``path`` if hjverify may write there and it does not exist yet (or ``--force`` says to replace it)."""
+    path = check_output(path, param=param)
+    if path.exists() and not args.force:
+        raise InputError(f"{str(path)!r} already exists; pass --force to replace it, or choose another path",
+                         param=param)
+    return path
+
+
+def fresh_folder(args, folder, marker: str, param: str) -> Path:
+    """An output folder whose earlier result (any file matching ``marker``) is replaced only with ``--force``."""
+    folder = Path(folder)
+    if folder.is_dir() and any(folder.glob(marker)) and not args.force:
+        raise InputError(f"{str(folder)!r} already holds a result ({marker}); pass --force to replace it, or choose "
+                         "another folder", param=param)
+    return folder
+
+
+class _CertifyLines:
+    """``(done, total, stage)`` from a cache's certification, as a progress bar (or plain lines) per total."""
+
+    def __init__(self):
+        self.bar, self.total = None, None
+
+    def __call__(self, done: int, total: int, stage: str) -> None:
+        if self.bar is None or total != self.total:
+            self.close()
+            self.bar, self.total = Bar("certify", total=total, unit="state"), total
+        self.bar.set(done, stage=stage)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _announce(path) -> None:
+    if enabled():
+        print(f"hjverify: no cached result at {path}; computing it now", file=sys.stderr)
+
+
+def _trainable(name: str):
+    system = get_system(name)
+    if system.env_id is None:
+        raise UsageError(f"cannot train on {name!r}; trainable systems: {', '.join(trainable())}")
+    return system
+
+
+def _register_system(args) -> None:  # --system module:Class: so files made for the user's system load
+    if getattr(args, "system", None):
+        system_class(args.system)
+
+
+def cmd_solve(args) -> int:
+    system = get_system(args.system)
+    grid = Grid.for_system(system, parse_grid(args.grid))
+    settings = SolverSettings(**field_values(args, SolverSettings))
+    out = fresh(args, args.out or default_solution_path(system.name, settings.gamma, grid.shape,
+                                                        horizon=settings.horizon))
+    progress = SolveProgress(settings)
+    try:
+        with args.stages("solve"):
+            sol = solve(system, grid, settings, progress=progress if progress.bar.show else None)
+    finally:
+        progress.close()
+    with args.stages("save"):
+        save_solution(sol, out)
+    return emit(args, {**sol.summary(), "output": str(out)}, [*sol.rows(), ("output", str(out))])
+
+
+def cmd_plot(args) -> int:
+    _register_system(args)
+    with args.stages("load"):
+        sols = [load_solution(p) for p in args.solutions]
+    out = fresh_folder(args, args.out or default_plot_dir(sols[0].system.name), "*.png", "out")
+    check_output(out / "slice.png")
+    with args.stages("plot"):
+        paths = plot_solutions(sols, out)
+    return emit(args, {"figures": [str(p) for p in paths]}, [("figure", str(p)) for p in paths])
+
+
+def cmd_train(args) -> int:
+    import torch
+
+    from ..agent.checkpoint import save_checkpoint
+    from ..learning.train import train
+
+    system = _trainable(args.system)
+    cfg = TrainConfig(**{**RECIPES[args.recipe], **field_values(args, TrainConfig)})
+    out = fresh(args, args.out or default_checkpoint_path(system.name, args.recipe if cfg.filter == "lrsf"
+                                                          else cfg.filter, cfg.seed))
+    log_path = fresh(args, out.with_suffix(".jsonl"))
+    torch.set_num_threads(cfg.torch_threads)
+    with Bar("train", total=cfg.episodes, unit="episode") as bar:
+        failures = [0]
+
+        def progress(rec):
+            failures[0] += bool(rec["failed"])
+            bar.set(rec["episode"] + 1, **{"return": f"{rec['return']:.0f}", "failures": failures[0],
+                                           "shield": f"{rec['shield_rate']:.2f}"})
+
+        res = train(system, cfg, progress=progress if bar.show else None, stages=args.stages)
+    summary = res.summary()
+    with args.stages("save"):
+        save_checkpoint(res.agent, system, cfg, out, threshold_choice=res.threshold_choice,
+                        extra={"recipe": args.recipe,
+                               "training_summary": {k: v for k, v in summary.items() if k != "returns"}})
+        res.write_log(log_path)
+    for w in res.warnings():
+        print(f"hjverify train: WARNING: {w}", file=sys.stderr)
+    files = {"checkpoint": str(out), "log": str(log_path)}
+    emit(args, {**summary, **files}, [*res.rows(), *files.items()])
+    if res.threshold_verified is False and not args.allow_unverified_threshold:
+        print(f"hjverify train: error: the threshold's closed-loop check failed; {out} is written for inspection "
+              "but not verified (--allow-unverified-threshold accepts it)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_export(args) -> int:
+    from ..agent.export import export_onnx
+
+    _register_system(args)
+    out = fresh(args, args.onnx, param="onnx")
+    with args.stages("export"):
+        out = export_onnx(args.model, out)
+    return emit(args, {"onnx": str(out)}, [("wrote", str(out))])
+
+
+def cmd_experiment(args) -> int:
+    from ..learning.experiment import analyse, run_experiment, summary, write_report
+
+    _trainable(args.system)
+    settings = ExperimentSettings(**field_values(args, ExperimentSettings))
+    out_dir = fresh_folder(args, args.out or default_experiment_dir(args.system), "experiment.md", "out")
+    check_output(out_dir / "experiment.md", param="out")
+    runs = len(settings.configs) * settings.resolved()[0].seeds
+    with Bar("experiment", total=runs, unit="run") as bar, args.stages(f"experiment ({runs} runs)"):
+        exp = run_experiment(args.system, settings, progress=(lambda d, t: bar.set(d, total=t)) if bar.show else None)
+    with args.stages("analysis and report"):
+        analysis = analyse(exp)
+        paths = write_report(analysis, out_dir, args.command_line)
+    return emit(args, *summary(analysis, paths))
+
+
+def cmd_audit(args) -> int:
+    import torch
+
+    torch.set_num_threads(1)  # small networks: one thread is much faster
+    settings = AuditSettings(**field_values(args, AuditSettings))
+    with args.stages("load the critic"):
+        critic = load_critic(args.model, args.system, args.gamma, trust_model=args.trust_model,
+                             params=args.system_params)
+    if args.threshold is not None:
+        critic.threshold = float(args.threshold)
+    report_dir = fresh_folder(args, args.report or default_report_dir(critic.system.name), "report.md", "report")
+    check_report_folder(report_dir)  # before the work, not after it
+    grid = None if args.solution else Grid.for_system(critic.system, parse_grid(args.grid))
+    lines = _CertifyLines()
+    try:
+        rep = run_audit(critic, settings, grid=grid, discounted_path=args.solution,
+                        undiscounted_path=args.solution_inf, stages=args.stages,
+                        cache=DiskCache(on_compute=_announce, certify_progress=lines if enabled() else None))
+    finally:
+        lines.close()
+    with args.stages("report and figures"):
+        report = write_audit_report(rep, report_dir, args.command_line)
+    return emit(args, {**rep.to_json(), "report": str(report)}, [*rep.rows(), ("report", str(report))])
+
+
+def cmd_certify(args) -> int:
+    system = get_system(args.system)
+    if (args.states is None) == (args.samples is None):
+        raise UsageError("give either --states FILE.npy or --samples N")
+    if args.states is not None:
+        states, label = load_states(args.states), f"states-{Path(args.states).stem}"
+    else:
+        states, label = sample_states(system, args.samples, args.seed), f"samples{args.samples}_seed{args.seed}"
+    horizon = hz.parse(args.horizon)
+    settings = CertifySettings(**field_values(args, CertifySettings))
+    out = fresh(args, args.out or default_certificate_path(system.name, hz.resolve(horizon, system), label))
+    with Bar("certify", total=len(states), unit="state") as bar, args.stages(f"certify ({len(states)} states)"):
+        def progress(stage, n_open):
+            bar.set(len(states) - n_open, stage=stage, undecided=n_open)
+
+        cert = certify_states(system, states, horizon, settings, resources=DiskCache(),
+                              progress=progress if bar.show else None)
+    with args.stages("save"):
+        save_certificate(cert, out)
+    return emit(args, {**cert.summary(), "output": str(out)}, [*cert.rows(), ("output", str(out))])
+
+
+def cmd_validate(args) -> int:
+    _register_system(args)
+    with args.stages("load"):
+        sol = load_solution(args.solution)
+    cert = None
+    if args.certificate:
+        with args.stages("check the certificate"):
+            cert = load_certificate(args.certificate, DiskCache(), recheck=args.recheck)
+    with args.stages("validate"):
+        res = validate(sol, args.samples, hz.parse(args.horizon), args.seed, certificate=cert, resources=DiskCache())
+    return emit(args, res, validation_rows(res, args.solution))
+
+
+def cmd_bench(args) -> int:
+    settings = bench.BenchSettings(**field_values(args, bench.BenchSettings))
+    show = enabled()  # a line per grid unless progress is off
+
+    def progress(row):
+        if show:
+            print(f"hjverify: bench {row['system']} {row['grid']}: {row['speedup']:.2f}x", file=sys.stderr)
+
+    res = bench.run(args.systems, settings, progress)
+    timing = args.stages.timing()
+    print(dumps({**res, "timing": timing}) if args.format == "json"
+          else f"{bench.format_result(res)}\nwall seconds  {timing['total']:.6g}")
+    return 0
+
+
+__all__ = ["cmd_audit", "cmd_bench", "cmd_certify", "cmd_experiment", "cmd_export", "cmd_plot", "cmd_solve",
+           "cmd_train", "cmd_validate", "emit", "fresh", "fresh_folder"]
