@@ -207,3 +207,24 @@ def test_the_cartpole_benchmark_is_decided_and_every_verdict_holds():
         assert survived_in_env(cp, states[i], cert.witness_actions[i]) == 500
     for i in np.flatnonzero(cert.verdict == UNSAFE):
         assert _greedy_margin_search(cp, states[i], int(cert.refuted_by[i]), width=64) < cert.refuted_by[i]
+
+
+def test_threaded_refutation_gives_the_serial_certificate(monkeypatch):
+    from hjverify.certify import sample_states
+    from hjverify.certify.threads import threaded
+
+    cp = get_system("cartpole")
+    states = sample_states(cp, 80, 7)
+    monkeypatch.setenv("HJVERIFY_THREADS", "1")
+    one = certify_states(cp, states, 500)
+    monkeypatch.setenv("HJVERIFY_THREADS", "2")
+    two = certify_states(cp, states, 500)
+    assert (one.verdict == -1).sum() > 10  # the refutation stages did work
+    for k in ("verdict", "refuted_by", "method"):
+        np.testing.assert_array_equal(getattr(one, k), getattr(two, k))
+    # results come back in the items' order; a stop ends the work at a prefix
+    done, out = threaded(lambda x: x * x, range(50), lambda: False, n_workers=2)
+    assert done == list(range(50)) and out == [x * x for x in range(50)]
+    calls = iter(range(1000))
+    done, out = threaded(lambda x: x, range(50), lambda: next(calls) >= 10, n_workers=2)
+    assert done == list(range(len(done))) and 0 < len(done) <= 10

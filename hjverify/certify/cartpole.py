@@ -43,6 +43,7 @@ from .intervals_jit import dn, iadd, icos, idiv, imul, iscale, isectan, isin, is
 from .lqr import linearization, lqr_gain, lqr_policies
 from .resources import Resources
 from .strategy import Strategy
+from .threads import threaded
 
 E_STEP = 1e-9  # per-step allowance for float64 vs exact-real deviation in (z, w)
 POLE_RATE_LIMIT = 6.0  # θ̇ range of the pole cells, rad/s
@@ -135,7 +136,7 @@ def _clip(c, o):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stage1(c, b0, budget, max_steps, frontier, count):
     """Exhaustive box enumeration from box ``b0`` until the frontier exceeds ``budget`` boxes or is empty.
     Returns the steps taken; ``frontier[:count[0]]`` holds the final frontier (``count[0] == 0``: refuted)."""
@@ -241,7 +242,7 @@ def _precompute(c, tb, db):
     return ti0, ti1, tj0, tj1, dz, dw, esc
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stage2(c, frontier, n, k0, max_steps, tb, db, ti0, ti1, tj0, tj1, dz, dw, esc, zmin, zmax):
     """The pole-grid abstraction from a stage-1 frontier at step ``k0``: the step at which it became empty, or
     −1 (not refuted, or abandoned because the pole image left the θ̇ range)."""
@@ -551,15 +552,15 @@ class CartPoleStrategy(Strategy):
             horizon = steps(ledger.horizon, self.prefix_steps)
             grid = self.grid(grid_cells)
             budget = ledger.settings.frontier
-            idx, refuted_by = [], []
-            for i in ledger.open():
-                if ledger.expired():
-                    break
+            def one(i):
                 s = ledger.states[i]
                 if adaptive_runs:
-                    k = refute_adaptive(self.c, s, grid, budget, horizon, max_runs=adaptive_runs)
-                else:
-                    k = refute_box(self.c, np.repeat(s, 2), grid, budget, horizon)
+                    return refute_adaptive(self.c, s, grid, budget, horizon, max_runs=adaptive_runs)
+                return refute_box(self.c, np.repeat(s, 2), grid, budget, horizon)
+
+            idx, refuted_by = [], []
+            # states are independent and the compiled stages release the GIL: one thread per core
+            for i, k in zip(*threaded(one, ledger.open(), ledger.expired)):
                 if k > 0:
                     idx.append(i)
                     refuted_by.append(k)

@@ -1,0 +1,63 @@
+"""Independent per-state work on every core: compiled stages that release the GIL, run in a thread pool.
+
+:func:`threaded` maps a function over items on ``workers()`` threads and returns the results in the items'
+order, so a stage's verdicts do not depend on the number of threads. ``stop()`` is polled while waiting (the
+ledger's time limit, which also raises on Ctrl-C / SIGTERM); work not yet started is then dropped, and what has
+finished is returned.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+
+def workers() -> int:
+    """Threads for per-state work: the cores this process may use (``$HJVERIFY_THREADS`` caps them)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not every platform has affinity
+        n = os.cpu_count() or 1
+    cap = os.environ.get("HJVERIFY_THREADS")
+    return max(1, min(n, int(cap))) if cap and cap.isdigit() else max(1, n)
+
+
+def threaded(fn: Callable, items: Iterable, stop: Callable[[], bool], n_workers: int | None = None):
+    """``(items done, results)`` of ``fn`` over ``items`` in their order, as far as ``stop()`` allowed (checked
+    before each item is started, as a serial loop would)."""
+    items = list(items)
+    n_workers = n_workers or workers()
+    if n_workers == 1 or len(items) < 2:
+        done, out = [], []
+        for it in items:
+            if stop():
+                break
+            done.append(it)
+            out.append(fn(it))
+        return done, out
+    results: dict = {}
+    with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="hjverify-certify") as pool:
+        pending, nxt, stopped = {}, 0, False
+        try:
+            while nxt < len(items) or pending:
+                while not stopped and nxt < len(items) and len(pending) < 2 * n_workers:
+                    if stop():
+                        stopped = True
+                        break
+                    pending[pool.submit(fn, items[nxt])] = nxt
+                    nxt += 1
+                finished, _ = wait(pending, timeout=0.05, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    results[pending.pop(f)] = f.result()
+                if stopped and not pending:
+                    break
+        except BaseException:
+            for f in pending:
+                f.cancel()
+            raise
+    order = sorted(results)
+    return [items[k] for k in order], [results[k] for k in order]
+
+
+__all__ = ["threaded", "workers"]
