@@ -228,3 +228,13 @@ def test_threaded_refutation_gives_the_serial_certificate(monkeypatch):
     calls = iter(range(1000))
     done, out = threaded(lambda x: x, range(50), lambda: next(calls) >= 10, n_workers=2)
     assert done == list(range(len(done))) and 0 < len(done) <= 10
+
+
+def test_grouping_rows_equals_numpys_unique():
+    from hjverify.certify.search import group_rows
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        n, k = int(rng.integers(1, 3000)), int(rng.integers(1, 6))
+        key = rng.integers(-4, 4, size=(n, k)).astype(np.int64) * rng.choice([1, 10**12], size=(1, k))
+        np.testing.assert_array_equal(group_rows(key), np.unique(key, axis=0, return_inverse=True)[1].reshape(-1))
