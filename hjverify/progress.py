@@ -84,16 +84,6 @@ class Stages:
                 "total": round(time.perf_counter() - self.t0, 3)}
 
 
-@contextlib.contextmanager
-def stage(stages: Stages | None, name: str):
-    """``stages(name)`` where a caller passed a :class:`Stages`, else nothing."""
-    if stages is None:
-        yield
-    else:
-        with stages(name):
-            yield
-
-
 class Bar:
     """A tqdm line (mode ``bar``), a plain line at most every :data:`PLAIN_EVERY` seconds (``plain``), or
     nothing, at no cost (``none``); usable as a context manager. ``show`` forces the bar on or off."""
@@ -181,5 +171,4 @@ class SolveProgress:
         self.bar.close()
 
 
-__all__ = ["MODES", "PLAIN_EVERY", "Bar", "SolveProgress", "Stages", "enabled", "mode", "say", "set_mode", "stage",
-           "sweeps_left"]
+__all__ = ["MODES", "PLAIN_EVERY", "Bar", "SolveProgress", "Stages", "enabled", "mode", "say", "set_mode", "sweeps_left"]

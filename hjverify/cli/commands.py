@@ -127,7 +127,6 @@ def cmd_plot(args) -> int:
     with args.stages("load"):
         sols = [load_solution(p) for p in args.solutions]
     out = fresh_folder(args, args.out or default_plot_dir(sols[0].system.name), "*.png", "out")
-    check_output(out / "slice.png")
     with args.stages("plot"):
         paths = plot_solutions(sols, out)
     return emit(args, {"figures": [str(p) for p in paths]}, [("figure", str(p)) for p in paths])

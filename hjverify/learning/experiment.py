@@ -207,6 +207,8 @@ def _figure(analysis: dict, path: Path) -> Path:
     """Return over training, the monitor's certified false-safe rate, training failures and closed-loop failures,
     in a 2 × 2 layout; configurations whose return curves coincide are drawn once, labelled together. The values
     drawn are stored in the PNG (:func:`hjverify.plotting.figure_data`)."""
+    from matplotlib.lines import Line2D
+
     agents = analysis["agents"]
     names = list(agents)
     fig = new_figure((12, 8))
@@ -230,8 +232,6 @@ def _figure(analysis: dict, path: Path) -> Path:
             axes[1].plot(mon["episodes"], mon["false_safe_upper"], "o-", color=COLORS[f], label=f"{LABELS[f]}: upper")
             axes[1].plot(mon["episodes"], mon["false_safe_lower"], "o--", color=COLORS[f], label="lower")
             data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
-    from matplotlib.lines import Line2D
-
     axes[0].legend(handles=[Line2D([], [], color=COLORS[f], label=" = ".join(labs)) for _, labs, f in drawn],
                    fontsize=7)
     axes[0].set(xlabel="episode", ylabel="return")
