@@ -60,7 +60,8 @@ def test_a_command_off_a_terminal_says_each_stage_on_stderr_and_keeps_stdout_cle
     assert "hjverify: solve (at " in res.stderr and "hjverify: save (at " in res.stderr
     data = json.loads(res.stdout)  # stdout is the JSON alone
     assert set(data["timing"]) == {"solve", "save", "total"}
-    assert data["timing"]["total"] >= data["timing"]["solve"] + data["timing"]["save"]
+    # each figure is rounded to the millisecond, so the stages may sum to at most 1.5 ms over the total
+    assert data["timing"]["total"] >= data["timing"]["solve"] + data["timing"]["save"] - 0.0015
 
 
 def test_a_solve_on_a_terminal_shows_the_bound_against_the_target_and_the_sweeps_left():
