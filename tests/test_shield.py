@@ -166,3 +166,46 @@ def test_wrappers_that_change_the_dynamics_drop_the_guarantee_loudly(wrapper):
     assert sh["mismatch"] and not sh["guaranteed"] and "dynamics differ" in sh["mode"]
     _, _, _, _, info = env.step(0)
     assert not info["shield"]["guaranteed"] and info["shield"]["action"] == 0  # passed through from then on
+
+
+def test_cartpoles_compiled_plans_are_the_python_plans_bit_for_bit():
+    from hjverify.certify import sample_states, strategy_for
+    from hjverify.certify.cartpole import compiled_step_matches
+    from hjverify.certify.strategy import Strategy
+    from hjverify.systems import get_system
+
+    system = get_system("cartpole")
+    strategy = strategy_for(system)
+    assert compiled_step_matches(system, n=512) and strategy._compiled() is not None
+    states = np.concatenate([sample_states(system, 150, seed=4), [[0.0, 0.0, 0.0, 0.0], [2.5, 0, 0, 0]]])
+    found = 0
+    for s in states:
+        for steps in (500, 37, 0, None):
+            fast, slow = strategy.backup_plan(s, steps), Strategy.backup_plan(strategy, s, steps)
+            assert fast == slow, (s, steps)
+            found += fast is not None and len(fast) > 0
+            if fast:
+                assert strategy.plan_survives(s, fast) == Strategy.plan_survives(strategy, s, fast) == len(fast)
+                bad = list(fast)
+                bad[-1] = 1 - bad[-1]
+                assert strategy.plan_survives(s, bad) == Strategy.plan_survives(strategy, s, bad)
+    assert found > 50  # plans of every kind were compared, not only None
+
+
+def test_an_offered_witness_is_held_only_when_its_replay_survives():
+    from hjverify.certify import certify_states, sample_states
+    from hjverify.systems import get_system
+
+    system = get_system("cartpole")
+    env = SafetyShield(gym.make("CartPole-v1", max_episode_steps=80))
+    cert = certify_states(system, sample_states(system, 60, seed=9), 80)
+    i = int(np.flatnonzero(cert.verdict == 1)[0])
+    s, w = cert.states[i], cert.witness_actions[i]
+    env._backup_plan = lambda *a: None  # only the offered witness (or the search) can give one
+    env._search = lambda *a: None
+    assert env.reset(options={"state": s, "witness": w})[1]["shield"]["guaranteed"]
+    assert env._plan == [int(a) for a in w]
+    dead = np.flatnonzero(cert.verdict == -1)
+    j = int(dead[np.argmax(cert.refuted_by[dead])])  # a start that fails however it is driven
+    assert not env.reset(options={"state": cert.states[j], "witness": w})[1]["shield"]["guaranteed"]
+    assert not env.reset(options={"state": s, "witness": w[:40]})[1]["shield"]["guaranteed"]  # too short

@@ -38,9 +38,9 @@ import numpy as np
 from numba import njit
 
 from ..horizon import FOREVER, steps
-from .ellipsoid import certified_ellipsoid
+from .ellipsoid import EllipsoidInvariant, certified_ellipsoid, value_one
 from .intervals_jit import dn, iadd, icos, idiv, imul, iscale, isectan, isin, isqr, isub, itan, up
-from .lqr import linearization, lqr_gain, lqr_policies
+from .lqr import BangBang, bang_one, linearization, lqr_gain, lqr_policies
 from .resources import Resources
 from .strategy import Strategy
 from .threads import threaded
@@ -80,6 +80,75 @@ def _step(c, x, xd, th, thd, a):
     thd2 = thd + c[6] * tha
     term = (x2 < -c[7]) or (x2 > c[7]) or (th2 < -c[8]) or (th2 > c[8])
     return x2, xd2, th2, thd2, term
+
+
+@njit(cache=True, nogil=True)
+def _failed_one(c, aw, x, xd, th, thd) -> bool:
+    """:meth:`Strategy.exact_failed` of one state: not finite, or the margin ``min(2.4 − |x|, (θ_max − |θ|)/w)``
+    is negative (the same formula as ``CartPole.margin``)."""
+    if not (math.isfinite(x) and math.isfinite(xd) and math.isfinite(th) and math.isfinite(thd)):
+        return True
+    return not (min(c[7] - abs(x), (c[8] - abs(th)) / aw) >= 0)
+
+
+@njit(cache=True, nogil=True)
+def _backup_plan(c, aw, K, T, level, s0, steps, forever, prefix_steps, plan) -> int:
+    """:meth:`Strategy.backup_plan` compiled for bang-bang policies (rows of ``K``) and the ellipsoid ``T``,
+    ``level``: the plan's length in ``plan`` (−1: none). The same arithmetic as the Python path."""
+    if _failed_one(c, aw, s0[0], s0[1], s0[2], s0[3]):
+        return -1
+    if value_one(T, s0) <= level or (not forever and steps <= 0):
+        return 0
+    n_steps = prefix_steps if forever else steps
+    x = np.empty(4)
+    for p in range(K.shape[0]):
+        x[:] = s0
+        n = 0
+        ok = True
+        for _ in range(n_steps):
+            if value_one(T, x) <= level:
+                return n
+            a = bang_one(K[p], x)
+            x[0], x[1], x[2], x[3], _t = _step(c, x[0], x[1], x[2], x[3], a)
+            if _failed_one(c, aw, x[0], x[1], x[2], x[3]):
+                ok = False
+                break
+            plan[n] = a
+            n += 1
+        if ok and (not forever or value_one(T, x) <= level):
+            return n
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _plan_survives(c, aw, s0, actions) -> int:
+    """:meth:`Strategy.plan_survives` compiled."""
+    if _failed_one(c, aw, s0[0], s0[1], s0[2], s0[3]):
+        return -1
+    x0, x1, x2, x3 = s0[0], s0[1], s0[2], s0[3]
+    for t in range(actions.shape[0]):
+        x0, x1, x2, x3, _t = _step(c, x0, x1, x2, x3, actions[t])
+        if _failed_one(c, aw, x0, x1, x2, x3):
+            return t
+    return actions.shape[0]
+
+
+def compiled_step_matches(system, n: int = 2048, seed: int = 0) -> bool:
+    """Whether the compiled step and failure test give bit for bit what ``system.step_exact`` and ``margin``
+    give, on ``n`` random states of the sample box (widened) and both actions: the condition under which the
+    compiled plans are used (else the Python ones)."""
+    c, aw = constants(system.params), float(system.params.angle_weight)
+    low, high = system.sample_box()
+    states = np.random.default_rng(seed).uniform(1.3 * low, 1.3 * high, size=(n, 4))
+    for s in states:
+        for a in (0, 1):
+            want = system.step_exact(s, a)
+            got = np.array(_step(c, s[0], s[1], s[2], s[3], a)[:4])
+            if not np.array_equal(got, want):
+                return False
+            if _failed_one(c, aw, *want) != (not bool(system.margin(want) >= 0)):
+                return False
+    return True
 
 
 @njit(inline="always", cache=True)
@@ -479,6 +548,9 @@ class CartPoleStrategy(Strategy):
         self._invariant = None
         self._grids: dict[int, PoleGrid] = {}
         self._P = None
+        self._aw = float(system.params.angle_weight)
+        self._backups = None
+        self._compiled_args = None
 
     def invariant_set(self):
         if self._invariant is None:
@@ -486,7 +558,34 @@ class CartPoleStrategy(Strategy):
         return self._invariant
 
     def backup_policies(self):
-        return lqr_policies(self.system)
+        if self._backups is None:
+            self._backups = lqr_policies(self.system)
+        return self._backups
+
+    def _compiled(self):
+        """``(K, T, level)`` for the compiled plans when they give the Python path's plans bit for bit (bang-bang
+        backups, the ellipsoid, a compiled step that matches ``step_exact``); else None."""
+        if self._compiled_args is None:
+            E, backups = self.invariant_set(), self.backup_policies()
+            ok = (isinstance(E, EllipsoidInvariant) and backups and all(isinstance(b, BangBang) for b in backups)
+                  and compiled_step_matches(self.system))
+            self._compiled_args = ((np.stack([b.K for b in backups]), E.T, E.level) if ok else False)
+        return self._compiled_args or None
+
+    def backup_plan(self, state, steps):
+        args = self._compiled()
+        if args is None:
+            return super().backup_plan(state, steps)
+        forever = steps is None
+        plan = np.empty(max(self.prefix_steps, 0 if forever else int(steps), 1), np.int64)
+        n = _backup_plan(self.c, self._aw, *args, np.asarray(state, np.float64), 0 if forever else int(steps),
+                         forever, self.prefix_steps, plan)
+        return None if n < 0 else plan[:n].tolist()
+
+    def plan_survives(self, state, actions):
+        if self._compiled() is None:
+            return super().plan_survives(state, actions)
+        return int(_plan_survives(self.c, self._aw, np.asarray(state, np.float64), np.asarray(actions, np.int64)))
 
     def grid(self, n: int) -> PoleGrid | None:
         if not momentum_identity_holds(self.system.params):

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 
 import numpy as np
+from numba import njit
 
 from ..safeio import check_interrupt
 from .intervals import Interval, box_image, ix
@@ -62,6 +63,17 @@ def _outward(lo, hi) -> Interval:
     return Interval(np.nextafter(lo, -np.inf), np.nextafter(hi, np.inf))
 
 
+@njit(cache=True, nogil=True)
+def value_one(T, s) -> float:
+    """Float ``|T s|²`` of one state, rows and terms summed left to right (any order is within the margin δ/2:
+    the rounding error of ``|T s|²`` is ~1e−15 relative, δ/2 is 5e−7)."""
+    v = 0.0
+    for i in range(4):
+        z = T[i, 0] * s[0] + T[i, 1] * s[1] + T[i, 2] * s[2] + T[i, 3] * s[3]
+        v += z * z
+    return v
+
+
 class EllipsoidInvariant:
     """``E`` as an invariant set for the certifier and the shield: membership with the margin ``δ/2`` and the
     run-time action rule. Only valid once :func:`prove` has returned ``ok`` for the same ``T, c, δ``."""
@@ -85,8 +97,8 @@ class EllipsoidInvariant:
         return np.argmin(v, axis=0)
 
     def contains_one(self, state: np.ndarray) -> bool:
-        z = self.T @ state
-        return float(np.dot(z, z)) <= self.level
+        """Membership of one state, summed in a fixed order (:func:`value_one`, also what compiled plans use)."""
+        return value_one(self.T, np.asarray(state, np.float64)) <= self.level
 
     def action_one(self, state: np.ndarray) -> int:
         """The rule for one state, with the environment's exact step."""

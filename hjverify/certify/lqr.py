@@ -5,6 +5,7 @@ proof by itself: every trajectory it produces is replayed)."""
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 #: (state weights Q, input weight R) of the gains tried in turn
 LQR_WEIGHTS = (
@@ -50,8 +51,14 @@ class BangBang:
         return (np.asarray(states) @ -self.K > 0).astype(np.int64)
 
     def one(self, state: np.ndarray) -> int:
-        """The action for one state ``[4]``."""
-        return int(float(np.dot(state, self.K)) < 0)
+        """The action for one state ``[4]`` (:func:`bang_one`: the sum in a fixed order, as compiled plans use)."""
+        return bang_one(self.K, np.asarray(state, np.float64))
+
+
+@njit(cache=True, nogil=True)
+def bang_one(K, s) -> int:
+    """``[K·s < 0]`` for one state, summed left to right."""
+    return 1 if K[0] * s[0] + K[1] * s[1] + K[2] * s[2] + K[3] * s[3] < 0 else 0
 
 
 def lqr_policies(system) -> list[BangBang]:

@@ -120,6 +120,54 @@ class Strategy(ABC):
     def describe(self) -> dict:
         return {"name": self.name}
 
+    # -- plans in the environment's exact arithmetic (the shield's) ------------------------------------------
+    def exact_failed(self, state: np.ndarray) -> bool:
+        """The state ``[d]`` has failed (not finite, or ``g < 0``)."""
+        return not np.all(np.isfinite(state)) or not bool(self.system.margin(state) >= 0)
+
+    def backup_plan(self, state: np.ndarray, steps: int | None) -> list[int] | None:
+        """A plan that survives ``steps`` steps from ``state`` with the exact step (:meth:`System.step_exact`),
+        or None: empty once the state is in the invariant set (its own policy keeps it), else the first backup
+        policy (in order) whose exact rollout reaches the set or survives. ``steps`` None: for ever, so only a
+        plan into the invariant set counts (within :attr:`prefix_steps`). What the shield asks at every step; a
+        subclass may compute it faster but must return the same plan."""
+        invariant = self.invariant_set()
+
+        def inside(x):
+            return invariant is not None and invariant.contains_one(x)
+
+        if self.exact_failed(state):
+            return None
+        if inside(state) or (steps is not None and steps <= 0):
+            return []
+        forever = steps is None
+        for policy in self.backup_policies():
+            x, plan = state, []
+            for _ in range(self.prefix_steps if forever else steps):
+                if inside(x):
+                    return plan
+                a = policy.one(x)
+                x = self.system.step_exact(x, a)
+                if self.exact_failed(x):
+                    break
+                plan.append(a)
+            else:
+                if not forever or inside(x):
+                    return plan
+        return None
+
+    def plan_survives(self, state: np.ndarray, actions) -> int:
+        """Steps the plan ``actions`` survives from ``state`` with the exact step (``len(actions)``: all of them;
+        −1: the state has failed)."""
+        if self.exact_failed(state):
+            return -1
+        x = np.asarray(state, np.float64)
+        for t, a in enumerate(actions):
+            x = self.system.step_exact(x, int(a))
+            if self.exact_failed(x):
+                return t
+        return len(actions)
+
     # -- shared stages ----------------------------------------------------------------------------------------
     def invariant_stage(self, invariant: InvariantSet, name: str):
         """States in a certified invariant set: safe forever; for a finite horizon, with the set's policy as the

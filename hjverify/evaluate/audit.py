@@ -45,8 +45,11 @@ from .rollouts import closed_loop
 class AuditSettings:
     """How much an audit measures. The fields' metadata carries the help text the command line shows."""
 
-    samples: int = setting(20000, "certified states inside the constraint set for the certified rates")
-    rollouts: int = setting(100, "closed-loop episodes per row (0: no closed loop)")
+    samples: int = setting(20000, "certified states inside the constraint set for the certified rates (20,000: "
+                           "a rate's 95 %% sampling interval is within ±1.4 points where its class holds a quarter of "
+                           "the sample; the report states each interval)")
+    rollouts: int = setting(100, "closed-loop episodes per row (100: a row's 95 %% interval is at most ±10 points, "
+                            "[0, 3.6 %%] with no failure; 0: no closed loop)")
     seed: int = setting(0, "seed of the certified sample and of the closed loop")
     slice_points: int = setting(41, "points per axis of the picture of the critic against certified verdicts "
                                 "(0: no picture)")
@@ -170,6 +173,9 @@ class AuditReport:
                                      "undecided)"),
                 ("false-safe rate (certified)", interval(c["false_safe_rate"])),
                 ("false-unsafe rate (certified)", interval(c["false_unsafe_rate"]))]
+        for name, key in (("false-safe", "false_safe_rate"), ("false-unsafe", "false_unsafe_rate")):
+            lo, hi = c.get("sampling_ci95", {}).get(key, (float("nan"), float("nan")))
+            rows.append((f"{name} rate over the sample box (95 %)", f"[{100 * lo:.2f} %, {100 * hi:.2f} %]"))
         for row in (self.closed_loop or {}).get("rows", []):
             rows.append((f"closed loop: {row['filter']}, {row['starts']}, {row['nominal']}",
                          f"{row['failures']}/{row['episodes']} failed"

@@ -17,7 +17,7 @@ import numpy as np
 from .. import horizon as hz
 from ..certify import SAFE, UNDECIDED, UNSAFE
 from ..solving.kernels import x64_context
-from ..stats import rate_interval
+from ..stats import clopper_pearson, rate_interval
 
 
 def boundary_mask(values: np.ndarray) -> np.ndarray:
@@ -123,6 +123,14 @@ def bellman_check(critic_q_nodes: np.ndarray, solution) -> dict:
     }
 
 
+def sampled_interval(a: int, b: int, u_same: int, u_other: int) -> list[float]:
+    """The rate over the whole sample box, from a uniform sample: the Clopper–Pearson 95 % lower bound of the
+    interval's lower end and upper bound of its upper end (:func:`hjverify.stats.rate_interval`'s counts)."""
+    lo = clopper_pearson(a, b + u_other)[0] if b + u_other else float("nan")
+    hi = clopper_pearson(a + u_same, b + u_same)[1] if b + u_same else float("nan")
+    return [lo, hi]
+
+
 def certified_rates(critic_safe: np.ndarray, cert) -> dict:
     """The critic's verdicts (``critic_safe`` per certified state) against the certificate."""
     v = cert.verdict
@@ -136,6 +144,8 @@ def certified_rates(critic_safe: np.ndarray, cert) -> dict:
         "undecided_share": n_und / cert.n if cert.n else float("nan"),
         "false_safe_rate": rate_interval(fs, n_unsafe, und_cs, und_cu),
         "false_unsafe_rate": rate_interval(fu, n_safe, und_cu, und_cs),
+        "sampling_ci95": {"false_safe_rate": sampled_interval(fs, n_unsafe, und_cs, und_cu),
+                          "false_unsafe_rate": sampled_interval(fu, n_safe, und_cu, und_cs)},
         "critic_safe_share": float(np.mean(cs)) if cert.n else float("nan"),
         "counts": {"critic_safe_certified_unsafe": fs, "critic_unsafe_certified_safe": fu,
                    "critic_safe_certified_safe": int(np.sum(cs & (v == SAFE))),

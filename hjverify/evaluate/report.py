@@ -70,6 +70,12 @@ def _truth_line(name: str, t: dict) -> str:
             f"({escape(t['status'])}{bound})")
 
 
+def _ci(pair) -> str:
+    if not pair:
+        return "–"
+    return f"[{_pct(pair[0])}, {_pct(pair[1])}]"
+
+
 def _certified(c: dict) -> list[str]:
     h = "forever" if c["horizon"] is None else f"{c['horizon']} steps"
     return [
@@ -79,11 +85,16 @@ def _certified(c: dict) -> list[str]:
         f"{c['unsafe']} certified unsafe, {c['undecided']} undecided ({_pct(c['undecided_share'])}). The intervals "
         "run over every possible truth of the undecided states.",
         "",
-        "| rate | interval |",
-        "|---|---|",
-        f"| false-safe (critic safe, truly unsafe) | {_interval(c['false_safe_rate'])} |",
-        f"| false-unsafe (critic unsafe, truly safe) | {_interval(c['false_unsafe_rate'])} |",
-        f"| critic calls safe | {_pct(c['critic_safe_share'])} of the states |",
+        "| rate | on the sample | over the sample box (95 %, sampling) |",
+        "|---|---|---|",
+        f"| false-safe (critic safe, truly unsafe) | {_interval(c['false_safe_rate'])} | "
+        f"{_ci(c.get('sampling_ci95', {}).get('false_safe_rate'))} |",
+        f"| false-unsafe (critic unsafe, truly safe) | {_interval(c['false_unsafe_rate'])} | "
+        f"{_ci(c.get('sampling_ci95', {}).get('false_unsafe_rate'))} |",
+        f"| critic calls safe | {_pct(c['critic_safe_share'])} of the states | |",
+        "",
+        "The last column adds the sampling error: the Clopper–Pearson bounds of the interval's ends, so the rate "
+        "over the whole sample box lies within it with 95 % confidence for each end.",
         "",
     ]
 

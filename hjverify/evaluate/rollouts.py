@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..certify import SAFE, certify_states
+from ..certify import SAFE, certify_states, strategy_for
 from ..safeio import check_interrupt
 from ..stats import clopper_pearson, scenario_epsilon, zero_failure_bound
 from ..systems.env import env_link
@@ -87,25 +87,41 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
     return failed, steps, overrides, total
 
 
-def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, cache=None):
-    """Episodes under the certified shield with the same starts and nominal seeds as :func:`run_filtered`."""
-    env = SafetyShield(env_link(system).make(horizon), system=system, cache=cache)
-    rng = np.random.default_rng(seed)
+def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, cache=None, witnesses=None,
+               strategy=None):
+    """Episodes under the certified shield (:class:`.shield.SafetyShield`) with the same starts and nominal seeds
+    as :func:`run_filtered`: the episodes advance in lockstep and each step's nominal actions are drawn for the
+    episodes alive, in order. ``witnesses[i]`` (optional, e.g. a certificate's; None for none) is offered to
+    start ``i``'s shield, which holds it only if its exact replay survives. ``strategy``: the system's, built
+    once (default: on ``cache``). Returns ``(failed, steps, overrides, total steps)``."""
+    strategy = strategy if strategy is not None else strategy_for(system, cache)
+    link = env_link(system)
     n = len(starts)
-    failed, steps = np.zeros(n, bool), np.zeros(n, int)
-    overrides = total = 0
+    shields, obs = [], []
     for i, s in enumerate(starts):
-        obs, _ = env.reset(seed=seed + i, options={"state": s})
-        done = False
-        while not done:
-            a = int(nominal_actions(nominal, critic, np.asarray(obs, np.float32)[None], rng)[0])
-            obs, _, term, trunc, info = env.step(a)
-            steps[i] += 1
+        env = SafetyShield(link.make(horizon), strategy, system=system, cache=cache)
+        options = {"state": s}
+        if witnesses is not None and witnesses[i] is not None:
+            options["witness"] = witnesses[i]
+        obs.append(np.asarray(env.reset(seed=seed + i, options=options)[0], np.float32).reshape(-1))
+        shields.append(env)
+    rng = np.random.default_rng(seed)
+    obs = np.array(obs, np.float32).reshape(n, -1)
+    alive, failed, steps = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
+    overrides = total = 0
+    while alive.any():
+        check_interrupt()
+        idx = np.flatnonzero(alive)
+        for j, a in zip(idx, nominal_actions(nominal, critic, obs[idx], rng)):
+            o, _, term, trunc, info = shields[j].step(int(a))
+            obs[j] = np.asarray(o, np.float32).reshape(-1)
+            steps[j] += 1
             total += 1
             overrides += info["shield"]["overridden"]
-            failed[i] |= info["shield"]["failed"]
-            done = term or trunc or info["shield"]["failed"]
-    env.close()
+            failed[j] |= info["shield"]["failed"]
+            alive[j] = not (term or trunc or info["shield"]["failed"])
+    for e in shields:
+        e.close()
     return failed, steps, overrides, total
 
 
@@ -131,6 +147,24 @@ def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, bet
     return row
 
 
+def _certify_starts(system, starts, horizon: int, cache, label: str):
+    """The certificate of the starts, kept by a cache that keeps certificates (the next audit reads it)."""
+    keep = getattr(cache, "certificate_of", None)
+    if keep is not None:
+        return keep(system, starts, horizon, "starts-" + label.replace(" ", "-"))
+    return certify_states(system, starts, horizon, resources=cache)
+
+
+def _witnesses(cert, starts, horizon: int):
+    """``(certified [N] bool, witnesses)``: which ``starts`` ``cert`` proves safe for ``horizon`` steps and
+    their witnesses (None where there is none; all None if the certificate is about another horizon)."""
+    row = {cert.states[i].tobytes(): i for i in np.flatnonzero(cert.verdict == SAFE)}
+    idx = [row.get(np.asarray(s, np.float64).tobytes()) for s in starts]
+    certified = np.array([i is not None for i in idx], bool)
+    usable = cert.horizon == horizon and cert.witness_actions is not None
+    return certified, [cert.witness_actions[i] if usable and i is not None else None for i in idx]
+
+
 def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: float = 1e-6,
                 filters=("critic", "grid Q_gamma", "certified shield"), cache=None) -> dict:
     """The closed-loop table: every start kind × nominal policy × filter, with the same starts and seeds. The
@@ -140,6 +174,7 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
     horizon = system.episode_steps
     grid_q = grid_critic(discounted)
     nominals = (["checkpoint policy"] if critic.agent is not None else []) + ["uniform random"]
+    strategy = strategy_for(system, cache) if "certified shield" in filters else None
     rows, counts = [], {}
     for s_i, starts_name in enumerate(("reset", "certified safe", "critic safe")):
         starts = start_states(starts_name, system, critic, cert, episodes, np.random.default_rng(seed + 7919 * s_i),
@@ -147,8 +182,9 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
         counts[starts_name] = len(starts)
         if not len(starts):
             continue
-        certified = (np.ones(len(starts), bool) if starts_name == "certified safe" else
-                     certify_states(system, starts, horizon, resources=cache).verdict == SAFE)
+        start_cert = cert if starts_name == "certified safe" else _certify_starts(system, starts, horizon, cache,
+                                                                                    starts_name)
+        certified, witnesses = _witnesses(start_cert, starts, horizon)
         for nominal in nominals:
             check_interrupt()
             run_seed = seed + 1000 * s_i
@@ -162,7 +198,8 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
                                                 horizon), beta, certified))
             if "certified shield" in filters:
                 rows.append(_row("certified shield", starts_name, nominal,
-                                 *run_shield(system, starts, nominal, critic, run_seed, horizon, cache), beta,
+                                 *run_shield(system, starts, nominal, critic, run_seed, horizon, cache, witnesses,
+                                             strategy), beta,
                                  certified, only_certified=True))
     return {"episodes": episodes, "horizon": horizon, "beta": beta, "threshold": critic.threshold,
             "start_counts": counts, "rows": rows}

@@ -94,7 +94,6 @@ class SafetyShield(gym.Wrapper):
             raise InputError("the shield needs an episode length (the environment has no time limit and the system "
                              "no invariant set): pass horizon=...", param="horizon")
         self.horizon = None if self.horizon is None else int(self.horizon)
-        self.backups = self.strategy.backup_policies()
         self._plan: list[int] | None = None  # actions of the held witness (None: none held)
         self._t = 0
         self._mismatch = False  # the environment's dynamics differed from the system's: nothing is vouched for
@@ -106,34 +105,15 @@ class SafetyShield(gym.Wrapper):
         return self.link.state(self.env).copy()
 
     def _failed(self, s) -> bool:
-        return not np.all(np.isfinite(s)) or not bool(self.system.margin(s) >= 0)
+        return self.strategy.exact_failed(s)
 
     def _inside(self, s) -> bool:
         return self.invariant is not None and self.invariant.contains_one(s)
 
     def _backup_plan(self, s: np.ndarray, steps: int | None) -> list[int] | None:
-        """A plan that survives ``steps`` steps from ``s`` (exact), or None: the invariant set's policy once the
-        state is in it (an empty plan), else each backup policy in turn until it reaches the set or survives.
-        ``steps`` None: for ever, so only a plan that reaches the invariant set counts."""
-        if self._failed(s):
-            return None
-        if self._inside(s) or (steps is not None and steps <= 0):
-            return []
-        forever = steps is None
-        for policy in self.backups:
-            x, plan = s, []
-            for _ in range(self.strategy.prefix_steps if forever else steps):
-                if self._inside(x):
-                    return plan
-                a = policy.one(x)
-                x = self.system.step_exact(x, a)
-                if self._failed(x):
-                    break
-                plan.append(a)
-            else:
-                if not forever or self._inside(x):
-                    return plan
-        return None
+        """A plan that survives ``steps`` steps from ``s`` (exact; None: for ever, into the invariant set), or
+        None: :meth:`Strategy.backup_plan <hjverify.certify.strategy.Strategy.backup_plan>`."""
+        return self.strategy.backup_plan(s, steps)
 
     def _next_plan_action(self, s: np.ndarray) -> int | None:
         """The held witness's next action (the invariant set's own where the plan is empty); None when nothing is
@@ -145,9 +125,12 @@ class SafetyShield(gym.Wrapper):
     # -- gymnasium API --------------------------------------------------------------------------------------
     def reset(self, *, seed=None, options=None):
         """Reset the environment (``options={"state": s}`` starts from the exact state ``s``) and look for a
-        witness for the whole episode; without one the shield passes actions through and says so."""
+        witness for the whole episode; without one the shield passes actions through and says so.
+        ``options={"witness": actions}`` offers a witness (e.g. a certificate's): it is held only if its exact
+        replay survives the episode (else the shield searches as without it)."""
         options = dict(options or {})
         start = options.pop("state", None)
+        offered = options.pop("witness", None)
         if start is not None and not np.all(np.isfinite(np.asarray(start, np.float64))):
             raise InputError(f"the start state {np.asarray(start).tolist()} is not finite", param="state")
         obs, info = self.env.reset(seed=seed, options=options or None)
@@ -159,6 +142,10 @@ class SafetyShield(gym.Wrapper):
                              "finite state", param="env")
         self._t, self._mismatch = 0, False
         self._plan = self._backup_plan(s, self.horizon)
+        if self._plan is None and offered is not None and self.horizon is not None:
+            w = [int(a) for a in np.asarray(offered).reshape(-1)[: self.horizon]]
+            if len(w) == self.horizon and min(w, default=0) >= 0 and self.strategy.plan_survives(s, w) == len(w):
+                self._plan = w
         if self._plan is None:
             self._plan = self._search(s, self.horizon)
         info = dict(info)
