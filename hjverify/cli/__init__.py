@@ -17,6 +17,8 @@ import sys
 from .. import __version__, bench
 from ..agent.config import RECIPES, TrainConfig
 from ..certify import CertifySettings
+from ..certify.chunks import CHUNK
+from ..cluster import address_option
 from ..errors import HjverifyError
 from ..evaluate.audit import AuditSettings
 from ..learning.settings import ExperimentSettings
@@ -66,6 +68,21 @@ def _add_model_commands(command) -> None:
     s.add_argument("model", help="hjverify checkpoint (.safetensors or .pt)")
     s.add_argument("--onnx", required=True, metavar="OUT.onnx", help="the ONNX file to write")
     _system_option(s)
+
+
+def _add_certify(command) -> None:
+    s = command("certify", cmd_certify, "proven per-state verdicts: safe (witness), unsafe (refutation), undecided")
+    s.add_argument("system", help=_system_help())
+    s.add_argument("--states", help="states to certify: a .npy file of shape [N, state_dim]")
+    s.add_argument("--samples", type=int, help="or: N states uniform in the system's domain")
+    s.add_argument("--seed", type=seed_int, default=0, help="seed of --samples (default: 0)")
+    s.add_argument("--horizon", help="steps to stay safe, inf, or episode (default: the episode length)")
+    add_field_options(s, CertifySettings)
+    s.add_argument("--cluster", type=address_option, metavar="ADDRESS",
+                   help="certify in chunks on a Dask cluster: local:N (N worker processes) or a scheduler address "
+                   "(needs the distributed extra; the same certificate as one process)")
+    s.add_argument("--chunk", type=int, default=CHUNK, help=f"states per chunk with --cluster (default: {CHUNK})")
+    s.add_argument("--out", help="output .npz (default runs/certificates/<system>_h<H>_<states>.npz)")
 
 
 def _add_audit(command) -> None:
@@ -124,14 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_field_options(s, ExperimentSettings)
     s.add_argument("--out", help="output folder (default runs/experiment_<system>)")
     _add_audit(command)
-    s = command("certify", cmd_certify, "proven per-state verdicts: safe (witness), unsafe (refutation), undecided")
-    s.add_argument("system", help=_system_help())
-    s.add_argument("--states", help="states to certify: a .npy file of shape [N, state_dim]")
-    s.add_argument("--samples", type=int, help="or: N states uniform in the system's domain")
-    s.add_argument("--seed", type=seed_int, default=0, help="seed of --samples (default: 0)")
-    s.add_argument("--horizon", help="steps to stay safe, inf, or episode (default: the episode length)")
-    add_field_options(s, CertifySettings)
-    s.add_argument("--out", help="output .npz (default runs/certificates/<system>_h<H>_<states>.npz)")
+    _add_certify(command)
     s = command("validate", cmd_validate, "measure a value grid against certified verdicts", writes=False)
     s.add_argument("solution", help="solution .npz")
     s.add_argument("--samples", type=int, default=1000, help="uniform states to certify (default: 1000)")

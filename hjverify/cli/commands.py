@@ -24,7 +24,9 @@ from ..cache import (
     default_solution_path,
 )
 from ..certify import CertifySettings, certify_states, sample_states, validate
+from ..certify.chunks import certify_in_chunks
 from ..certify.validate import validation_rows
+from ..cluster import connect
 from ..errors import InputError
 from ..evaluate.audit import AuditSettings, run_audit
 from ..evaluate.critics import load_critic
@@ -236,8 +238,13 @@ def cmd_certify(args) -> int:
         def progress(stage, n_open):
             bar.set(len(states) - n_open, stage=stage, undecided=n_open)
 
-        cert = certify_states(system, states, horizon, settings, resources=DiskCache(),
-                              progress=progress if bar.show else None)
+        if args.cluster:
+            with connect(args.cluster) as client:
+                cert = certify_in_chunks(system, states, horizon, settings, resources=DiskCache(), chunk=args.chunk,
+                                         client=client, progress=(lambda d, t: bar.set(d)) if bar.show else None)
+        else:
+            cert = certify_states(system, states, horizon, settings, resources=DiskCache(),
+                                  progress=progress if bar.show else None)
     with args.stages("save"):
         save_certificate(cert, out)
     return emit(args, {**cert.summary(), "output": str(out)}, [*cert.rows(), ("output", str(out))])

@@ -30,6 +30,7 @@ import torch
 from .._json import dumps
 from ..agent.config import TrainConfig
 from ..cache import DiskCache
+from ..cluster import connect, run_jobs
 from ..evaluate.critics import agent_critic, grid_critic
 from ..evaluate.metrics import certified_rates
 from ..evaluate.report import code_span, escape
@@ -106,14 +107,14 @@ def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -
     return out
 
 
-def _run_jobs(jobs: list, workers: int, progress) -> list[dict]:
-    results = []
+def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None) -> list[dict]:
+    """Every job's result, in order: on a Dask cluster (``cluster``), in ``workers`` processes, or here."""
+    if cluster is not None:
+        with connect(cluster) as client:
+            return run_jobs(_run_one, jobs, client, progress)
     if workers <= 1:
-        for j in jobs:
-            results.append(_run_one(j))
-            if progress:
-                progress(len(results), len(jobs))
-        return results
+        return run_jobs(_run_one, jobs, None, progress)
+    results = []
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
         for r in ex.map(_run_one, jobs):
             results.append(r)
@@ -136,7 +137,7 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     DiskCache().certified_sample(system, settings.eval_samples, 0)
     for name in settings.configs:
         training_certificates(system, replace(base, **CONFIGS[name]))
-    results = _run_jobs(jobs, settings.workers, progress)
+    results = _run_jobs(jobs, settings.workers, progress, settings.cluster)
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
     return {"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from ..agent.config import RECIPES, TrainConfig
+from ..cluster import address_option
 from ..errors import InputError
 from ..options import setting
 
@@ -34,6 +35,9 @@ class ExperimentSettings:
     episodes: int = setting(100, "training episodes per run")
     rollouts: int = setting(100, "closed-loop episodes per start kind and run")
     workers: int = setting(2, "parallel training processes")
+    cluster: str | None = setting(None, "run the seeds x configurations on a Dask cluster instead: local:N (N worker "
+                                  "processes) or a scheduler address (needs the distributed extra)",
+                                  parse=address_option, metavar="ADDRESS")
     configs: tuple[str, ...] = setting(tuple(CONFIGS), "comma-separated subset of " + ",".join(CONFIGS))
     no_grid_baseline: bool = setting(False, "skip the exact grid critic's closed loop (it needs the V_γ solve at "
                                      "the annealed γ)")

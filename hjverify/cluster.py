@@ -1,0 +1,102 @@
+"""Beyond one machine: independent jobs on a Dask distributed cluster (the optional ``distributed`` extra).
+
+The embarrassingly parallel work — certifying a large sample in chunks, the experiment's seeds × configurations —
+is a list of independent jobs; :func:`run_jobs` runs them in this process or on a cluster and returns the results
+in the jobs' order, so a cluster gives exactly what one process gives. Dask rather than Ray: it installs as pure
+Python wheels, starts a local cluster of plain processes in a second, pickles numpy arrays without copies, and
+connects to the schedulers that HPC sites already run (``dask-jobqueue``, ``dask-mpi``); nothing here needs
+Ray's actors or object store. The sharded *solve* stays on ``jax.distributed`` (:mod:`hjverify.solving.distributed`).
+
+``address`` (what ``--cluster`` takes):
+
+* ``local:N`` — a local cluster of ``N`` worker processes, one thread each, started and closed around the work;
+* ``tcp://host:port`` (or any address Dask's ``Client`` accepts) — a running scheduler. Its workers must be able
+  to import hjverify (and a user's system module) and should share the cache folder (``$HJVERIFY_GRIDS``), or they
+  compute what they need themselves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import re
+from collections.abc import Callable, Iterator, Sequence
+
+from .errors import InputError
+
+INSTALL = 'pip install "hjverify[distributed]" (or: pip install "dask[distributed]")'
+
+
+def check_address(address: str) -> str:
+    """``address`` if it is ``local:N`` (N ≥ 1) or a scheduler address; else an InputError naming the forms."""
+    a = str(address).strip()
+    m = re.fullmatch(r"local:(\d+)", a)
+    if m and int(m.group(1)) >= 1:
+        return a
+    if re.fullmatch(r"(tcp|tls|ucx|inproc|ws|wss)://\S+", a):
+        return a
+    raise InputError(f"cluster address {address!r} is neither local:N (N >= 1 worker processes) nor a scheduler "
+                     "address such as tcp://host:8786", param="cluster")
+
+
+def address_option(text: str) -> str:
+    """``--cluster``'s parser: :func:`check_address`, its message as a usage error."""
+    try:
+        return check_address(text)
+    except InputError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _dask():
+    try:
+        import distributed
+    except ImportError:
+        raise InputError(f"--cluster needs Dask distributed, which is not installed: {INSTALL}",
+                         param="cluster") from None
+    return distributed
+
+
+@contextlib.contextmanager
+def connect(address: str) -> Iterator[object]:
+    """A ``distributed.Client`` for ``address`` (see the module docstring), closed on exit (a local cluster with
+    it)."""
+    address = check_address(address)
+    distributed = _dask()
+    if address.startswith("local:"):
+        n = int(address.split(":", 1)[1])
+        with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                      silence_logs=logging.ERROR) as lc, distributed.Client(lc) as client:
+            yield client
+    else:
+        with distributed.Client(address) as client:
+            yield client
+
+
+def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int, int], None] | None = None) -> list:
+    """``[fn(j) for j in jobs]``, in order: in this process (``client`` None) or as tasks on a Dask ``client``
+    (``fn`` and the jobs are pickled to the workers). ``progress(done, total)`` after each finished job. A job's
+    exception is raised here; the other tasks are cancelled."""
+    jobs = list(jobs)
+    if client is None:
+        out = []
+        for j in jobs:
+            out.append(fn(j))
+            if progress:
+                progress(len(out), len(jobs))
+        return out
+    distributed = _dask()
+    futures = client.map(fn, jobs, pure=False)
+    index = {f.key: i for i, f in enumerate(futures)}
+    out: list = [None] * len(jobs)
+    try:
+        for done, fut in enumerate(distributed.as_completed(futures), 1):
+            out[index[fut.key]] = fut.result()
+            if progress:
+                progress(done, len(jobs))
+    finally:
+        client.cancel(futures)
+    return out
+
+
+__all__ = ["INSTALL", "address_option", "check_address", "connect", "run_jobs"]
