@@ -42,8 +42,9 @@ from .ellipsoid import EllipsoidInvariant, certified_ellipsoid, value_one
 from .intervals_jit import dn, iadd, icos, idiv, imul, iscale, isectan, isin, isqr, isub, itan, up
 from .lqr import BangBang, bang_one, linearization, lqr_gain, lqr_policies
 from .resources import Resources
+from .search import _complete_with_invariant
 from .strategy import Strategy
-from .threads import threaded
+from .threads import threaded, workers
 
 E_STEP = 1e-9  # per-step allowance for float64 vs exact-real deviation in (z, w)
 POLE_RATE_LIMIT = 6.0  # θ̇ range of the pole cells, rad/s
@@ -118,6 +119,46 @@ def _backup_plan(c, aw, K, T, level, s0, steps, forever, prefix_steps, plan) -> 
         if ok and (not forever or value_one(T, x) <= level):
             return n
     return -1
+
+
+@njit(cache=True, nogil=True)
+def _ellipsoid_action(c, T, x) -> int:
+    """The ellipsoid's rule: the action whose successor has the smaller ``|T s'|²`` (the first on a tie)."""
+    best, arg = np.inf, 0
+    y = np.empty(4)
+    for a in range(2):
+        y[0], y[1], y[2], y[3], _t = _step(c, x[0], x[1], x[2], x[3], a)
+        v = value_one(T, y)
+        if v < best:
+            best, arg = v, a
+    return arg
+
+
+@njit(cache=True, nogil=True)
+def _rollout(c, K, T, level, use_set, states, horizon, actions, surv, entered):
+    """:func:`.search.rollout` of the bang-bang policy ``K`` (with the ellipsoid's rule once inside it when
+    ``use_set``), one state after another; writes ``actions``, ``surv``, ``entered``."""
+    x = np.empty(4)
+    for i in range(states.shape[0]):
+        x[:] = states[i]
+        entered[i] = -1
+        if min(c[7] - abs(x[0]), (c[8] - abs(x[2])) / c[11]) < 0:
+            surv[i] = -1
+            continue
+        surv[i] = horizon
+        for t in range(horizon):
+            a = bang_one(K, x)
+            if use_set and value_one(T, x) <= level:
+                if entered[i] < 0:
+                    entered[i] = t
+                a = _ellipsoid_action(c, T, x)
+            actions[i, t] = a
+            x[0], x[1], x[2], x[3], _t = _step(c, x[0], x[1], x[2], x[3], a)
+            if min(c[7] - abs(x[0]), (c[8] - abs(x[2])) / c[11]) < 0:
+                surv[i] = t
+                break
+        if use_set and surv[i] == horizon and entered[i] < 0 and value_one(T, x) <= level:
+            entered[i] = horizon
 
 
 @njit(cache=True, nogil=True)
@@ -383,10 +424,28 @@ def _stage2(c, frontier, n, k0, max_steps, tb, db, ti0, ti1, tj0, tj1, dz, dw, e
                             Z[nb, p, q, 2] = min(Z[nb, p, q, 2], nw0)
                             Z[nb, p, q, 3] = max(Z[nb, p, q, 3], nw1)
         k += 1
-        cb = nb
-        if nl[cb] == 0:
+        if nl[nb] == 0:
             return k
+        if _contains(Z, act, lst, nl, cb, nb, nd):
+            return -1  # the map is monotone and time-invariant: from here the sets only grow, never empty
+        cb = nb
     return -1
+
+
+@njit(inline="always", cache=True)
+def _contains(Z, act, lst, nl, cb, nb, nd) -> bool:
+    """Every cell of the previous abstraction (``cb``) is in the new one (``nb``) with a box containing its old
+    box. The step is monotone under that order and the same at every step, so the abstraction then grows for
+    ever and is never empty: the refutation can stop with no claim (the answer it would reach, −1)."""
+    for r in range(nl[cb]):
+        cell = lst[cb, r]
+        i, j = cell // nd, cell % nd
+        if not act[nb, i, j]:
+            return False
+        if (Z[nb, i, j, 0] > Z[cb, i, j, 0] or Z[nb, i, j, 1] < Z[cb, i, j, 1]
+                or Z[nb, i, j, 2] > Z[cb, i, j, 2] or Z[nb, i, j, 3] < Z[cb, i, j, 3]):
+            return False
+    return True
 
 
 @njit(cache=True)
@@ -398,7 +457,7 @@ def _lqr_score(x, xd, th, thd, P):
             + v3 * (P[3, 0] * v0 + P[3, 1] * v1 + P[3, 2] * v2 + P[3, 3] * v3))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _beam(c, s0, width, horizon, P, T, level, out):
     """Beam search from ``s0``: per depth both actions of every beam state, terminated children dropped, the
     ``width`` lowest LQR costs kept. Stops early when a state enters ``{|T s|² ≤ level}`` (level < 0: never).
@@ -582,6 +641,26 @@ class CartPoleStrategy(Strategy):
                          forever, self.prefix_steps, plan)
         return None if n < 0 else plan[:n].tolist()
 
+    def rollout(self, states, policy, horizon, invariant=None):
+        args = self._compiled()
+        if args is None or not isinstance(policy, BangBang) or (invariant is not None
+                                                                 and invariant is not self.invariant_set()):
+            return super().rollout(states, policy, horizon, invariant)
+        _, T, level = args
+        states = np.ascontiguousarray(states, np.float64)
+        n = len(states)
+        actions = np.full((n, horizon), -1, np.int16)
+        surv, entered = np.empty(n, np.int64), np.empty(n, np.int64)
+        c = np.append(self.c, self._aw)  # the margin's angle weight as c[11]
+
+        def part(sl):
+            _rollout(c, policy.K, T, level, invariant is not None, states[sl], horizon, actions[sl], surv[sl],
+                     entered[sl])
+
+        bounds = np.linspace(0, n, 2 * workers() + 1).astype(int)
+        threaded(part, [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])], lambda: False)
+        return actions, surv, entered
+
     def plan_survives(self, state, actions):
         if self._compiled() is None:
             return super().plan_survives(state, actions)
@@ -610,41 +689,30 @@ class CartPoleStrategy(Strategy):
             T = E.T if E is not None else np.eye(4)
             level = E.level if E is not None else -1.0
             P = self.lqr_cost()
-            path = np.zeros(horizon, np.int8)
-            found, paths, forever, paths_in = [], [], [], []
-            for i in ledger.open():
-                if ledger.expired():
-                    break
+            def one(i):
+                path = np.full(horizon, -1, np.int8)
                 length, entered = _beam(self.c, ledger.states[i], width, horizon, P, T, level, path)
-                if entered >= 0:
-                    if ledger.horizon is FOREVER:
-                        forever.append(i)
-                        paths_in.append(np.concatenate([path[:entered], np.full(horizon - entered, -1)]))
-                    else:
-                        found.append(i)
-                        paths.append(self._complete(ledger.states[i], path[:entered], horizon, E))
-                elif length == horizon and ledger.horizon is not FOREVER:
+                return path, length, entered
+
+            found, paths, reached = [], [], []
+            # states are independent and the compiled search releases the GIL: one thread per core
+            for i, (path, length, entered) in zip(*threaded(one, ledger.open(), ledger.expired)):
+                if entered >= 0 or (length == horizon and ledger.horizon is not FOREVER):
                     found.append(i)
-                    paths.append(path.astype(np.int16).copy())
-            if forever:
-                ledger.safe_forever(np.array(forever), np.stack(paths_in), E,
-                                    f"beam search (width {width}) to the invariant set")
-            if found:
-                ledger.witnessed(np.array(found), np.stack(paths), f"beam search (width {width})")
+                    paths.append(np.where(np.arange(horizon) < length, path, -1).astype(np.int16))
+                    reached.append(entered if entered >= 0 else horizon)
+            if not found:
+                return
+            found, paths, reached = np.array(found), np.stack(paths), np.array(reached)
+            if ledger.horizon is FOREVER:
+                ledger.safe_forever(found, paths, E, f"beam search (width {width}) to the invariant set")
+                return
+            # prefixes into the ellipsoid completed with its rule, all at once
+            _complete_with_invariant(self.system, ledger.states[found], paths, reached, horizon, E)
+            ledger.witnessed(found, paths, f"beam search (width {width})")
 
         beam.__name__ = f"beam_{width}"
         return beam
-
-    def _complete(self, state, prefix, horizon, E) -> np.ndarray:
-        """A prefix into the ellipsoid, completed to ``horizon`` actions with the ellipsoid's rule."""
-        out = np.empty(horizon, np.int16)
-        out[: len(prefix)] = prefix
-        s = np.asarray(state, np.float64)
-        for t in range(horizon):
-            a = int(prefix[t]) if t < len(prefix) else int(E.action(s[None])[0])
-            out[t] = a
-            s = self.system.step(s[None], a, xp=np)[0]
-        return out
 
     def refute_stage(self, grid_cells: int, adaptive_runs: int = 0):
         def refute(ledger):

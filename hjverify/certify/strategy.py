@@ -120,6 +120,11 @@ class Strategy(ABC):
     def describe(self) -> dict:
         return {"name": self.name}
 
+    def rollout(self, states: np.ndarray, policy: BackupPolicy, horizon: int, invariant=None):
+        """:func:`.search.rollout` of ``policy`` from ``states`` (a subclass may compute it faster; every
+        witness it yields is replayed before it counts)."""
+        return rollout(self.system, states, policy, horizon, invariant)
+
     # -- plans in the environment's exact arithmetic (the shield's) ------------------------------------------
     def exact_failed(self, state: np.ndarray) -> bool:
         """The state ``[d]`` has failed (not finite, or ``g < 0``)."""
@@ -190,7 +195,7 @@ class Strategy(ABC):
         def policy_rollout(ledger):
             idx = ledger.open()
             horizon = steps(ledger.horizon, self.prefix_steps)
-            actions, surv, entered = rollout(self.system, ledger.states[idx], policy, horizon, invariant)
+            actions, surv, entered = self.rollout(ledger.states[idx], policy, horizon, invariant)
             if ledger.horizon is FOREVER:
                 into = entered >= 0
                 ledger.safe_forever(idx[into], prefixes(actions[into], entered[into]), invariant,
