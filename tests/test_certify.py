@@ -238,3 +238,32 @@ def test_grouping_rows_equals_numpys_unique():
         n, k = int(rng.integers(1, 3000)), int(rng.integers(1, 6))
         key = rng.integers(-4, 4, size=(n, k)).astype(np.int64) * rng.choice([1, 10**12], size=(1, k))
         np.testing.assert_array_equal(group_rows(key), np.unique(key, axis=0, return_inverse=True)[1].reshape(-1))
+
+
+def test_cartpoles_refutation_shortcuts_give_the_answers_of_the_full_runs():
+    """The pole-grid abstraction's stop once it only grows, and the adaptive refutation's boxes tried several at
+    a time, change no answer (run on states that reach the abstraction and on ones it cannot refute)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from hjverify.certify import strategy_for
+    from hjverify.certify.cartpole import _stage1, refute_adaptive
+
+    cp = get_system("cartpole")
+    strategy = strategy_for(cp)
+    grid = strategy.grid(64)
+    states = sample_states(cp, 200, seed=11)
+    reached = stopped_differently = 0
+    for s in states:
+        frontier, count = np.empty((2 * 512 + 2, 8)), np.zeros(1, np.int64)
+        k = int(_stage1(strategy.c, np.repeat(s, 2), 512, 300, frontier, count))
+        if count[0] == 0 or k >= 300:
+            continue
+        reached += 1
+        full = grid.run(frontier, int(count[0]), k, 300, grow_stop=False)
+        assert grid.run(frontier, int(count[0]), k, 300) == full
+        stopped_differently += full < 0
+    assert reached > 50 and stopped_differently > 5  # both outcomes were compared
+    with ThreadPoolExecutor(2) as pool:
+        for s in states[:12]:
+            serial = refute_adaptive(strategy.c, s, grid, 256, 300, max_runs=30)
+            assert refute_adaptive(strategy.c, s, grid, 256, 300, max_runs=30, pool=pool) == serial

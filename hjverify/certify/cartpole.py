@@ -32,6 +32,7 @@ refutation (sound: no claim is made).
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from fractions import Fraction
 
 import numpy as np
@@ -44,7 +45,7 @@ from .lqr import BangBang, bang_one, linearization, lqr_gain, lqr_policies
 from .resources import Resources
 from .search import _complete_with_invariant
 from .strategy import Strategy
-from .threads import threaded, workers
+from .threads import fast, threaded, workers
 
 E_STEP = 1e-9  # per-step allowance for float64 vs exact-real deviation in (z, w)
 POLE_RATE_LIMIT = 6.0  # θ̇ range of the pole cells, rad/s
@@ -353,9 +354,10 @@ def _precompute(c, tb, db):
 
 
 @njit(cache=True, nogil=True)
-def _stage2(c, frontier, n, k0, max_steps, tb, db, ti0, ti1, tj0, tj1, dz, dw, esc, zmin, zmax):
+def _stage2(c, frontier, n, k0, max_steps, tb, db, ti0, ti1, tj0, tj1, dz, dw, esc, zmin, zmax, grow_stop=True):
     """The pole-grid abstraction from a stage-1 frontier at step ``k0``: the step at which it became empty, or
-    −1 (not refuted, or abandoned because the pole image left the θ̇ range)."""
+    −1 (not refuted, or abandoned because the pole image left the θ̇ range, or, with ``grow_stop``, because it
+    only grows from then on: the same answer, sooner)."""
     nt, nd = tb.shape[0] - 1, db.shape[0] - 1
     c1 = c[10]
     Z = np.empty((2, nt, nd, 4))
@@ -426,7 +428,7 @@ def _stage2(c, frontier, n, k0, max_steps, tb, db, ti0, ti1, tj0, tj1, dz, dw, e
         k += 1
         if nl[nb] == 0:
             return k
-        if _contains(Z, act, lst, nl, cb, nb, nd):
+        if grow_stop and _contains(Z, act, lst, nl, cb, nb, nd):
             return -1  # the map is monotone and time-invariant: from here the sets only grow, never empty
         cb = nb
     return -1
@@ -535,8 +537,10 @@ class PoleGrid:
         self.zmin = np.array([_dn(-c[7] + _dn(c1 * self.tb[i])) for i in range(n_theta)])
         self.zmax = np.array([_up(c[7] + _up(c1 * self.tb[i + 1])) for i in range(n_theta)])
 
-    def run(self, frontier, n, k0, max_steps) -> int:
-        return int(_stage2(self.c, frontier, n, k0, max_steps, self.tb, self.db, *self.tables, self.zmin, self.zmax))
+    def run(self, frontier, n, k0, max_steps, grow_stop: bool | None = None) -> int:
+        grow_stop = fast() if grow_stop is None else grow_stop
+        return int(_stage2(self.c, frontier, n, k0, max_steps, self.tb, self.db, *self.tables, self.zmin, self.zmax,
+                           grow_stop))
 
 
 def _dn(r: float) -> float:
@@ -561,39 +565,46 @@ def refute_box(c, box: np.ndarray, grid: PoleGrid | None, budget: int, max_steps
 
 
 def refute_adaptive(c, state: np.ndarray, grid: PoleGrid | None, budget: int, max_steps: int, layer: int = 4,
-                    max_runs: int = 400) -> int:
+                    max_runs: int = 400, pool=None) -> int:
     """Branch and bound over action prefixes: a box that :func:`refute_box` cannot refute is replaced by its
     children after ``layer`` exact interval steps (which cover every non-failed successor). Returns the step by
-    which every sequence has failed, or −1 (budget spent or not refutable)."""
+    which every sequence has failed, or −1 (budget spent or not refutable).
+
+    The answer does not depend on the order the boxes are tried in: it is −1 exactly when the tree of boxes has
+    more than ``max_runs`` nodes or one at depth ``max_steps``, else the deepest leaf. So with a thread ``pool``
+    the boxes on the stack are tried several at a time (the same answer, sooner)."""
+    width = 1 if pool is None else 2 * pool._max_workers
     out = np.empty(8)
     stack = [(np.repeat(np.asarray(state, np.float64), 2), 0)]
     runs, worst = 0, 0
     while stack:
-        box, depth = stack.pop()
-        runs += 1
+        batch = [stack.pop() for _ in range(min(width, len(stack)))]
+        runs += len(batch)
         if runs > max_runs:
             return -1
-        k = refute_box(c, box, grid, budget, max_steps - depth)
-        if k > 0:
-            worst = max(worst, k + depth)
-            continue
-        front, d = [box], depth
-        for _ in range(layer):
-            nxt = []
-            for b in front:
-                for a in range(2):
-                    _ia_step(c, b, a, out)
-                    if _clip(c, out):
-                        nxt.append(out.copy())
-            front, d = nxt, d + 1
+        ks = [refute_box(c, box, grid, budget, max_steps - depth) for box, depth in batch] if pool is None else \
+            list(pool.map(lambda bd: refute_box(c, bd[0], grid, budget, max_steps - bd[1]), batch))
+        for (box, depth), k in zip(batch, ks):
+            if k > 0:
+                worst = max(worst, k + depth)
+                continue
+            front, d = [box], depth
+            for _ in range(layer):
+                nxt = []
+                for b in front:
+                    for a in range(2):
+                        _ia_step(c, b, a, out)
+                        if _clip(c, out):
+                            nxt.append(out.copy())
+                front, d = nxt, d + 1
+                if not front:
+                    break
             if not front:
-                break
-        if not front:
-            worst = max(worst, d)
-            continue
-        if d >= max_steps:
-            return -1
-        stack.extend((b, d) for b in front)
+                worst = max(worst, d)
+                continue
+            if d >= max_steps:
+                return -1
+            stack.extend((b, d) for b in front)
     return worst
 
 
@@ -624,6 +635,8 @@ class CartPoleStrategy(Strategy):
     def _compiled(self):
         """``(K, T, level)`` for the compiled plans when they give the Python path's plans bit for bit (bang-bang
         backups, the ellipsoid, a compiled step that matches ``step_exact``); else None."""
+        if not fast():
+            return None
         if self._compiled_args is None:
             E, backups = self.invariant_set(), self.backup_policies()
             ok = (isinstance(E, EllipsoidInvariant) and backups and all(isinstance(b, BangBang) for b in backups)
@@ -726,8 +739,17 @@ class CartPoleStrategy(Strategy):
                 return refute_box(self.c, np.repeat(s, 2), grid, budget, horizon)
 
             idx, refuted_by = [], []
-            # states are independent and the compiled stages release the GIL: one thread per core
-            for i, k in zip(*threaded(one, ledger.open(), ledger.expired)):
+            todo = ledger.open()
+            # states are independent and the compiled stages release the GIL: one thread per core, over the
+            # states, or for a few adaptive ones over each one's boxes (the same answers)
+            if adaptive_runs and 1 < workers() and len(todo) < 2 * workers():
+                with ThreadPoolExecutor(workers(), thread_name_prefix="hjverify-certify") as pool:
+                    done = [(i, refute_adaptive(self.c, ledger.states[i], grid, budget, horizon,
+                                                max_runs=adaptive_runs, pool=pool))
+                            for i in todo if not ledger.expired()]
+            else:
+                done = zip(*threaded(one, todo, ledger.expired))
+            for i, k in done:
                 if k > 0:
                     idx.append(i)
                     refuted_by.append(k)

@@ -25,6 +25,7 @@ from ..solving import SolverSettings
 from ..solving.grid import Grid
 from .resources import DEFAULT_RESOURCES, Resources
 from .search import beam_search, refute_by_enumeration, rollout
+from .threads import threaded
 from .viability import INVARIANT, Cells
 
 
@@ -212,11 +213,13 @@ class Strategy(ABC):
         def beam(ledger):
             idx = ledger.open()
             horizon = steps(ledger.horizon, self.prefix_steps)
-            for chunk in np.array_split(idx, max(1, len(idx) // 64)):
-                if not len(chunk) or ledger.expired():
-                    continue
-                actions, reached = beam_search(self.system, ledger.states[chunk], horizon, width, score, invariant,
-                                               deadline=ledger.deadline)
+            def search(chunk):
+                return beam_search(self.system, ledger.states[chunk], horizon, width, score, invariant,
+                                   deadline=ledger.deadline)
+
+            chunks = [c for c in np.array_split(idx, max(1, len(idx) // 64)) if len(c)]
+            # the starts' beams are independent: chunks on every core (numpy releases the GIL on whole arrays)
+            for chunk, (actions, reached) in zip(*threaded(search, chunks, ledger.expired)):
                 if ledger.horizon is FOREVER:
                     into = (reached >= 0) & (reached < horizon)
                     ledger.safe_forever(chunk[into], prefixes(actions[into], reached[into]), invariant,

@@ -8,13 +8,36 @@ finished is returned.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
+_REFERENCE = [False]
+
+
+@contextlib.contextmanager
+def reference_path():
+    """Within it, certification takes its reference path: one thread, no compiled CartPole rollouts and plans,
+    the pole-grid abstraction run to the end (the same certificates, slower: what ``hjverify bench --targets``
+    compares against)."""
+    _REFERENCE[0] = True
+    try:
+        yield
+    finally:
+        _REFERENCE[0] = False
+
+
+def fast() -> bool:
+    """False inside :func:`reference_path`."""
+    return not _REFERENCE[0]
+
 
 def workers() -> int:
-    """Threads for per-state work: the cores this process may use (``$HJVERIFY_THREADS`` caps them)."""
+    """Threads for per-state work: the cores this process may use (``$HJVERIFY_THREADS`` caps them; one on the
+    reference path)."""
+    if _REFERENCE[0]:
+        return 1
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # not every platform has affinity
