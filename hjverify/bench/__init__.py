@@ -111,14 +111,14 @@ def bench_startup(n: int) -> list[dict]:
 
 def format_result(res: dict) -> str:
     """The Markdown tables of any :func:`run` result."""
+    if "gpu" in res:
+        return format_gpu(res)
     if "startup" in res:
         return "\n".join(["| command | runs | median s | max s |", "|---|---|---|---|"]
                          + [f"| `{r['command']}` | {r['runs']} | {r['median_s']:.2f} | {r['max_s']:.2f} |"
                             for r in res["startup"]])
     if "training" in res:
         return format_training(res)
-    if "gpu" in res:
-        return format_gpu(res)
     if "sweep" in res:
         return format_targets(res)
     if "rows" in res:
