@@ -304,7 +304,7 @@ class GenericStrategy(Strategy):
     def greedy(self, states: np.ndarray) -> np.ndarray:
         """The action whose successor has the largest interpolated grid value."""
         succ = np.stack([self.system.step(states, a, xp=np) for a in range(self.system.n_actions)])
-        return np.argmin(np.stack([self.score(s) for s in succ]), axis=0)
+        return np.argmin(self.score(succ), axis=0)  # one interpolation of every successor (point by point)
 
     def outer_stage(self, kernel):
         """States in cells the outer viability kernel removed: every action sequence fails."""
