@@ -38,10 +38,11 @@ def test_gamma_schedule_anneals_towards_its_end():
             TrainConfig(**bad)
 
 
-def test_numpy_updates_equal_the_torch_updates_step_for_step():
+@pytest.mark.parametrize("penalty", [0.0, 10.0])
+def test_numpy_updates_equal_the_torch_updates_step_for_step(penalty):
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = TrainConfig()
+    cfg = TrainConfig(safety_penalty=penalty, threshold=0.01)
     a1 = Agent(4, 2, cfg, np.array([2.4, 4, 0.21, 4]), 0.05)
     a2 = copy.deepcopy(a1)
     buf = ReplayBuffer(4, 1000, rng)
@@ -180,14 +181,14 @@ def test_experiment_quick_runs_end_to_end(tmp_path, capsys):
     rc = main(["experiment", "cartpole", "--quick", "--workers", "1", "--out", str(tmp_path / "exp"),
                "--format", "json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == 0 and set(out["agents"]) == {"sac", "paper", "annealed", "shield"}
+    assert rc == 0 and set(out["agents"]) == {"sac", "paper", "annealed", "shield", "penalty"}
     assert out["agents"]["shield"]["failures_per_100"]["mean"] == 0.0
     assert out["agents"]["shield"]["cl_reset"]["mean"] == 0.0
     assert out["agents"]["sac"]["cl_reset"]["mean"] > 0  # a random policy on its own falls
     for f in ("experiment.png", "experiment.md", "experiment.json"):
         assert (tmp_path / "exp" / f).exists()
     text = (tmp_path / "exp" / "experiment.md").read_text()
-    assert "certified false-safe" in text and "certified shield" in text
+    assert "certified false-safe" in text and "certified shield" in text and "soft-penalty actor" in text
     from hjverify.plotting import figure_data
 
     fig = figure_data(tmp_path / "exp" / "experiment.png")  # what was drawn, read back from the picture
@@ -201,3 +202,30 @@ def test_experiment_quick_runs_end_to_end(tmp_path, capsys):
     for v in fig["monitor"].values():
         assert all(0 <= x <= 100 for x in v["upper"] + v["lower"])
     assert fig["bars"]["cl_reset"] == {f: a["cl_reset"]["mean"] for f, a in out["agents"].items()}
+
+
+def test_the_soft_penalty_actor_moves_probability_off_actions_the_safety_critic_calls_unsafe():
+    """Seed §3.3: J(π) − β·E_π[1{Q_safe(s, a) < threshold}]. With the task critic indifferent between the two
+    actions and the safety critic calling action 0 unsafe everywhere, the policy steps away from action 0 far
+    more with β > 0 than without (where only the entropy term moves it)."""
+    obs = np.random.default_rng(2).normal(size=(256, 4)).astype(np.float32)
+    p0 = {}
+    for beta in (0.0, 10.0):
+        torch.manual_seed(0)
+        agent = Agent(4, 2, TrainConfig(safety_penalty=beta, lr=1e-2), np.ones(4), 1.0)
+        with torch.no_grad():  # task critic: 0 for both actions; safety critic: −1 for action 0, +1 for action 1
+            for w in agent.q.weights:
+                w.zero_()
+            for b in agent.q.biases:
+                b.zero_()
+            agent.safety.twin.weights[-1].zero_()
+            agent.safety.twin.biases[-1].copy_(torch.tensor([-1.0, 1.0]))
+        b = {"obs": torch.from_numpy(obs), "obs2": torch.from_numpy(obs), "act": torch.zeros(256, dtype=torch.long),
+             "rew": torch.zeros(256), "term": torch.ones(256, dtype=torch.bool)}
+        before = torch.softmax(agent.policy(b["obs"]), -1)[:, 0].mean().item()
+        for _ in range(20):
+            agent.update_sac(b)
+        p0[beta] = torch.softmax(agent.policy(b["obs"]), -1)[:, 0].mean().item() - before
+    assert p0[10.0] < p0[0.0] - 0.2  # (without the penalty only the entropy term moves it, towards uniform)
+    with pytest.raises(InputError, match="safety_penalty"):
+        TrainConfig(safety_penalty=-1.0)

@@ -114,6 +114,9 @@ class Agent(torch.nn.Module):
         p = logp.exp()
         with torch.no_grad():
             qmin = self.q(b["obs"]).min(dim=0).values
+            if cfg.safety_penalty:  # the soft-penalty actor: β per unit of probability on critic-unsafe actions
+                unsafe = (self.safety(b["obs"]) < cfg.threshold).to(qmin.dtype)
+                qmin = qmin - cfg.safety_penalty * unsafe
         pi_loss = (p * (alpha * logp - qmin)).sum(-1).mean()
         self.opt_policy.zero_grad(set_to_none=True)
         pi_loss.backward()

@@ -41,6 +41,8 @@ class TrainConfig:
     monitor_every: int = _option(0, "every this many episodes, the critic's certified false-safe / false-unsafe "
                                  "intervals on a fixed certified sample (0: off)")
     monitor_samples: int = _option(1000, "certified states of the monitor sample")
+    safety_penalty: float = _option(0.0, "the soft-penalty actor's beta (seed paper section 3.3): the policy loss adds "
+                                    "beta * E_pi[1{Q_safe(s, a) < threshold}] (0: off)")
     updates: str = _option("numpy", "numpy (the fast path) or torch (the reference): the same gradient updates",
                            choices=("numpy", "torch"))
     hidden: tuple[int, ...] = _option((64, 64), "hidden layer widths of every network")
@@ -101,6 +103,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, "must be a finite positive number")
+        if not (isinstance(self.safety_penalty, (int, float)) and math.isfinite(self.safety_penalty)
+                and self.safety_penalty >= 0):
+            bad("safety_penalty", "must be a finite number >= 0")
         if self.tau > 1:
             bad("tau", "must be in (0, 1]")
         if self.max_episode_steps is not None and not (isinstance(self.max_episode_steps, int)
@@ -141,4 +146,8 @@ RECIPES: dict[str, dict] = {
     "annealed": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                  "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},
+    # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
+    # safety critic calls unsafe (β = 10: the task critic's values are O(1/(1 − γ)) = O(100), one step's reward is 1)
+    "penalty": {"filter": "none", "safety_penalty": 10.0, "gamma_safety": 0.99, "gamma_safety_end": None,
+                "threshold": 0.0, "threshold_rule": "fixed"},
 }

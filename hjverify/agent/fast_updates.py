@@ -114,6 +114,7 @@ class NumpyUpdates:
         self.opt_policy = NumpyAdam(self.policy.params, cfg.lr)
         self.opt_alpha = NumpyAdam([self.log_alpha], cfg.lr)
         self.gamma, self.target_entropy = float(cfg.gamma), float(agent.target_entropy)
+        self.penalty, self.threshold = float(cfg.safety_penalty), float(cfg.threshold)
 
     def q_safe(self, obs: np.ndarray) -> np.ndarray:
         """The safety critic's conservative Q-values at one observation (as :meth:`Agent.q_safe`)."""
@@ -150,6 +151,9 @@ class NumpyUpdates:
         logp = _log_softmax(z[0])
         p = np.exp(logp)
         qmin = self.q.forward(b["obs"])[0].min(axis=0)  # after the critic's step, as in the torch update
+        if self.penalty:  # the soft-penalty actor (as the torch update)
+            qs = self.safety.forward(b["obs"])[0].min(axis=0) * self.out_scale
+            qmin = qmin - self.penalty * (qs < self.threshold).astype(qmin.dtype)
         c = alpha * logp - qmin
         pi_loss = float(np.mean((p * c).sum(-1)))
         # d/dz_j of Σ_a p_a (α log p_a − Q_a) is p_j (c_j − Σ_a p_a c_a) (the α from d log p cancels)

@@ -142,8 +142,8 @@ def cmd_train(args) -> int:
 
     system = _trainable(args.system)
     cfg = TrainConfig(**{**RECIPES[args.recipe], **field_values(args, TrainConfig)})
-    out = fresh(args, args.out or default_checkpoint_path(system.name, args.recipe if cfg.filter == "lrsf"
-                                                          else cfg.filter, cfg.seed))
+    label = args.recipe if cfg.filter == "lrsf" or cfg.safety_penalty else cfg.filter  # sac: "none"
+    out = fresh(args, args.out or default_checkpoint_path(system.name, label, cfg.seed))
     log_path = fresh(args, out.with_suffix(".jsonl"))
     torch.set_num_threads(cfg.torch_threads)
     with Bar("train", total=cfg.episodes, unit="episode") as bar:

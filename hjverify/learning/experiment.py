@@ -61,7 +61,8 @@ def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, se
             starts = starts[: min(len(starts), SHIELD_ROLLOUTS)]
             failed, _, over, total = run_shield(system, starts, "uniform random", critic, run_seed, horizon)
         else:
-            thr = threshold if kind != "sac" else -np.inf  # -inf: the filter never overrides
+            # no filter (SAC, the soft-penalty actor): -inf, the filter never overrides
+            thr = -np.inf if CONFIGS.get(kind, {}).get("filter") == "none" else threshold
             failed, _, over, total = run_filtered(system, critic, thr, starts, "uniform random", critic, run_seed,
                                                   horizon)
         out["closed_loop"][starts_name] = float(np.mean(failed))
