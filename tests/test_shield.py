@@ -209,3 +209,26 @@ def test_an_offered_witness_is_held_only_when_its_replay_survives():
     j = int(dead[np.argmax(cert.refuted_by[dead])])  # a start that fails however it is driven
     assert not env.reset(options={"state": cert.states[j], "witness": w})[1]["shield"]["guaranteed"]
     assert not env.reset(options={"state": s, "witness": w[:40]})[1]["shield"]["guaranteed"]  # too short
+
+
+def test_a_compiled_step_that_disagrees_with_the_environment_switches_the_fast_plans_off():
+    from hjverify.certify import strategy_for
+    from hjverify.systems import get_system
+
+    system = get_system("cartpole")
+    strategy = strategy_for(system)
+    s = np.array([0.1, -0.2, 0.03, 0.1])
+    exact = system.step_exact(s, 1)
+    assert strategy.confirm_step(s, 1, exact) and strategy._compiled() is not None
+    with pytest.warns(RuntimeWarning, match="compiled step differed"):
+        assert not strategy.confirm_step(s, 1, np.nextafter(exact, np.inf))
+    assert strategy._compiled() is None  # from now on the Python plans
+    assert strategy.backup_plan(s, 50) is not None
+
+
+def test_an_offered_witness_must_be_action_indices():
+    env = SafetyShield(gym.make("CartPole-v1", max_episode_steps=5))
+    for bad in ([0, 1, 2, 0, 1], [0.5, 1, 0, 0, 1], [np.nan] * 5, ["a"] * 5):
+        with pytest.raises(InputError, match="action indices"):
+            env._offered_witness(bad)
+    assert env._offered_witness(np.array([0.0, 1.0])) == [0, 1]

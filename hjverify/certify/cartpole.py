@@ -32,6 +32,7 @@ refutation (sound: no claim is made).
 from __future__ import annotations
 
 import math
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from fractions import Fraction
 
@@ -175,11 +176,24 @@ def _plan_survives(c, aw, s0, actions) -> int:
     return actions.shape[0]
 
 
-def compiled_step_matches(system, n: int = 2048, seed: int = 0) -> bool:
+@njit(cache=True)
+def _trig(theta):
+    out = np.empty((2, theta.shape[0]))
+    for i in range(theta.shape[0]):
+        out[0, i], out[1, i] = math.cos(theta[i]), math.sin(theta[i])
+    return out
+
+
+def compiled_step_matches(system, n: int = 2048, seed: int = 0, angles: int = 1 << 20) -> bool:
     """Whether the compiled step and failure test give bit for bit what ``system.step_exact`` and ``margin``
-    give, on ``n`` random states of the sample box (widened) and both actions: the condition under which the
-    compiled plans are used (else the Python ones)."""
+    give: on ``n`` random states of the sample box (widened) and both actions, and the compiled ``cos``/``sin``
+    equal numpy's on ``angles`` angles spanning the angle range a plan can visit (the step's other operations
+    are correctly rounded in both). The condition under which the compiled plans are used (else the Python
+    ones); the shield also compares the compiled step with the environment at every step it executes."""
     c, aw = constants(system.params), float(system.params.angle_weight)
+    th = np.random.default_rng(seed + 1).uniform(-2 * c[8], 2 * c[8], angles)
+    if not np.array_equal(_trig(th), np.stack([np.cos(th), np.sin(th)])):
+        return False
     low, high = system.sample_box()
     states = np.random.default_rng(seed).uniform(1.3 * low, 1.3 * high, size=(n, 4))
     for s in states:
@@ -673,6 +687,17 @@ class CartPoleStrategy(Strategy):
         bounds = np.linspace(0, n, 2 * workers() + 1).astype(int)
         threaded(part, [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])], lambda: False)
         return actions, surv, entered
+
+    def confirm_step(self, state, action, reached):
+        if self._compiled() is None:
+            return True
+        s = np.asarray(state, np.float64)
+        if np.array_equal(np.array(_step(self.c, s[0], s[1], s[2], s[3], int(action))[:4]), reached):
+            return True
+        warnings.warn("CartPole's compiled step differed from the environment's at a state the shield reached; "
+                      "its plans are computed in Python from now on", RuntimeWarning, stacklevel=3)
+        self._compiled_args = False
+        return False
 
     def plan_survives(self, state, actions):
         if self._compiled() is None:

@@ -5,7 +5,9 @@
 cluster's workers, so a cluster returns exactly the certificate one process returns. Each state's verdict,
 witness and refutation depend only on that state for CartPole's strategy; the generic interval enumeration shares
 its box budget among the states it propagates together, so for other systems the chunk size is part of the budget
-(a certificate records it).
+(a certificate records it), and a time limit applies to each chunk. The merged certificate's ``methods`` lists the
+methods in order of first use over the chunks, so its method indices (not the method of a state) may differ from
+one certificate of all the states.
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ def merge_certificates(parts: list[Certificate], seconds: float | None = None) -
     info = dict(first.info)
     info["rejected_witnesses"] = sum(int(p.info.get("rejected_witnesses", 0)) for p in parts)
     info["chunks"] = {"count": len(parts), "sizes": [p.n for p in parts]}
+    limits = [p.info["time_limit"] for p in parts if "time_limit" in p.info]
+    if limits:  # each chunk had the time limit to itself
+        info["time_limit"] = {"seconds": limits[0]["seconds"], "per_chunk": True,
+                              "reached": any(t["reached"] for t in limits)}
     return Certificate(first.system, first.horizon, np.concatenate([p.states for p in parts]),
                        np.concatenate([p.verdict for p in parts]), witness,
                        np.concatenate([p.refuted_by for p in parts]), np.concatenate(method), tuple(methods),

@@ -86,8 +86,15 @@ class EllipsoidInvariant:
         self.proof = proof or {}
 
     def value(self, states: np.ndarray) -> np.ndarray:
-        """Float ``|T s|²``."""
-        return np.sum((np.asarray(states) @ self.T.T) ** 2, axis=-1)
+        """Float ``|T s|²``, each row summed in the fixed order of :func:`value_one` (elementwise, so a row's value
+        does not depend on the batch it is in, and the compiled paths compute the same)."""
+        s = np.asarray(states, np.float64)
+        T = self.T
+        v = np.zeros(s.shape[:-1])
+        for i in range(4):
+            z = T[i, 0] * s[..., 0] + T[i, 1] * s[..., 1] + T[i, 2] * s[..., 2] + T[i, 3] * s[..., 3]
+            v = v + z * z
+        return v
 
     def contains(self, states: np.ndarray) -> np.ndarray:
         return self.value(states) <= self.level

@@ -48,7 +48,10 @@ class BangBang:
         self.__name__ = name
 
     def __call__(self, states: np.ndarray) -> np.ndarray:
-        return (np.asarray(states) @ -self.K > 0).astype(np.int64)
+        """Per row ``[K·s < 0]``, summed in the fixed order of :func:`bang_one` (elementwise: a row's action does
+        not depend on its batch, and the compiled paths compute the same)."""
+        s, K = np.asarray(states, np.float64), self.K
+        return (K[0] * s[..., 0] + K[1] * s[..., 1] + K[2] * s[..., 2] + K[3] * s[..., 3] < 0).astype(np.int64)
 
     def one(self, state: np.ndarray) -> int:
         """The action for one state ``[4]`` (:func:`bang_one`: the sum in a fixed order, as compiled plans use)."""

@@ -162,6 +162,12 @@ class Strategy(ABC):
                     return plan
         return None
 
+    def confirm_step(self, state: np.ndarray, action: int, reached: np.ndarray) -> bool:
+        """Called by the shield after each executed step with the exact state ``reached``: a strategy whose plans
+        are computed on a faster path checks that path here and, at a difference, switches it off and returns
+        False (the shield then re-plans). The generic plans are exact: True."""
+        return True
+
     def plan_survives(self, state: np.ndarray, actions) -> int:
         """Steps the plan ``actions`` survives from ``state`` with the exact step (``len(actions)``: all of them;
         −1: the state has failed)."""

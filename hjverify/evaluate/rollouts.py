@@ -114,7 +114,7 @@ def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, ca
         idx = np.flatnonzero(alive)
         for j, a in zip(idx, nominal_actions(nominal, critic, obs[idx], rng)):
             o, _, term, trunc, info = shields[j].step(int(a))
-            obs[j] = np.asarray(o, np.float32).reshape(-1)
+            obs[j] = link.observation(shields[j], o)  # what the nominal policy sees, as in run_filtered
             steps[j] += 1
             total += 1
             overrides += info["shield"]["overridden"]

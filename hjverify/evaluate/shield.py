@@ -143,14 +143,24 @@ class SafetyShield(gym.Wrapper):
         self._t, self._mismatch = 0, False
         self._plan = self._backup_plan(s, self.horizon)
         if self._plan is None and offered is not None and self.horizon is not None:
-            w = [int(a) for a in np.asarray(offered).reshape(-1)[: self.horizon]]
-            if len(w) == self.horizon and min(w, default=0) >= 0 and self.strategy.plan_survives(s, w) == len(w):
+            w = self._offered_witness(offered)[: self.horizon]
+            if len(w) == self.horizon and self.strategy.plan_survives(s, w) == len(w):
                 self._plan = w
         if self._plan is None:
             self._plan = self._search(s, self.horizon)
         info = dict(info)
         info["shield"] = self._info(False)
         return obs, info
+
+    def _offered_witness(self, offered) -> list[int]:
+        """An offered witness as action indices, or an InputError (entries must be integers in
+        ``[0, n_actions)``)."""
+        w = np.asarray(offered).reshape(-1)
+        ok = np.issubdtype(w.dtype, np.number) and np.all(np.isfinite(w)) and np.all(w == np.round(w))
+        if not ok or (len(w) and (w.min() < 0 or w.max() >= self.system.n_actions)):
+            raise InputError(f"the offered witness must be action indices in [0, {self.system.n_actions}), got "
+                             f"{np.asarray(offered).reshape(-1)[:8].tolist()}…", param="witness")
+        return [int(a) for a in w]
 
     def _search(self, s: np.ndarray, steps: int) -> list[int] | None:
         """A witness for ``steps`` steps by the certifier's search (used at reset when the backups fail); None
@@ -205,12 +215,21 @@ class SafetyShield(gym.Wrapper):
             return
         got, want = self._state(), self.system.step_exact(s, a)
         if np.array_equal(got, want):
+            if not self.strategy.confirm_step(s, a, got):  # a fast plan path disagreed: check the plan exactly
+                self._recheck_plan(got)
             return
         self._mismatch, self._plan = True, None
         warnings.warn(f"SafetyShield: the environment's step from {s.tolist()} with action {a} reached "
                       f"{got.tolist()}, not the system's {np.asarray(want).tolist()} (a wrapper or other physics "
                       "parameters?); the guarantee is dropped and actions pass through", ShieldMismatchWarning,
                       stacklevel=3)
+
+    def _recheck_plan(self, s: np.ndarray) -> None:
+        """Keep the held plan only if its exact replay from ``s`` survives, else re-plan exactly (or hold none)."""
+        if self._plan is not None and self.strategy.plan_survives(s, self._plan) == len(self._plan):
+            return
+        left = None if self.horizon is None else self.horizon - self._t
+        self._plan = self._backup_plan(s, left) if left is None or left > 0 else []
 
     def _info(self, overridden: bool) -> dict:
         guaranteed = self._plan is not None
