@@ -147,7 +147,8 @@ RECIPES: dict[str, dict] = {
                  "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},
     # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
-    # safety critic calls unsafe (β = 10: the task critic's values are O(1/(1 − γ)) = O(100), one step's reward is 1)
-    "penalty": {"filter": "none", "safety_penalty": 10.0, "gamma_safety": 0.99, "gamma_safety_end": None,
+    # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 in docs/learning.md's sweep: about the task
+    # critic's whole value, O(1/(1 − γ)) = O(100))
+    "penalty": {"filter": "none", "safety_penalty": 100.0, "gamma_safety": 0.99, "gamma_safety_end": None,
                 "threshold": 0.0, "threshold_rule": "fixed"},
 }

@@ -22,7 +22,7 @@ CONFIGS = {
 LABELS = {"sac": "SAC (no filter)", "paper": "filter, paper (γ 0.99, thr 0)",
           "annealed": "filter, annealed γ, certified + closed-loop thr",
           "annealed_certified": "filter, annealed γ, certified thr only", "shield": "certified shield",
-          "penalty": "soft-penalty actor (β 10, no filter)"}
+          "penalty": "soft-penalty actor (β 100, no filter)"}
 COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "annealed_certified": "tab:purple",
           "shield": "tab:green", "penalty": "tab:red"}
 EVAL_SAMPLES = 2000  #: certified evaluation states (seed 0)
