@@ -85,13 +85,18 @@ def _step(c, x, xd, th, thd, a):
     return x2, xd2, th2, thd2, term
 
 
+@njit(inline="always", cache=True)
+def _margin(c, aw, x, th) -> float:
+    """``CartPole.margin``: ``min(2.4 − |x|, (θ_max − |θ|)/w)``, the same formula."""
+    return min(c[7] - abs(x), (c[8] - abs(th)) / aw)
+
+
 @njit(cache=True, nogil=True)
 def _failed_one(c, aw, x, xd, th, thd) -> bool:
-    """:meth:`Strategy.exact_failed` of one state: not finite, or the margin ``min(2.4 − |x|, (θ_max − |θ|)/w)``
-    is negative (the same formula as ``CartPole.margin``)."""
+    """:meth:`Strategy.exact_failed` of one state: not finite, or a negative margin."""
     if not (math.isfinite(x) and math.isfinite(xd) and math.isfinite(th) and math.isfinite(thd)):
         return True
-    return not (min(c[7] - abs(x), (c[8] - abs(th)) / aw) >= 0)
+    return not (_margin(c, aw, x, th) >= 0)
 
 
 @njit(cache=True, nogil=True)
@@ -137,14 +142,15 @@ def _ellipsoid_action(c, T, x) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _rollout(c, K, T, level, use_set, states, horizon, actions, surv, entered):
+def _rollout(c, aw, K, T, level, use_set, states, horizon, actions, surv, entered):
     """:func:`.search.rollout` of the bang-bang policy ``K`` (with the ellipsoid's rule once inside it when
-    ``use_set``), one state after another; writes ``actions``, ``surv``, ``entered``."""
+    ``use_set``), one state after another; writes ``actions``, ``surv``, ``entered``. A state fails where its
+    margin is negative, as in :func:`.replay.failed`."""
     x = np.empty(4)
     for i in range(states.shape[0]):
         x[:] = states[i]
         entered[i] = -1
-        if min(c[7] - abs(x[0]), (c[8] - abs(x[2])) / c[11]) < 0:
+        if _margin(c, aw, x[0], x[2]) < 0:
             surv[i] = -1
             continue
         surv[i] = horizon
@@ -156,7 +162,7 @@ def _rollout(c, K, T, level, use_set, states, horizon, actions, surv, entered):
                 a = _ellipsoid_action(c, T, x)
             actions[i, t] = a
             x[0], x[1], x[2], x[3], _t = _step(c, x[0], x[1], x[2], x[3], a)
-            if min(c[7] - abs(x[0]), (c[8] - abs(x[2])) / c[11]) < 0:
+            if _margin(c, aw, x[0], x[2]) < 0:
                 surv[i] = t
                 break
         if use_set and surv[i] == horizon and entered[i] < 0 and value_one(T, x) <= level:
@@ -678,10 +684,8 @@ class CartPoleStrategy(Strategy):
         n = len(states)
         actions = np.full((n, horizon), -1, np.int16)
         surv, entered = np.empty(n, np.int64), np.empty(n, np.int64)
-        c = np.append(self.c, self._aw)  # the margin's angle weight as c[11]
-
         def part(sl):
-            _rollout(c, policy.K, T, level, invariant is not None, states[sl], horizon, actions[sl], surv[sl],
+            _rollout(self.c, self._aw, policy.K, T, level, invariant is not None, states[sl], horizon, actions[sl], surv[sl],
                      entered[sl])
 
         bounds = np.linspace(0, n, 2 * workers() + 1).astype(int)
