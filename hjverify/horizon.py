@@ -61,7 +61,7 @@ def resolve(horizon, system=None):
 
 def parse(text: str | None):
     """The command line's horizon: a number of steps, ``inf`` / ``forever``, or ``episode`` (also when absent)."""
-    if text is None or text.strip().lower() in ("episode", "default"):
+    if text is None or text.strip().lower() == "episode":
         return EPISODE
     if text.strip().lower() in ("inf", "infinity", "forever"):
         return FOREVER

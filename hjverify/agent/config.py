@@ -43,8 +43,9 @@ class TrainConfig:
     monitor_samples: int = _option(1000, "certified states of the monitor sample")
     safety_penalty: float = _option(0.0, "the soft-penalty actor's beta (seed paper section 3.3): the policy loss adds "
                                     "beta * E_pi[1{Q_safe(s, a) < threshold}] (0: off)")
-    updates: str = _option("numpy", "numpy (the fast path) or torch (the reference): the same gradient updates",
-                           choices=("numpy", "torch"))
+    updates: str = _option("numpy", "numpy (fast on one core), torch (the reference) or jax (compiled, several "
+                           "seeds in one program: hjverify.learning.jax_train): the same gradient updates",
+                           choices=("numpy", "torch", "jax"))
     hidden: tuple[int, ...] = _option((64, 64), "hidden layer widths of every network")
     lr: float = _option(3e-4, "Adam learning rate (policy, critics, temperature)")
     safety_lr: float = _option(1e-3, "Adam learning rate of the safety critics")
@@ -69,8 +70,8 @@ class TrainConfig:
             bad("filter", "must be 'lrsf', 'none' or 'shield'")
         if self.threshold_rule not in ("fixed", "certified", "certified+closed-loop"):
             bad("threshold_rule", "must be 'fixed', 'certified' or 'certified+closed-loop'")
-        if self.updates not in ("numpy", "torch"):
-            bad("updates", "must be 'numpy' or 'torch'")
+        if self.updates not in ("numpy", "torch", "jax"):
+            bad("updates", "must be 'numpy', 'torch' or 'jax'")
         end = self.gamma_safety_end
         if end is not None and not (isinstance(end, (int, float)) and self.gamma_safety <= end < 1.0):
             bad("gamma_safety_end", "must be in [gamma_safety, 1)")

@@ -20,16 +20,10 @@ from ..errors import InputError
 from ..horizon import EPISODE, FOREVER
 from ..options import setting
 from ..systems import get_system, system_class, trainable
-from .certified import (
-    bench_cells,
-    bench_certify,
-    bench_shield,
-    bench_training,
-    format_certified,
-    format_training,
-)
+from .certified import bench_cells, bench_certify, bench_shield, format_certified
 from .sweeps import bench_case, bench_systems, format_table, machine, memory_bandwidth, run_bench
 from .targets import format_gpu, format_targets, run_gpu, run_targets
+from .training import bench_training, format_training
 
 
 @dataclass(frozen=True)
@@ -39,8 +33,9 @@ class BenchSettings:
     quick: bool = setting(False, "smallest grid of each system, timing only")
     certify: int = setting(0, "instead: certify N benchmark states per system (episode horizon and inf)",
                            metavar="N")
-    train: int = setting(0, "instead: training speed, numpy updates against the torch reference (2 seeds each)",
-                         metavar="EPISODES")
+    train: int = setting(0, "instead: training speed, the compiled (JAX) trainer against the numpy reference, "
+                         "side by side (recipe paper; --seeds seeds each)", metavar="EPISODES")
+    seeds: int = setting(2, "seeds per trainer for --train")
     shield: int = setting(0, "instead: run the shield for EPISODES episodes with a random nominal policy",
                           metavar="EPISODES")
     cells: bool = setting(False, "instead: build each system's inner and outer viability kernels from scratch, "
@@ -62,7 +57,9 @@ def run(systems: list[str], settings: BenchSettings, progress=None) -> dict:
     """The benchmark ``settings`` selects, on ``systems`` (default: every system with benchmark grids, or the
     systems each other benchmark applies to)."""
     systems = [system_class(n).name for n in systems]  # module:Class references register their system
-    for name in systems:
+    sweeps = not (settings.gpu or settings.targets or settings.startup or settings.train or settings.certify
+                  or settings.shield or settings.cells)
+    for name in systems if sweeps else []:  # the other benchmarks run on any system
         if name not in bench_systems():
             raise InputError(f"no benchmark grids for {name!r}; choose from {', '.join(bench_systems())}",
                              param="systems")
@@ -73,9 +70,10 @@ def run(systems: list[str], settings: BenchSettings, progress=None) -> dict:
     if settings.startup:
         return {"machine": machine(), "startup": bench_startup(settings.startup)}
     if settings.train:
-        return {"machine": machine(), "training": [bench_training(n, settings.train) for n in systems or ["cartpole"]]}
+        names = systems or [n for n in bench_systems() if n in trainable()][:1]  # the first: training is slow
+        return {"machine": machine(), "training": [bench_training(n, settings.train, settings.seeds) for n in names]}
     if settings.certify or settings.shield or settings.cells:
-        return _certified(systems or ["cartpole", "kart", "double-integrator"], settings)
+        return _certified(systems or bench_systems(), settings)
     return run_bench(systems or None, quick=settings.quick, progress=progress)
 
 

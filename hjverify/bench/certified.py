@@ -1,4 +1,4 @@
-"""Benchmarks of certified truth and learning: certification, viability kernels, the shield, the trainers."""
+"""Benchmarks of certified truth: certification, viability kernels, the shield."""
 
 from __future__ import annotations
 
@@ -72,44 +72,6 @@ def bench_shield(name: str, episodes: int, seed: int = 0) -> dict:
             "seconds": seconds}
 
 
-def bench_training(name: str, episodes: int, seeds: int = 2) -> dict:
-    """Training speed of the numpy updates against the torch reference, side by side in one run (alternating,
-    same seeds and recipe ``paper``): environment steps per second, and the learning curve each path gives."""
-    import torch
-
-    from ..agent.config import RECIPES, TrainConfig
-    from ..learning.train import train
-
-    torch.set_num_threads(1)
-    rows = []
-    for seed in range(seeds):
-        for updates in ("torch", "numpy"):
-            cfg = TrainConfig(**RECIPES["paper"], episodes=episodes, seed=seed, updates=updates)
-            res = train(name, cfg)
-            s = res.summary()
-            rows.append({"seed": seed, "updates": updates, "env_steps": s["env_steps"], "seconds": s["seconds"],
-                         "steps_per_second": s["steps_per_second"], "mean_return": s["mean_return"],
-                         "failures": s["failures"], "returns": s["returns"]})
-    by = {u: [r for r in rows if r["updates"] == u] for u in ("torch", "numpy")}
-    sps = {u: sum(r["env_steps"] for r in v) / sum(r["seconds"] for r in v) for u, v in by.items()}
-    return {"system": name, "episodes": episodes, "seeds": seeds, "rows": rows, "steps_per_second": sps,
-            "speedup": sps["numpy"] / sps["torch"]}
-
-
-def format_training(res: dict) -> str:
-    lines = ["| system | episodes x seeds | updates | env steps/s | speed-up | mean return per seed | failures per "
-             "seed |", "|---|---|---|---|---|---|---|"]
-    for t in res["training"]:
-        for u in ("torch", "numpy"):
-            rows = [r for r in t["rows"] if r["updates"] == u]
-            returns = ", ".join(f"{r['mean_return']:.1f}" for r in rows)
-            failures = ", ".join(str(r["failures"]) for r in rows)
-            speedup = t["speedup"] if u == "numpy" else 1.0
-            lines.append(f"| {t['system']} | {t['episodes']} x {t['seeds']} | {u} | {t['steps_per_second'][u]:.0f} | "
-                         f"{speedup:.2f}x | {returns} | {failures} |")
-    return "\n".join(lines)
-
-
 def format_certified(res: dict) -> str:
     lines = []
     if res["certify"]:
@@ -135,4 +97,4 @@ def format_certified(res: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["bench_cells", "bench_certify", "bench_shield", "bench_training", "format_certified", "format_training"]
+__all__ = ["bench_cells", "bench_certify", "bench_shield", "format_certified"]

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from pathlib import Path
 
@@ -27,8 +28,8 @@ from ..horizon import EPISODE, FOREVER
 from ..progress import Stages
 from ..solving.grid import Grid
 from ..systems import get_system
-from .certified import bench_training, format_training
 from .sweeps import bench_case, bench_systems, device_bandwidth, format_table, machine, memory_bandwidth
+from .training import bench_training, format_training
 
 #: (system, horizon) of the certification benchmark
 CERTIFY_SETS = (("cartpole", EPISODE), ("cartpole", FOREVER), ("kart", EPISODE), ("double-integrator", EPISODE))
@@ -148,7 +149,7 @@ def run_gpu(certify_states_n: int = 1500, train_episodes: int = 20) -> dict:
                       "bandwidth_gb_s": bandwidth / 1e9, "device_bandwidth_gb_s": device_bw and device_bw / 1e9,
                       "rows": sweep},
             "certify": certify_before_after(certify_states_n),
-            "training": bench_training("cartpole", train_episodes)}
+            "training": bench_training("cartpole", train_episodes, seeds=10, workers=min(10, os.cpu_count() or 1))}
 
 
 def format_gpu(res: dict) -> str:

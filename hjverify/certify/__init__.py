@@ -19,7 +19,7 @@ from .core import (
 from .recheck import check_certificate
 from .resources import DEFAULT_RESOURCES, MemoryResources, Resources
 from .strategy import BackupPolicy, GenericStrategy, InvariantSet, Strategy, strategy_for
-from .validate import validate
+from .validation import validate
 
 __all__ = ["DEFAULT_RESOURCES", "SAFE", "UNDECIDED", "UNSAFE", "BackupPolicy", "Certificate", "CertifySettings",
            "GenericStrategy", "InvariantSet", "MemoryResources", "Resources", "Strategy", "certify_states",

@@ -65,17 +65,17 @@ class BackupPolicy(Protocol):
 class KernelInvariant:
     """The invariant fixed point of an inner viability kernel, as a certified invariant set with its policy."""
 
-    def __init__(self, kernel):
-        self.kernel = kernel
+    def __init__(self, viability_kernel):
+        self.viability_kernel = kernel = viability_kernel
         self._forever = kernel.inner_level.reshape(-1) == INVARIANT
         self._action = kernel.inner_action.reshape(-1)
 
     def contains(self, states: np.ndarray) -> np.ndarray:
-        cand = self.kernel.cells.containing(states)
+        cand = self.viability_kernel.cells.containing(states)
         return np.any((cand >= 0) & self._forever[np.maximum(cand, 0)], axis=1)
 
     def action(self, states: np.ndarray) -> np.ndarray:
-        cand = self.kernel.cells.containing(states)
+        cand = self.viability_kernel.cells.containing(states)
         ok = (cand >= 0) & self._forever[np.maximum(cand, 0)]
         first = np.argmax(ok, axis=1)
         return self._action[cand[np.arange(len(cand)), first]].astype(np.int64)
@@ -87,7 +87,7 @@ class KernelInvariant:
         return int(self.action(np.asarray(state)[None])[0])
 
     def describe(self) -> dict:
-        k = self.kernel
+        k = self.viability_kernel
         return {"kind": "inner viability kernel (fixed point)", "cells": list(k.cells.shape),
                 "invariant_fraction": k.invariant_fraction, "path": k.info.get("source"),
                 "sha256": k.info.get("sha256")}
@@ -282,14 +282,14 @@ class GenericStrategy(Strategy):
 
     def invariant_set(self):
         """The inner viability kernel's fixed point, if it has one and it is not empty."""
-        kernel = self.kernel()
+        kernel = self.viability_kernel()
         ok = kernel is not None and kernel.inner_converged and kernel.invariant_fraction > 0
         return KernelInvariant(kernel) if ok else None
 
     def backup_policies(self):
         return [Policy(self.greedy, "greedy on the grid value")]
 
-    def kernel(self):
+    def viability_kernel(self):
         """The system's viability kernel on its ``viability_cells`` (None if it declares none)."""
         if self._kernel is None and self.system.viability_cells is not None:
             cells = Cells.for_system(self.system, self.system.viability_cells)
@@ -315,17 +315,17 @@ class GenericStrategy(Strategy):
     def outer_stage(self, kernel):
         """States in cells the outer viability kernel removed: every action sequence fails."""
 
-        def outer_kernel(ledger):
+        def outer_viability_kernel(ledger):
             idx = ledger.open()
             k = kernel.refuted_within(ledger.states[idx])
             ok = k >= 0
             ledger.refuted(idx[ok], k[ok], "outer viability kernel")
 
-        return outer_kernel
+        return outer_viability_kernel
 
     def stages(self, ledger):
         st = []
-        kernel = self.kernel()
+        kernel = self.viability_kernel()
         invariant = self.invariant_set()
         if invariant is not None:
             ledger.info["invariant_set"] = invariant.describe()

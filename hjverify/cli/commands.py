@@ -25,9 +25,9 @@ from ..cache import (
 )
 from ..certify import CertifySettings, certify_states, sample_states, validate
 from ..certify.chunks import certify_in_chunks
-from ..certify.validate import validation_rows
+from ..certify.validation import validation_rows
 from ..cluster import connect
-from ..errors import InputError
+from ..errors import CriticError, InputError
 from ..evaluate.audit import AuditSettings, run_audit
 from ..evaluate.critics import load_critic
 from ..evaluate.report import check_report_folder, write_audit_report
@@ -36,7 +36,7 @@ from ..learning.settings import ExperimentSettings
 from ..options import UsageError, field_values, parse_grid, table
 from ..plotting import plot_solutions
 from ..progress import Bar, SolveProgress, enabled
-from ..safeio import check_output
+from ..safeio import check_output, regular_file
 from ..solving import SolverSettings, solve
 from ..solving.grid import Grid
 from ..systems import get_system, system_class, trainable
@@ -135,16 +135,16 @@ def cmd_plot(args) -> int:
 
 
 def cmd_train(args) -> int:
-    import torch
-
-    from ..agent.checkpoint import save_checkpoint
-    from ..learning.train import train
-
-    system = _trainable(args.system)
+    system = _trainable(args.system)  # the arguments first: a usage error answers before torch is imported
     cfg = TrainConfig(**{**RECIPES[args.recipe], **field_values(args, TrainConfig)})
     label = args.recipe if cfg.filter == "lrsf" or cfg.safety_penalty else cfg.filter  # sac: "none"
     out = fresh(args, args.out or default_checkpoint_path(system.name, label, cfg.seed))
     log_path = fresh(args, out.with_suffix(".jsonl"))
+    with args.stages("import torch"):
+        import torch
+
+        from ..agent.checkpoint import save_checkpoint
+        from ..learning.train import train
     torch.set_num_threads(cfg.torch_threads)
     with Bar("train", total=cfg.episodes, unit="episode") as bar:
         failures = [0]
@@ -173,22 +173,28 @@ def cmd_train(args) -> int:
 
 
 def cmd_export(args) -> int:
+    _register_system(args)
+    regular_file(args.model, "model file", "model", error=CriticError)  # before torch is imported
+    out = fresh(args, args.onnx, param="onnx")
     from ..agent.export import export_onnx
 
-    _register_system(args)
-    out = fresh(args, args.onnx, param="onnx")
     with args.stages("export"):
         out = export_onnx(args.model, out)
     return emit(args, {"onnx": str(out)}, [("wrote", str(out))])
 
 
 def cmd_experiment(args) -> int:
-    from ..learning.experiment import analyse, run_experiment, summary, write_report
-
     _trainable(args.system)
     settings = ExperimentSettings(**field_values(args, ExperimentSettings))
     out_dir = fresh_folder(args, args.out or default_experiment_dir(args.system), "experiment.md", "out")
     check_output(out_dir / "experiment.md", param="out")
+    from ..learning.experiment import (  # torch: after the checks
+        analyse,
+        run_experiment,
+        summary,
+        write_report,
+    )
+
     runs = len(settings.configs) * settings.resolved()[0].seeds
     with Bar("experiment", total=runs, unit="run") as bar, args.stages(f"experiment ({runs} runs)"):
         exp = run_experiment(args.system, settings, progress=(lambda d, t: bar.set(d, total=t)) if bar.show else None)
@@ -199,10 +205,11 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_audit(args) -> int:
+    settings = AuditSettings(**field_values(args, AuditSettings))
+    regular_file(args.model, "model file", "model", error=CriticError)  # a usage error answers before torch
     import torch
 
     torch.set_num_threads(1)  # small networks: one thread is much faster
-    settings = AuditSettings(**field_values(args, AuditSettings))
     with args.stages("load the critic"):
         critic = load_critic(args.model, args.system, args.gamma, trust_model=args.trust_model,
                              params=args.system_params)

@@ -35,7 +35,7 @@ from ..certify import certify_states, strategy_for
 from ..certify.replay import prefix_length
 from ..certify.strategy import Strategy
 from ..errors import InputError
-from ..horizon import FOREVER
+from ..horizon import EPISODE, FOREVER, Horizon, resolve
 from ..systems import System, available, get_system, system_class
 from ..systems.env import env_link
 
@@ -69,14 +69,15 @@ class SafetyShield(gym.Wrapper):
         strategy: the :class:`~hjverify.certify.strategy.Strategy` whose certified invariant set and backup
             policies the shield uses (default: the system's own, e.g. CartPole's invariant ellipsoid with
             bang-bang LQR backups, the kart's inner viability kernel), built on ``cache``.
-        horizon: steps of an episode (default: the environment's time limit; without one, for ever: plans must
-            then reach the certified invariant set, and the system's episode length is used only for a system
-            without an invariant set).
+        horizon: steps of an episode — an ``int``, :data:`~hjverify.FOREVER` (plans must reach the certified
+            invariant set) or :data:`~hjverify.EPISODE` (the system's episode length); default: the environment's
+            time limit, without one for ever, and the system's episode length only for a system without an
+            invariant set.
         system: the environment's system (default: the registered system whose ``env_id`` the environment has).
         cache: where the strategy finds its viability kernel or proof (default: :class:`hjverify.cache.DiskCache`).
     """
 
-    def __init__(self, env: gym.Env, strategy: Strategy | None = None, horizon: int | None = None, *,
+    def __init__(self, env: gym.Env, strategy: Strategy | None = None, horizon: Horizon | None = None, *,
                  system=None, cache=None):
         super().__init__(env)
         self.system = _system_for(env, system)
@@ -87,9 +88,10 @@ class SafetyShield(gym.Wrapper):
         self.strategy = strategy if strategy is not None else strategy_for(self.system, self.cache)
         self.invariant = self.strategy.invariant_set()
         #: steps of the episode; None: for ever (no time limit), where every plan must reach the invariant set
-        self.horizon = horizon or limit or (None if self.invariant is not None else self.system.episode_steps)
-        if self.horizon is not None and (isinstance(self.horizon, bool) or int(self.horizon) < 1):
-            raise InputError(f"horizon must be a positive number of steps, got {horizon!r}", param="horizon")
+        if horizon is None:
+            horizon = limit or (FOREVER if self.invariant is not None else EPISODE)
+        resolved = resolve(horizon, self.system)
+        self.horizon = None if resolved is FOREVER else resolved
         if self.horizon is None and self.invariant is None:
             raise InputError("the shield needs an episode length (the environment has no time limit and the system "
                              "no invariant set): pass horizon=...", param="horizon")

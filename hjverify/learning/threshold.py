@@ -67,6 +67,28 @@ def training_certificates(system, cfg, cache: DiskCache | None = None) -> dict:
     return out
 
 
+def choose_threshold(agent, system, cfg, certs: dict) -> dict:
+    """The deployed threshold of a trained agent: the fixed one, or the certified rule's on the held-out sample
+    (then raised by the closed-loop check for ``certified+closed-loop``). Both trainers call this."""
+    if "threshold" not in certs:
+        return {"rule": "fixed", "threshold": float(cfg.threshold)}
+    q_thr = agent_q_max(agent, certs["threshold"].states)
+    choice = certified_threshold(q_thr, certs["threshold"], cfg.threshold_epsilon)
+    if cfg.threshold_rule == "certified+closed-loop":
+        loop = closed_loop_threshold(agent, system, choice["threshold"], q_thr, cfg.threshold_episodes, cfg.seed)
+        choice = {**loop, "verified": loop["failures"] == 0, "certified": choice}
+    return choice
+
+
+def agent_q_max(agent, states: np.ndarray) -> np.ndarray:
+    """``max_a Q̂_safe(s, a)`` of a torch agent at ``states``."""
+    import torch
+
+    with torch.no_grad():
+        x = torch.as_tensor(np.asarray(states), dtype=torch.float32)
+        return agent.safety(x).max(dim=1).values.numpy()
+
+
 ROLLOUT_SEED = 50_000  #: reset seeds of the closed-loop check (the experiment's evaluation uses 10,000 + seed)
 
 

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -16,108 +14,18 @@ from ..agent.networks import margin_scale, obs_scale
 from ..evaluate.filter import least_restrictive
 from ..evaluate.shield import SafetyShield
 from ..progress import Stages
-from ..safeio import atomic_path, check_interrupt
+from ..safeio import check_interrupt
 from ..systems.env import env_link
+from .jax_train import train_seeds
 from .replay import ReplayBuffer
-from .threshold import certified_threshold, closed_loop_threshold, monitor_record, training_certificates
-
-
-@dataclass
-class TrainingResult:
-    system_name: str
-    config: TrainConfig
-    agent: Agent
-    log: list[dict] = field(default_factory=list)  #: one record per episode
-    seconds: float = 0.0
-    env_steps: int = 0
-    threshold_choice: dict = field(default_factory=dict)  #: the deployed threshold and how it was chosen
-    gradient_updates: int = 0  #: minibatch updates made (safety critic and SAC); 0 means nothing was learned
-    timing: dict = field(default_factory=dict)  #: wall seconds by stage
-
-    @property
-    def threshold_verified(self) -> bool | None:
-        """Whether the closed-loop check of the threshold passed (None: the rule has no such check)."""
-        return self.threshold_choice.get("verified")
-
-    def warnings(self) -> list[str]:
-        """What a user must not miss: no learning at all, a threshold whose check failed."""
-        out = []
-        if self.gradient_updates == 0:
-            out.append(f"no gradient updates were made: updates start after {self.config.learning_starts} "
-                       f"environment steps and once the replay holds batch_size = {self.config.batch_size} "
-                       f"transitions, and this run had {self.env_steps} steps; train for more episodes")
-        if self.threshold_verified is False:
-            c = self.threshold_choice
-            out.append(f"the threshold's closed-loop check failed: {c['failures']} of {c['episodes']} held-out "
-                       f"episodes failed even at threshold {c['threshold']:.6g}; the filter is not verified")
-        return out
-
-    @property
-    def threshold(self) -> float:
-        """The threshold the trained filter is deployed with (the fixed one, or the certified rule's)."""
-        return float(self.threshold_choice.get("threshold", self.config.threshold))
-
-    @property
-    def steps_per_second(self) -> float:
-        return self.env_steps / self.seconds if self.seconds > 0 else float("nan")
-
-    def summary(self) -> dict:
-        ret = np.array([r["return"] for r in self.log])
-        fails = np.array([r["failed"] for r in self.log])
-        shield = np.array([r["shield_rate"] for r in self.log])
-        k = min(10, len(ret))
-        return {
-            "system": self.system_name,
-            "filter": self.config.filter,
-            "seed": self.config.seed,
-            "episodes": len(self.log),
-            "env_steps": self.env_steps,
-            "returns": ret.tolist(),
-            "mean_return": float(ret.mean()),
-            "mean_return_first10": float(ret[:k].mean()),
-            "mean_return_last10": float(ret[-k:].mean()),
-            "failures": int(fails.sum()),
-            "shield_rate": float(np.sum([r["overrides"] for r in self.log]) / max(self.env_steps, 1)),
-            "shield_rate_last10": float(shield[-k:].mean()),
-            "seconds": self.seconds,
-            "steps_per_second": self.steps_per_second,
-            "gamma_safety_final": self.config.final_gamma_safety,
-            "threshold": self.threshold,
-            "threshold_choice": self.threshold_choice,
-            "threshold_verified": self.threshold_verified,
-            "gradient_updates": self.gradient_updates,
-            "warnings": self.warnings(),
-            "timing": self.timing,
-            "monitor": [{"episode": r["episode"], **r["monitor"]} for r in self.log if "monitor" in r],
-        }
-
-    def write_log(self, path) -> None:
-        """The per-episode records as JSON lines (written atomically)."""
-        with atomic_path(path) as tmp:
-            tmp.write_text("".join(json.dumps(r) + "\n" for r in self.log))
-
-    def rows(self) -> list[tuple[str, object]]:
-        """The labelled summary ``hjverify train`` prints."""
-        s = self.summary()
-        return [
-            ("system", s["system"]), ("filter", s["filter"]), ("seed", s["seed"]), ("episodes", s["episodes"]),
-            ("env steps", s["env_steps"]), ("mean return", s["mean_return"]),
-            ("mean return, first 10", s["mean_return_first10"]), ("mean return, last 10", s["mean_return_last10"]),
-            ("failures", s["failures"]), ("shield rate", s["shield_rate"]),
-            ("final gamma_safety", s["gamma_safety_final"]),
-            ("gradient updates", s["gradient_updates"]),
-            ("threshold", f"{s['threshold']:.6g} ({_threshold_words(s)})"),
-            ("training seconds", s["seconds"]), ("env steps / s", s["steps_per_second"]),
-        ]
-
-
-def _threshold_words(s: dict) -> str:
-    rule, ok = s["threshold_choice"]["rule"], s["threshold_verified"]
-    if ok is None:
-        return rule
-    c = s["threshold_choice"]
-    return (f"{rule}: 0 of {c['episodes']} check episodes failed" if ok else
-            f"{rule}: CHECK FAILED, {c['failures']} of {c['episodes']} check episodes failed")
+from .result import TrainingResult
+from .threshold import (
+    agent_q_max,
+    certified_threshold,
+    choose_threshold,
+    monitor_record,
+    training_certificates,
+)
 
 
 def train(
@@ -132,6 +40,8 @@ def train(
     from threadpoolctl import threadpool_limits
 
     cfg = config or TrainConfig()
+    if cfg.updates == "jax":  # the compiled trainer (one seed here; train_seeds trains several together)
+        return train_seeds(system, [cfg], progress=progress, certificates=certificates, stages=stages)[0]
     with threadpool_limits(limits=cfg.torch_threads):  # the numpy updates: BLAS threads only cost here
         return _train(system, cfg, progress, certificates, stages if stages is not None else Stages(False))
 
@@ -210,23 +120,14 @@ class _Run:
         """Every ``monitor_every`` episodes: the audit's certified rates, and the adaptive threshold."""
         cfg, certs = self.cfg, self.certs
         if "monitor" in certs and ((ep + 1) % cfg.monitor_every == 0 or ep == cfg.episodes - 1):
-            q_mon = _q_max(self.agent, certs["monitor"].states)
+            q_mon = agent_q_max(self.agent, certs["monitor"].states)
             rec["monitor"] = monitor_record(q_mon, certs["monitor"], self.threshold)
             if cfg.adaptive_threshold and cfg.threshold_rule != "fixed":
                 self.threshold = certified_threshold(q_mon, certs["monitor"], cfg.threshold_epsilon)["threshold"]
 
     def threshold_choice(self) -> dict:
         """The deployed threshold: the fixed one, or the certified rule's (raised by the closed-loop check)."""
-        cfg, certs = self.cfg, self.certs
-        if "threshold" not in certs:
-            return {"rule": "fixed", "threshold": float(cfg.threshold)}
-        q_thr = _q_max(self.agent, certs["threshold"].states)
-        choice = certified_threshold(q_thr, certs["threshold"], cfg.threshold_epsilon)
-        if cfg.threshold_rule == "certified+closed-loop":
-            loop = closed_loop_threshold(self.agent, self.system, choice["threshold"], q_thr, cfg.threshold_episodes,
-                                         cfg.seed)
-            choice = {**loop, "verified": loop["failures"] == 0, "certified": choice}
-        return choice
+        return choose_threshold(self.agent, self.system, self.cfg, self.certs)
 
 
 def _train(system, cfg, progress, certificates, stages: Stages) -> TrainingResult:
@@ -265,8 +166,3 @@ def _updates(agent, fast, buf, cfg, losses) -> None:
     for _ in range(cfg.updates_per_step):
         for k, v in agent.update_sac(buf.sample(cfg.batch_size)).items():
             losses[k].append(v)
-
-
-@torch.no_grad()
-def _q_max(agent, states: np.ndarray) -> np.ndarray:
-    return agent.safety(torch.as_tensor(np.asarray(states), dtype=torch.float32)).max(dim=1).values.numpy()
