@@ -206,9 +206,10 @@ class DiskCache:
         return load_or_compute(path, lambda p: load_certificate(p, self), accept,
                                lambda: self._certify(system, states, h), save_certificate, self.on_compute)
 
-    def certified_sample(self, system, n: int, seed: int = 0, horizon=EPISODE) -> Certificate:
+    def certified_sample(self, system, n: int, seed: int = 0, horizon=EPISODE, recheck: bool = False) -> Certificate:
         """The certificate of :func:`audit_states` (``n`` states, ``seed``), cached; certified with this cache's
-        resources (``certify_progress`` hears how far it is)."""
+        resources (``certify_progress`` hears how far it is). A cached file's witnesses are replayed when it is
+        read, and with ``recheck`` its "unsafe" verdicts re-proven (``Certificate.checked`` says which)."""
         h = hz.resolve(horizon, system)
         states = audit_states(system, n, seed)
         path = self.root / bounded_name(f"{system.name}_audit_h{hz.short(h)}_n{n}_seed{seed}")
@@ -217,7 +218,7 @@ class DiskCache:
             return cert.system.describe() == system.describe() and cert.horizon == h and np.array_equal(cert.states,
                                                                                                        states)
 
-        return load_or_compute(path, lambda p: load_certificate(p, self), accept,
+        return load_or_compute(path, lambda p: load_certificate(p, self, recheck=recheck), accept,
                                lambda: self._certify(system, states, h), save_certificate, self.on_compute)
 
 

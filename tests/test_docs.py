@@ -111,3 +111,11 @@ def test_a_mismatch_names_the_systems_and_the_differing_parameters():
         check_truth(sol, other, 0.9, None, "discounted truth", allow_unconverged=True)
     msg = str(info.value)
     assert "other parameters: tau 0.05 against 0.01" in msg and "u_max" not in msg and "Params(" not in msg
+
+
+def test_readme_is_for_users_and_short():
+    """README is what a user needs (≤ 200 lines); the method, tables and findings live in docs/."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 200, len(lines)
+    for doc in ("architecture", "method", "performance", "findings", "learning"):
+        assert (ROOT / "docs" / f"{doc}.md").is_file() and f"docs/{doc}.md" in "\n".join(lines), doc

@@ -534,3 +534,37 @@ def test_critic_results_do_not_depend_on_how_they_are_batched(tmp_path):
     full = c(STATES)
     np.testing.assert_array_equal(full, c(STATES, batch=7))
     np.testing.assert_array_equal(full, _one_at_a_time(c, STATES))
+
+
+def test_batches_are_cut_to_the_measured_time_per_row(tmp_path, monkeypatch):
+    """A graph the cost model under-counts cannot make one long batch: after a small timed probe, batches hold about
+    TARGET_BATCH_SECONDS of the measured time per row, so an interrupt lands between them; values are unchanged."""
+    c = _load(tmp_path, "plain", onnx_model([H("MatMul", ["obs", "w"], ["q"])], W))
+    fn = c.fn
+    x = np.repeat(STATES, 4, axis=0)  # 1200 rows
+    want = x.astype(np.float64) @ W["w"].astype(np.float64)
+    sizes = []
+    run = fn._run
+    monkeypatch.setattr(fn, "_run", lambda part, opts, *a, **k: (sizes.append(len(part)), run(part, opts, *a, **k))[1])
+    fn._row_seconds = None  # nothing measured yet
+    got = fn(x)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert sizes[0] == onnx_runtime.PROBE_ROWS and fn._row_seconds is not None
+    sizes.clear()
+    fn._row_seconds = onnx_runtime.TARGET_BATCH_SECONDS / 100  # as if each row took 10 ms
+    np.testing.assert_allclose(fn(x), want, rtol=1e-5, atol=1e-6)
+    batches = [n for n in sizes if n > 1]  # (the spot checks evaluate single rows too)
+    assert max(batches) <= 100 and sum(batches) >= len(x)
+
+
+def test_transcendental_operators_cost_more_than_additions(tmp_path):
+    """LpPool / Pow do a pow per element: the cost model counts them so (an LpPool that would run for a minute in
+    one batch is refused at the row limit instead)."""
+    from hjverify.evaluate.onnx_gate import TRANSCENDENTAL_COST
+
+    assert TRANSCENDENTAL_COST["LpPool"] >= 16 and TRANSCENDENTAL_COST["Pow"] >= 16
+    big = {"w": W["w"], "wb": np.ones((4, 1 << 16), np.float32), "s3": np.array([-1, 1, 1 << 16], I64)}
+    nodes = [H("MatMul", ["obs", "wb"], ["a"]), H("Reshape", ["a", "s3"], ["a3"]),
+             H("LpPool", ["a3"], ["r"], kernel_shape=[1024], p=3), H("ReduceSum", ["r"], ["t"], keepdims=0),
+             H("MatMul", ["obs", "w"], ["h"]), H("Add", ["h", "t"], ["q"])]
+    _refused(tmp_path, "lppool", onnx_model(nodes, big), "operations per input row")

@@ -222,3 +222,30 @@ def test_a_failed_kart_start_ends_at_the_first_step_as_the_certificate_says():
         _, reward, term, trunc, info = env.step(7)
         assert term and not trunc and reward == 0.0 and info["failed_at_start"]
         assert np.array_equal(env.unwrapped.state, s)  # it did not move
+
+
+def test_a_tampered_cached_sample_is_re_proven_on_request(tmp_path):
+    """The audit's cached certified sample is a file too: its witnesses are replayed when read, its 'unsafe'
+    verdicts trusted unless re-proven (recheck); a cache whose 'safe' verdicts were turned into 'unsafe' (and
+    re-hashed) is then recomputed, and the report says how a file's verdicts were checked."""
+    from dataclasses import replace
+
+    from hjverify.cache import DiskCache
+    from hjverify.certify import SAFE
+    from hjverify.evaluate.report import _checked_words
+    from hjverify.io import save_certificate
+
+    system = get_system("double-integrator")
+    cache = DiskCache(tmp_path)
+    honest = cache.certified_sample(system, 40, 3, horizon=50)
+    assert honest.checked is None and np.any(honest.verdict == SAFE) and "computed" in _checked_words(None)
+    path = next(tmp_path.glob("double-integrator_audit_h50_n40_seed3*"))
+    flip = honest.verdict == SAFE
+    tampered = replace(honest, verdict=np.where(flip, UNSAFE, honest.verdict),
+                       refuted_by=np.where(flip, 1, honest.refuted_by))
+    save_certificate(tampered, path)  # re-hashed: the file is consistent, only its claims are false
+    trusted = DiskCache(tmp_path).certified_sample(system, 40, 3, horizon=50)
+    assert np.all(trusted.verdict[flip] == UNSAFE)
+    assert "trusted" in trusted.checked["unsafe"]["checked"] and "trusted" in _checked_words(trusted.checked)
+    again = DiskCache(tmp_path).certified_sample(system, 40, 3, horizon=50, recheck=True)
+    assert np.array_equal(again.verdict, honest.verdict)

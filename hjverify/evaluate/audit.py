@@ -53,6 +53,8 @@ class AuditSettings:
     seed: int = setting(0, "seed of the certified sample and of the closed loop")
     slice_points: int = setting(41, "points per axis of the picture of the critic against certified verdicts "
                                 "(0: no picture)")
+    recheck: bool = setting(False, "re-prove the 'unsafe' verdicts of a certified sample read from the cache (its "
+                            "'safe' witnesses are always replayed; the report says which verdicts were checked)")
     allow_unconverged: bool = setting(False, "use truths that did not converge (the JSON and the report say so)")
     horizon: object = setting(EPISODE, "the certified verdicts' horizon: steps, inf or episode (episode: the "
                               "system's episode; for a system without one, forever where it has a certified invariant "
@@ -280,7 +282,7 @@ def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | Non
         discounted, undiscounted = load_truths(system, critic.gamma, grid, discounted_path, undiscounted_path,
                                                cache=cache, allow_unconverged=settings.allow_unconverged)
     with stages(f"certified sample ({settings.samples:,} states)"):
-        cert = cache.certified_sample(system, settings.samples, settings.seed, horizon)
+        cert = cache.certified_sample(system, settings.samples, settings.seed, horizon, recheck=settings.recheck)
     rep = audit(critic, discounted, undiscounted, cert, rollouts=settings.rollouts, seed=settings.seed,
                 allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache,
                 stages=stages)

@@ -151,7 +151,9 @@ def certified_rates(critic_safe: np.ndarray, cert) -> dict:
                    "critic_safe_certified_safe": int(np.sum(cs & (v == SAFE))),
                    "critic_unsafe_certified_unsafe": int(np.sum(~cs & (v == UNSAFE))),
                    "critic_safe_undecided": und_cs, "critic_unsafe_undecided": und_cu},
-        "certificate": {"path": cert.source, "sha256": cert.sha256},
+        "certificate": {"path": cert.source, "sha256": cert.sha256,
+                        # a file's verdicts, as checked when it was read (None: computed in this process)
+                        "checked": getattr(cert, "checked", None)},
     }
 
 

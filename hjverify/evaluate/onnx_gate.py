@@ -58,6 +58,10 @@ LINEAR_COST_OPERATORS = ELEMENTWISE | frozenset("""
     ReverseSequence Scatter ScatterElements ScatterND Shape Size Slice Softmax SpaceToDepth Split Squeeze Swish
     SwiGLU Tile Transpose Trilu Unsqueeze AffineGrid NegativeLogLikelihoodLoss SoftmaxCrossEntropyLoss
 """.split())
+#: operators whose every element costs a transcendental function (a pow, exp or log: about 25 simple operations)
+TRANSCENDENTAL_COST = dict.fromkeys("""
+    Pow Exp Log Sin Cos Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Erf Tanh Sigmoid Softplus Elu Selu Celu Gelu
+    Mish LpPool GlobalLpPool LpNormalization ReduceLogSumExp ReduceLogSum Softmax LogSoftmax Hardmax""".split(), 32.0)
 #: ... and those whose cost :func:`_node_flops` models from their attributes and the sizes of their operands.
 MODELLED_COST_OPERATORS = frozenset("""
     MatMul MatMulInteger QLinearMatMul Gemm Conv ConvInteger QLinearConv ConvTranspose DeformConv MaxPool AveragePool
@@ -377,7 +381,7 @@ def _node_flops(node, shapes: dict) -> float:
         return base + (sum(size[:1]) if op == "ConvTranspose" else sum(outs)) * inner * (1 + (op == "DeformConv"))
     if op in ("MaxPool", "AveragePool", "LpPool"):
         k = next((float(np.prod(a.ints, dtype=np.float64)) for a in node.attribute if a.name == "kernel_shape"), 1.0)
-        return base + sum(outs) * k
+        return base + sum(outs) * k * TRANSCENDENTAL_COST.get(op, 1.0)
     if op in ("Resize", "Upsample") and ins and ins[0] and node.output and shapes.get(node.output[0]):
         # each output reads up to 4 inputs per axis (cubic), times the downscale factor (antialias widens it)
         src, dst = ins[0], shapes[node.output[0]]
@@ -392,7 +396,7 @@ def _node_flops(node, shapes: dict) -> float:
         return base + size[0] / max(ins[0][-1] or 1, 1) * per_step
     if op in ("DFT", "STFT"):  # n log n along the transformed axis (at most every axis of the input)
         return base * (8.0 + 2.0 * float(np.log2(max(2.0, max(size + outs)))))
-    return base * {"TopK": 32.0, "GridSample": 64.0}.get(op, 1.0)
+    return base * {"TopK": 32.0, "GridSample": 64.0, **TRANSCENDENTAL_COST}.get(op, 1.0)
 
 
 def _einsum_flops(node, ins) -> float:

@@ -28,6 +28,8 @@ from ..safeio import check_interrupt
 from .onnx_gate import GraphFacts
 
 MAX_BATCH_SECONDS = 60.0  #: a batch is chosen for about a second of arithmetic; one past this is stopped
+TARGET_BATCH_SECONDS = 1.0  #: batches are cut to about this much measured time (interrupts land between them)
+PROBE_ROWS = 8  #: the first batch: its time per row sizes the next ones
 INLINE_FLOPS = 1 << 22  #: smaller evaluations run in the caller's thread (a thread costs more than they do)
 SPOT_ROWS = 16  #: rows per batch checked alone and reversed
 ROW_CHUNK = 2048  #: rows evaluated one at a time per worker call (interrupts are checked between rows)
@@ -42,6 +44,7 @@ class OnnxFunction:
         self.session = self._session(model.SerializeToString())
         self.name = self.session.get_inputs()[0].name
         self.rows_why = facts.rows_why
+        self._row_seconds = None  #: the slowest measured seconds per row of a batch so far
         self._check_shapes(model)
 
     @property
@@ -55,12 +58,24 @@ class OnnxFunction:
         x = np.ascontiguousarray(x, dtype=np.float32)
         if self.rows_why or len(x) < 2:
             return self._rows(x)
-        out = self._stoppable(lambda opts, stop: self._run(x, opts), len(x))
-        bad = self._spot_check(x, out)
-        if bad:
-            self.rows_why = bad
-            return self._rows(x)
-        return out
+        outs, i = [], 0
+        while i < len(x):
+            # the batch the cost model allows, cut to about a second of the time rows were measured to take (an
+            # operator that costs more than the model says only makes the batches smaller, never a long one)
+            n = len(x) - i if self._row_seconds is None else max(2, int(TARGET_BATCH_SECONDS / self._row_seconds))
+            if self._row_seconds is None:
+                n = min(n, PROBE_ROWS)
+            part = x[i: i + n]
+            t0 = time.monotonic()
+            out = self._stoppable(lambda opts, stop, part=part: self._run(part, opts), len(part))
+            self._row_seconds = max(self._row_seconds or 0.0, (time.monotonic() - t0) / len(part))
+            bad = self._spot_check(part, out)
+            if bad:
+                self.rows_why = bad
+                return np.concatenate([*outs, self._rows(x[i:])]) if outs else self._rows(x)
+            outs.append(out)
+            i += len(part)
+        return np.concatenate(outs)
 
     # --------------------------------------------------------------------------------------------------
     def _session(self, blob: bytes, outputs=None):

@@ -64,6 +64,14 @@ def code_span(text) -> str:
     return "`" + _one_line(text).replace("`", "'") + "`"
 
 
+
+def _checked_words(checked) -> str:
+    """How a certificate read from a file was checked before use (nothing to say for one computed now)."""
+    if not checked:
+        return " (computed for this audit)"
+    parts = [f"{v['n']} {k.replace('_', ' ')}: {v['checked']}" for k, v in checked.items() if v.get("n")]
+    return " (read from a file; " + escape("; ".join(parts)) + ")" if parts else " (read from a file)"
+
 def _truth_line(name: str, t: dict) -> str:
     bound = "" if t["gamma"] == 1 else f", error bound {t['error_bound']:.3g}"
     return (f"- {name}: {code_span(display_path(t['path']))}, sha256 {code_span(t['sha256'] or 'n/a')} "
@@ -251,7 +259,8 @@ def write_audit_report(rep, out_dir, command: str) -> Path:
         "",
         f"- model: {code_span(display_path(crit['path']))} ({escape(crit['kind'])}), sha256 {code_span(crit['sha256'])}",
         *([f"- evaluated {escape(crit['evaluation'])}"] if crit.get("evaluation") else []),
-        f"- certificate: {code_span(display_path(cert['path']))}, sha256 {code_span(cert['sha256'] or 'n/a')}",
+        f"- certificate: {code_span(display_path(cert['path']))}, sha256 {code_span(cert['sha256'] or 'n/a')}"
+        + _checked_words(cert.get("checked")),
         _truth_line("V_γ truth (the critic's target)", rep.truths["discounted"]),
         _truth_line("undiscounted (horizon) value", rep.truths["undiscounted"]),
         f"- grid: {'x'.join(map(str, shape))}; the critic calls a state safe iff max_a Q̂ > {rep.threshold:g}",
