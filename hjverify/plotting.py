@@ -19,6 +19,9 @@ from .solving.interpolation import interpolate
 _COLORS = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
 
 
+_STYLES = ("-", "--", ":", "-.")  #: one line style per layer (with widths falling), so layers that coincide show
+
+
 def slice_values(sol, values: np.ndarray, cut: dict[int, float]) -> np.ndarray:
     """``values`` on the plane of the system's plotted axes with the other axes at ``cut`` (interpolated)."""
     i, j = sol.system.plot.axes
@@ -99,7 +102,7 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
     paths = []
     for combo in itertools.product(*[spec.cuts[k] for k in cut_axes]):
         cut = dict(zip(cut_axes, combo))
-        fig = new_figure((5.2, 4.2))
+        fig = new_figure((5.2, 5.2))
         ax = fig.add_subplot()
         ax.contourf(X, Y, slice_values(base, g_full, cut) < 0, levels=[0.5, 1.5], colors=["0.85"])
         handles, legend = [], []
@@ -107,16 +110,18 @@ def plot_solutions(solutions, out_dir: str | Path, labels=None, extra=None) -> l
             vs = slice_values(sol, vals, cut) - level
             c = _COLORS[n % len(_COLORS)]
             drawn = bool(np.nanmax(vs) > 0 and np.nanmin(vs) < 0)
+            style, width = _STYLES[n % len(_STYLES)], max(2.8 - 0.7 * n, 1.0)  # coinciding curves stay visible
             if drawn:
-                ax.contour(X, Y, vs, levels=[0.0], colors=[c], linewidths=1.6)
+                ax.contour(X, Y, vs, levels=[0.0], colors=[c], linewidths=width, linestyles=style)
             at = f" > {level:g}" if level else ""
             note = "" if drawn else " (no boundary here)"
             text = f"{lab}{at}: {np.mean(vs > 0):.1%} safe{note}"
-            handles.append(Line2D([], [], color=c, label=text))
+            handles.append(Line2D([], [], color=c, ls=style, lw=width, label=text))
             legend.append({"label": lab, "level": level, "safe_fraction": float(np.mean(vs > 0)), "drawn": drawn,
                            "text": text})
         handles.append(Rectangle((0, 0), 1, 1, color="0.85", label="failure set g < 0"))
-        ax.legend(handles=handles, fontsize=7, loc="upper right")
+        ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=1,
+                  frameon=False)  # below the axes: it never covers a boundary
         ax.set_xlabel(f"{names[i]} [{units[i]}]")
         ax.set_ylabel(f"{names[j]} [{units[j]}]")
         title = ", ".join(f"{names[k]} = {v:g} {units[k]}" for k, v in cut.items()) or "full state space"

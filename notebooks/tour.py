@@ -111,7 +111,8 @@ for row in report.closed_loop["rows"]:
           f"{row['failures']}/{row['episodes']} failed")
 
 # %%
+from hjverify.cache import runs_folder
 from hjverify.evaluate.report import write_audit_report
 
-path = write_audit_report(report, "tour_audit", "notebooks/tour.py")
+path = write_audit_report(report, runs_folder() / "tour_audit", "notebooks/tour.py")  # under runs/, git-ignored
 print(open(path).read()[:1500])

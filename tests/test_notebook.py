@@ -18,5 +18,6 @@ def test_tour_notebook_executes(tmp_path, monkeypatch):
         o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
     )
     assert "certified false-safe rate" in outputs and "closed loop" in outputs and "shield:" in outputs
-    assert (tmp_path / "tour_audit" / "report.md").exists()
+    runs = Path(os.environ.get("HJVERIFY_RUNS", tmp_path / "runs"))
+    assert (runs / "tour_audit" / "report.md").exists()
     assert os.environ["HJVERIFY_TOUR_SIZE"] == "small"

@@ -143,7 +143,7 @@ RECIPES: dict[str, dict] = {
     # the seed paper's settings: a constant γ = 0.99 and threshold 0
     "paper": {"gamma_safety": 0.99, "gamma_safety_end": None, "threshold": 0.0, "threshold_rule": "fixed"},
     # γ annealed from 0.9 towards 1 (safety_rl's schedule, shortened to fit 100 episodes) and a threshold
-    # chosen after training from a held-out certified sample; the critic is audited every 10 episodes
+    # chosen after training from a held-out certified sample; the critic is audited every 5 episodes
     "annealed": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                  "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},

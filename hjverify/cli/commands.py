@@ -144,8 +144,16 @@ def cmd_train(args) -> int:
         import torch
 
         from ..agent.checkpoint import save_checkpoint
+        from ..learning.threshold import training_certificates
         from ..learning.train import train
     torch.set_num_threads(cfg.torch_threads)
+    lines = _CertifyLines()  # the held-out certificates can take minutes on a fresh machine: say how far they are
+    try:
+        with args.stages("held-out certificates"):
+            certs = training_certificates(system, cfg, DiskCache(on_compute=_announce,
+                                                                 certify_progress=lines if enabled() else None))
+    finally:
+        lines.close()
     with Bar("train", total=cfg.episodes, unit="episode") as bar:
         failures = [0]
 
@@ -154,7 +162,7 @@ def cmd_train(args) -> int:
             bar.set(rec["episode"] + 1, **{"return": f"{rec['return']:.0f}", "failures": failures[0],
                                            "shield": f"{rec['shield_rate']:.2f}"})
 
-        res = train(system, cfg, progress=progress if bar.show else None, stages=args.stages)
+        res = train(system, cfg, progress=progress if bar.show else None, stages=args.stages, certificates=certs)
     summary = res.summary()
     with args.stages("save"):
         save_checkpoint(res.agent, system, cfg, out, threshold_choice=res.threshold_choice,

@@ -167,7 +167,9 @@ class AuditReport:
         """The labelled summary ``hjverify audit`` prints."""
         c = self.certified
 
-        def interval(d):
+        def interval(d):  # n/a: no state of the kind the rate divides by (e.g. no certified-safe state)
+            if not (np.isfinite(d["lower"]) and np.isfinite(d["upper"])):
+                return "n/a"
             return f"[{100 * d['lower']:.2f} %, {100 * d['upper']:.2f} %]"
 
         rows = [("system", self.system), ("gamma", self.gamma), ("threshold", self.threshold),
@@ -177,13 +179,14 @@ class AuditReport:
                 ("false-unsafe rate (certified)", interval(c["false_unsafe_rate"]))]
         for name, key in (("false-safe", "false_safe_rate"), ("false-unsafe", "false_unsafe_rate")):
             lo, hi = c.get("sampling_ci95", {}).get(key, (float("nan"), float("nan")))
-            rows.append((f"{name} rate over the sample box (95 %)", f"[{100 * lo:.2f} %, {100 * hi:.2f} %]"))
+            rows.append((f"{name} rate over the sample box (95 %)",
+                         f"[{100 * lo:.2f} %, {100 * hi:.2f} %]" if np.isfinite(lo) and np.isfinite(hi) else "n/a"))
         for row in (self.closed_loop or {}).get("rows", []):
             rows.append((f"closed loop: {row['filter']}, {row['starts']}, {row['nominal']}",
                          f"{row['failures']}/{row['episodes']} failed"
                          f"{' of the certified starts' if 'uncertified_starts_failed' in row else ''}, "
                          f"{row.get('certified_starts', '?')} starts certified, "
-                         f"shield rate {100 * row['shield_rate']:.1f} %"))
+                         f"shield rate {100 * row['shield_rate']:.1f} %" if row["episodes"] else "shield rate n/a"))
         return rows + [("Bellman residual", self.contraction["bellman_residual"]),
                        ("error bound r/(1-gamma)", self.contraction["error_bound"])]
 
@@ -244,7 +247,8 @@ def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100,
         q_hat = critic(nodes)
     v_hat = q_hat.max(axis=1)
     truths = {"discounted": discounted, "undiscounted": undiscounted}
-    agreement = {k: grid_agreement(v_hat, q_hat, sol, certificate, thr) for k, sol in truths.items()}
+    with stages("agreement with the grid truths"):
+        agreement = {k: grid_agreement(v_hat, q_hat, sol, certificate, thr) for k, sol in truths.items()}
     loop = None
     if rollouts and system.env_id is not None:
         with stages(f"closed loop ({rollouts} episodes per row)"):

@@ -131,8 +131,9 @@ def _closed_loop(cl) -> list[str]:
             bound = f"{_pct(r['zero_failure_bound'])} (ε {_pct(eps) if eps < 1 else 'vacuous'})"
         lines.append(f"| {r['starts']} | {r['nominal']} | {r['filter']} | {r.get('certified_starts', '–')} | "
                      f"{r['failures']}/{r['episodes']} | "
-                     f"{_pct(r['failure_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {_pct(r['shield_rate'])} | "
-                     f"{r['mean_length']:.1f} | {bound} | {r.get('uncertified_starts_failed', '')} |")
+                     + (f"{_pct(r['failure_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {_pct(r['shield_rate'])} | "
+                        f"{r['mean_length']:.1f} | " if r["episodes"] else "n/a | n/a | n/a | ")
+                     + f"{bound} | {r.get('uncertified_starts_failed', '')} |")
     return lines + [""]
 
 
@@ -182,7 +183,7 @@ def _verdict_picture(rep, out_dir: Path) -> Path | None:
     i, j = sl["axes"]
     n = sl["n"]
     S = sl["states"]
-    fig = new_figure((5.6, 4.6))
+    fig = new_figure((5.6, 5.4))
     ax = fig.add_subplot()
     colors = {1: "tab:green", -1: "tab:red", 0: "0.6"}
     for v, c in colors.items():
@@ -212,7 +213,8 @@ def _verdict_picture(rep, out_dir: Path) -> Path | None:
                Line2D([], [], color="tab:green", marker="s", ls="", label="certified safe"),
                Line2D([], [], color="tab:red", marker="s", ls="", label="certified unsafe"),
                Line2D([], [], color="0.6", marker="s", ls="", label="undecided")]
-    ax.legend(handles=handles, fontsize=7, loc="upper right")
+    ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2,
+              frameon=False)  # below the axes: it never covers a verdict
     fig.tight_layout()
     counts = {name: int(np.sum(sl["verdict"] == v)) for v, name in ((1, "safe"), (-1, "unsafe"), (0, "undecided"))}
     return save_png(fig, out_dir / "critic_vs_certified.png",

@@ -216,8 +216,18 @@ def _figure(analysis: dict, path: Path) -> Path:
     fig = new_figure((12, 8))
     axes = fig.subplots(2, 2).ravel()
     data: dict = {"return": {}, "monitor": {}, "bars": {}}
-    drawn: list = []  # (curve, [labels]) of the return curves drawn
+    drawn: list = []  # (curve, [labels], config) of the return curves drawn
+    mon_drawn: list = []  # the same for the monitor's curves
     for f, a in agents.items():
+        if "monitor" in a:  # drawn whether or not its return curve coincides with another's
+            mon = a["monitor"]
+            key = (tuple(mon["episodes"]), tuple(mon["false_safe_upper"]), tuple(mon["false_safe_lower"]))
+            same = next((d for d in mon_drawn if d[0] == key), None)
+            if same is not None:
+                same[1].append(LABELS[f])
+            else:
+                mon_drawn.append((key, [LABELS[f]], f))
+            data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
         curve = np.asarray(a["return_mean"], float)
         same = next((d for d in drawn if d[0].shape == curve.shape and np.array_equal(d[0], curve)), None)
         if same is not None:
@@ -229,12 +239,10 @@ def _figure(analysis: dict, path: Path) -> Path:
         axes[0].plot(ep, curve, color=COLORS[f], lw=1.4)
         axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=COLORS[f], alpha=0.15)
         data["return"][f] = {"mean": curve.tolist()}
-        if "monitor" in a:
-            mon = a["monitor"]
-            axes[1].plot(mon["episodes"], mon["false_safe_upper"], "o-", color=COLORS[f], label=f"{LABELS[f]}: upper")
-            axes[1].plot(mon["episodes"], mon["false_safe_lower"], "o--", color=COLORS[f], label="lower")
-            data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
-    axes[0].legend(handles=[Line2D([], [], color=COLORS[f], label=" = ".join(labs)) for _, labs, f in drawn],
+    for (eps, up, lo), labs, f in mon_drawn:
+        axes[1].plot(eps, up, "o-", color=COLORS[f], label=_together(labs) + ": upper")
+        axes[1].plot(eps, lo, "o--", color=COLORS[f], label="lower")
+    axes[0].legend(handles=[Line2D([], [], color=COLORS[f], label=_together(labs)) for _, labs, f in drawn],
                    fontsize=7)
     axes[0].set(xlabel="episode", ylabel="return")
     axes[0].set_title("Return (mean over seeds, 95 % bootstrap band)", fontsize=9)
@@ -244,6 +252,9 @@ def _figure(analysis: dict, path: Path) -> Path:
     axes[1].set_title("Certified false-safe rate during training (monitor)", fontsize=9)
     if data["monitor"]:
         axes[1].legend(fontsize=7)
+    else:
+        axes[1].text(0.5, 0.5, "no monitor points in these runs\n(the monitor runs every monitor_every episodes)",
+                     ha="center", va="center", transform=axes[1].transAxes, fontsize=8)
     x = np.arange(len(names))
     for ax, key, title in ((axes[2], "failures_per_100", "Failures per 100 training episodes"),
                            (axes[3], "cl_reset", "Closed loop, random nominal: failures from reset (%)")):
@@ -259,6 +270,11 @@ def _figure(analysis: dict, path: Path) -> Path:
                  "configuration", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path, data)
+
+
+def _together(labels: list[str]) -> str:
+    """The labels of configurations drawn as one curve, one per line (so a legend stays inside its axes)."""
+    return "\n= ".join(labels)
 
 
 def _cell(v, digits=1) -> str:
