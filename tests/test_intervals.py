@@ -252,6 +252,19 @@ def test_square_is_the_original_exact_rule():
         np.testing.assert_array_equal(out.hi, exp_hi)
 
 
+@given(st.floats(-1e6, 1e6), st.floats(0.0, 1e6))
+def test_a_box_times_itself_is_its_square(lo, width):
+    """``x * x`` of one variable is its square (never below 0, however the box straddles 0): tighter than the
+    product of two independent boxes, and still containing every x²."""
+    x = Interval(lo, lo + width)
+    sq = x * x
+    assert sq.lo == (x ** 2).lo and sq.hi == (x ** 2).hi and sq.lo >= 0.0
+    pts = np.linspace(x.lo, x.hi, 33)
+    assert np.all(sq.lo <= pts * pts) and np.all(pts * pts <= sq.hi)
+    other = Interval(lo, lo + width) * Interval(lo, lo + width)  # two boxes: their product may be negative
+    assert other.lo <= sq.lo and other.hi >= sq.hi
+
+
 # --------------------------------------------------------------------------------------------------------------
 # powers
 

@@ -196,6 +196,16 @@ def test_a_user_system_with_its_own_environment_through_the_shield_and_the_audit
     shield_rows = [r for r in rep["closed_loop"]["rows"] if r["filter"] == "certified shield"]
     assert all(r["failures"] == 0 for r in shield_rows if r["starts"] == "certified safe")
     assert (tmp_path / "rep" / "report.md").exists()
+    # a checkpoint trained on this system, audited on the command line in a fresh process (--system finds it)
+    rc, _, err = _run(["train", "lineenv_a:Line", "--episodes", "2", "--max-episode-steps", "20", "--threshold-rule",
+                       "fixed", "--monitor-every", "0", "--batch-size", "8", "--learning-starts", "8", "--out",
+                       "ck.safetensors"], tmp_path, {"HJVERIFY_GRIDS": str(tmp_path / "grids")})
+    assert rc == 0, err
+    rc, out, err = _run(["audit", "ck.safetensors", "--system", "lineenv_a:Line", "--samples", "150", "--rollouts",
+                         "2", "--grid", "15", "--slice-points", "0", "--report", "rep2", "--format", "json"],
+                        tmp_path, {"HJVERIFY_GRIDS": str(tmp_path / "grids")})
+    assert rc == 0, err
+    assert json.loads(out)["system"] == "line-env" and (tmp_path / "rep2" / "report.md").exists()
 
 
 def test_a_declared_version_is_the_fingerprint():
@@ -343,3 +353,26 @@ def test_the_example_package_installs_and_is_found_by_its_entry_point(tmp_path):
     rc, out, err = _run(["plot", "d.npz", "--out", "figs", "--format", "json"], tmp_path, env)
     assert rc == 0, err
     assert len(json.loads(out)["figures"]) == 2  # the system's two heading cuts
+
+
+def test_register_makes_the_environment_and_the_shield_reads_a_bare_time_limit(tmp_path, monkeypatch):
+    """``register(MyClass)`` registers its Gymnasium environment at once (gym.make works without a make_env
+    first), and the shield takes its episode from a TimeLimit wrapper even on an environment without a spec."""
+    import importlib
+
+    import gymnasium as gym
+
+    from hjverify import SafetyShield
+    from hjverify.systems import register
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "lineenv_r.py").write_text(ENV_SYSTEM.format(name="line-env-r", gain="1.0", module="lineenv_r")
+                                           .replace("userline/Line-v0", "userline/LineR-v0"))
+    mod = importlib.import_module("lineenv_r")
+    register(mod.Line)
+    env = gym.make("userline/LineR-v0")
+    assert env.spec.max_episode_steps == mod.Line.episode_steps
+    bare = gym.wrappers.TimeLimit(mod.LineEnv(), 17)
+    assert bare.spec is None or bare.spec.max_episode_steps in (None, 17)
+    assert SafetyShield(bare, system="line-env-r").horizon == 17
+    assert SafetyShield(gym.make("userline/LineR-v0", max_episode_steps=9), system="line-env-r").horizon == 9

@@ -27,7 +27,7 @@ from ..errors import CheckpointError, InputError
 from ..io.artifact import library_versions
 from ..safeio import atomic_path, check_output, check_zip, regular_file
 from ..solving.bellman import BELLMAN_FORM
-from ..systems import get_system
+from ..systems import get_system, system_class
 from .config import TrainConfig
 
 FORMAT = "hjverify.checkpoint"
@@ -365,7 +365,7 @@ def load_checkpoint(path, system_name: str | None = None):
 
     valid, tensors = read_checkpoint(path)
     system, cfg = valid["system"], valid["config"]
-    if system_name is not None and system_name != system.name:
+    if system_name is not None and system_class(system_name).name != system.name:  # a name or module:Class
         raise CheckpointError(f"{path}: checkpoint is for system {system.name!r}, not {system_name!r}",
                               param="system")
     for name, t in tensors.items():

@@ -116,7 +116,9 @@ class Certificate:
         return [("system", s["system"]), ("horizon", hz.short(self.horizon)), ("states", s["n"]),
                 ("safe (witness)", s["safe"]), ("unsafe (refuted)", s["unsafe"]), ("undecided", s["undecided"]),
                 ("certification seconds", s["seconds"]), ("states / s", s["states_per_second"]),
-                *[(f"  by {k}", v) for k, v in s["decided_by"].items()]]
+                *[(f"  by {k}", v) for k, v in s["decided_by"].items()],
+                *([("invariant set", "none certified: no state can be proven safe for ever")]
+                  if self.horizon is FOREVER and not self.info.get("invariant_set") else [])]
 
 
 class Ledger:

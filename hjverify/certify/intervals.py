@@ -387,6 +387,8 @@ class Interval:
             return _finish(*_widen(olo - self.hi, ohi - self.lo))
 
     def __mul__(self, other):
+        if other is self:  # x * x is one variable squared: never below 0 (the product of two boxes would be)
+            return _square(self)
         olo, ohi = _bounds(other)
         with np.errstate(invalid="ignore", over="ignore"):
             p = (self.lo * olo, self.lo * ohi, self.hi * olo, self.hi * ohi)

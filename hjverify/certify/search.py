@@ -165,7 +165,9 @@ def _merge(lo, hi, owner, budget: int, scale: np.ndarray):
         counts = np.bincount(owner)
         if counts.max(initial=0) <= budget:
             return lo, hi, owner
-        key_cells = np.floor((lo + hi) / (2 * q)).astype(np.int64)
+        with np.errstate(invalid="ignore", over="ignore"):  # unbounded boxes: any cell, the hull is still sound
+            mid = np.nan_to_num((lo + hi) / (2 * q), nan=0.0, posinf=2.0**62, neginf=-(2.0**62))
+            key_cells = np.floor(np.clip(mid, -(2.0**62), 2.0**62)).astype(np.int64)
         key = np.concatenate([owner[:, None], key_cells], axis=1)
         inv = group_rows(key)
         m = inv.max() + 1

@@ -213,6 +213,7 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_audit(args) -> int:
+    _register_system(args)  # --system module:Class: a checkpoint of the user's system names it
     settings = AuditSettings(**field_values(args, AuditSettings))
     regular_file(args.model, "model file", "model", error=CriticError)  # a usage error answers before torch
     import torch

@@ -44,6 +44,20 @@ class ShieldMismatchWarning(UserWarning):
     """The environment's step differed from the system's exact step: the shield's guarantee is dropped."""
 
 
+def _time_limit(env) -> int | None:
+    """The episode's time limit: the smallest of the ``TimeLimit`` wrappers around ``env`` and its spec's."""
+    limits = []
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.wrappers.TimeLimit):
+            limits.append(int(e._max_episode_steps))
+        e = e.env
+    spec = getattr(env, "spec", None)
+    if spec is not None and spec.max_episode_steps is not None:
+        limits.append(int(spec.max_episode_steps))
+    return min(limits) if limits else None
+
+
 def _system_for(env, system):
     """The system of ``env``: the one given (a System or a name), else the registered system whose ``env_id`` is
     the environment's id."""
@@ -82,7 +96,7 @@ class SafetyShield(gym.Wrapper):
         super().__init__(env)
         self.system = _system_for(env, system)
         self.link = env_link(self.system)
-        limit = env.spec.max_episode_steps if env.spec is not None else None
+        limit = _time_limit(env)
         self.action_space = gym.spaces.Discrete(self.system.n_actions)
         self.cache = cache if cache is not None else DiskCache()
         self.strategy = strategy if strategy is not None else strategy_for(self.system, self.cache)

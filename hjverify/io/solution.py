@@ -163,7 +163,12 @@ def _read_v2(path: Path, meta: dict, arrays: dict) -> dict:
     for p in PERSISTED:
         try:
             out[p.key] = p.load(meta.get(p.key) if p.optional else meta[p.key])
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as exc:
+        except InputError as exc:  # a readable field that names a problem (an unregistered system, other code)
+            if p.key == "system":
+                raise ArtifactError(f"{path}: {exc}", param="solution") from None
+            why = " ".join(str(exc).split())[:320]
+            raise ArtifactError(f"{path}: metadata field {p.key!r} is invalid ({why})", param="solution") from None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
             why = " ".join(str(exc).split())[:320]
             raise ArtifactError(f"{path}: metadata field {p.key!r} is missing or invalid ({why})",
                                 param="solution") from None

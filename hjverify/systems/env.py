@@ -26,7 +26,7 @@ import numpy as np
 from ..entrypoints import load
 from ..errors import InputError
 from .base import System
-from .registry import get_system, loaded_classes, trainable
+from .registry import get_system, loaded_classes, register_env, trainable
 
 
 class EnvLink:
@@ -38,7 +38,7 @@ class EnvLink:
 
     def make(self, max_episode_steps: int | None = None, render_mode=None) -> gym.Env:
         """``gymnasium.make(System.env_id)`` with its own time limit, or ``max_episode_steps``."""
-        _register(type(self.system))
+        register_env(type(self.system))
         kw = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
         return gym.make(self.system.env_id, render_mode=render_mode, **kw)
 
@@ -124,15 +124,10 @@ def set_state(env, state) -> np.ndarray:
 def register_envs() -> None:
     """Register the environment of every registered system that names one (``System.env_entry_point``) with
     Gymnasium, under its ``env_id`` and with its episode length; nothing is imported until it is made.
-    ``import hjverify`` calls it for the systems whose classes are loaded (the built-in ones and those registered as
-    classes); :meth:`EnvLink.make` registers its own system's environment on first use."""
+    ``import hjverify`` calls it for the systems whose classes are loaded (the built-in ones); ``register(MyClass)``
+    registers its class's environment at once, and :meth:`EnvLink.make` its own system's on first use."""
     for cls in loaded_classes():
-        _register(cls)
-
-
-def _register(cls) -> None:
-    if cls.env_id is not None and cls.env_entry_point is not None and cls.env_id not in gym.registry:
-        gym.register(id=cls.env_id, entry_point=cls.env_entry_point, max_episode_steps=cls.episode_steps)
+        register_env(cls)
 
 
 __all__ = ["EnvLink", "env_link", "make_env", "register_envs", "set_state", "true_state"]

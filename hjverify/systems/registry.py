@@ -43,6 +43,17 @@ def register(system, reference: str | None = None) -> None:
         raise InputError(f"{system.__qualname__} has no class attribute 'name'; give it one (e.g. name = 'dubins')",
                          param="system")
     _REGISTRY[name] = system
+    register_env(system)  # gym.make(env_id) works from here on
+
+
+def register_env(cls) -> None:
+    """Register ``cls``'s own Gymnasium environment (``env_entry_point`` under ``env_id``, with the episode
+    length) unless Gymnasium has that id already; nothing of the environment is imported until it is made."""
+    if cls.env_id is not None and cls.env_entry_point is not None:
+        import gymnasium as gym
+
+        if cls.env_id not in gym.registry:
+            gym.register(id=cls.env_id, entry_point=cls.env_entry_point, max_episode_steps=cls.episode_steps)
 
 
 def _read_entry_points() -> None:
@@ -127,5 +138,5 @@ def _check_parameter(name: str, key: str, value, default) -> None:
                          f"{value!r}", param="params")
 
 
-__all__ = ["ENTRY_POINT_GROUP", "available", "get_system", "loaded_classes", "register", "system_class",
-           "trainable"]
+__all__ = ["ENTRY_POINT_GROUP", "available", "get_system", "loaded_classes", "register", "register_env",
+           "system_class", "trainable"]
