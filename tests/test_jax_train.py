@@ -122,3 +122,18 @@ def test_seeds_trained_together_must_share_their_configuration():
         J.train_seeds("cartpole", [TrainConfig(seed=0, updates="jax"), TrainConfig(seed=1, lr=1e-3, updates="jax")])
     with pytest.raises(InputError, match="must differ"):
         J.train_seeds("cartpole", [TrainConfig(seed=0, updates="jax")] * 2)
+
+
+def test_the_experiment_runs_on_the_compiled_trainer():
+    from hjverify.learning.experiment import analyse, run_experiment
+    from hjverify.learning.settings import ExperimentSettings
+
+    exp = run_experiment("cartpole", ExperimentSettings(quick=True, trainer="jax", configs=("sac", "annealed"),
+                                                        workers=1))
+    runs = exp["runs"]
+    assert [r["name"] for r in runs] == ["sac", "sac", "annealed", "annealed"]
+    assert [r["config"]["seed"] for r in runs] == [0, 1, 0, 1] and all(r["config"]["updates"] == "jax" for r in runs)
+    assert all(len(r["log"]) == 3 and "closed_loop" in r["evaluation"] for r in runs)
+    assert set(analyse(exp)["agents"]) == {"sac", "annealed"}
+    with pytest.raises(InputError, match="trainer"):
+        ExperimentSettings(trainer="tensorflow")

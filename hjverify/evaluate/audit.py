@@ -53,6 +53,9 @@ class AuditSettings:
     seed: int = setting(0, "seed of the certified sample and of the closed loop")
     slice_points: int = setting(41, "points per axis of the picture of the critic against certified verdicts "
                                 "(0: no picture)")
+    nominal: str | None = setting(None, "also drive the closed loop with one of the system's own nominal policies "
+                                  "(the kart: 'mpc racing', a racing MPC), with no filter too", metavar="NAME")
+    nominal_rollouts: int = setting(20, "episodes per row for --nominal (an MPC solves a program every step)")
     recheck: bool = setting(False, "re-prove the 'unsafe' verdicts of a certified sample read from the cache (its "
                             "'safe' witnesses are always replayed; the report says which verdicts were checked)")
     allow_unconverged: bool = setting(False, "use truths that did not converge (the JSON and the report say so)")
@@ -61,6 +64,8 @@ class AuditSettings:
                               "set, else its undiscounted horizon or 100 steps)", parse=hz.argument, metavar="H")
 
     def __post_init__(self):
+        if int(self.nominal_rollouts) < 1:
+            raise InputError(f"nominal_rollouts must be >= 1, got {self.nominal_rollouts}", param="nominal_rollouts")
         if int(self.samples) < 1 or int(self.rollouts) < 0 or int(self.slice_points) < 0:
             raise InputError(f"samples must be >= 1 and rollouts, slice_points >= 0; got {self.samples}, "
                              f"{self.rollouts}, {self.slice_points}", param="samples")
@@ -221,8 +226,8 @@ def verdict_slice(system, critic, n: int = 41, horizon=EPISODE, cache=None) -> d
 
 
 def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100, seed: int = 0,
-          allow_unconverged: bool = False, slice_points: int = 41, cache=None, stages: Stages | None = None
-          ) -> AuditReport:
+          allow_unconverged: bool = False, slice_points: int = 41, cache=None, stages: Stages | None = None,
+          nominal: str | None = None, nominal_rollouts: int = 20) -> AuditReport:
     """Measure ``critic`` against ``certificate`` (certified states inside the constraint set), in the closed
     loop, and against the grid truths ``discounted`` (V_γ at its own γ) and ``undiscounted`` (γ = 1). ``stages``
     times each stage (announcing it as it starts); the report's ``info["timing"]`` has the times."""
@@ -252,7 +257,8 @@ def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100,
     loop = None
     if rollouts and system.env_id is not None:
         with stages(f"closed loop ({rollouts} episodes per row)"):
-            loop = closed_loop(critic, discounted, certificate, rollouts, seed=seed, cache=cache)
+            loop = closed_loop(critic, discounted, certificate, rollouts, seed=seed, cache=cache,
+                               nominals_extra=[nominal] if nominal else [], extra_episodes=nominal_rollouts)
     with stages("Bellman residual"):
         contraction = bellman_check(q_hat, discounted)
     picture = None
@@ -289,7 +295,7 @@ def run_audit(critic, settings: AuditSettings | None = None, *, grid: Grid | Non
         cert = cache.certified_sample(system, settings.samples, settings.seed, horizon, recheck=settings.recheck)
     rep = audit(critic, discounted, undiscounted, cert, rollouts=settings.rollouts, seed=settings.seed,
                 allow_unconverged=settings.allow_unconverged, slice_points=settings.slice_points, cache=cache,
-                stages=stages)
+                stages=stages, nominal=settings.nominal, nominal_rollouts=settings.nominal_rollouts)
     if why:
         rep.info["horizon_note"] = why
     return rep

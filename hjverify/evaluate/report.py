@@ -119,9 +119,9 @@ def _closed_loop(cl) -> list[str]:
         "episode; the certified shield vouches only for those, so its failures are counted over them (its "
         "pass-through episodes from the other starts are in the last column).",
         "",
-        "| starts | nominal | filter | certified | failures | rate [95 % CI] | shield rate | mean length | bound if 0 |"
-        " uncertified starts failed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| starts | nominal | filter | certified | failures | rate [95 % CI] | shield rate | mean length | mean return |"
+        " bound if 0 | uncertified starts failed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in cl["rows"]:
         ci = r["failure_rate_ci95"]
@@ -132,7 +132,8 @@ def _closed_loop(cl) -> list[str]:
         lines.append(f"| {r['starts']} | {r['nominal']} | {r['filter']} | {r.get('certified_starts', '–')} | "
                      f"{r['failures']}/{r['episodes']} | "
                      + (f"{_pct(r['failure_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {_pct(r['shield_rate'])} | "
-                        f"{r['mean_length']:.1f} | " if r["episodes"] else "n/a | n/a | n/a | ")
+                        f"{r['mean_length']:.1f} | {r.get('mean_return', float('nan')):.1f} | " if r["episodes"]
+                        else "n/a | n/a | n/a | n/a | ")
                      + f"{bound} | {r.get('uncertified_starts_failed', '')} |")
     return lines + [""]
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..certify import SAFE, certify_states, strategy_for
+from ..entrypoints import load
+from ..errors import InputError
 from ..safeio import check_interrupt
 from ..stats import clopper_pearson, scenario_epsilon, zero_failure_bound
 from ..systems.env import env_link
@@ -49,15 +51,36 @@ def start_states(kind: str, system, critic, cert, n: int, rng: np.random.Generat
 
 
 def nominal_actions(kind: str, critic, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The nominal policy's actions: ``"checkpoint policy"`` (the critic's agent) or ``"uniform random"``."""
+    """The nominal policy's actions: ``"checkpoint policy"`` (the critic's agent), ``"uniform random"``, or one of
+    the system's own (:attr:`System.nominal_policies`, e.g. the kart's ``"mpc racing"``)."""
     if kind == "checkpoint policy":
         return critic.agent.sample_actions(obs, rng)
-    return rng.integers(0, critic.n_actions, size=len(obs))
+    if kind == "uniform random":
+        return rng.integers(0, critic.n_actions, size=len(obs))
+    return nominal_policy(critic.system, kind)(obs)
 
 
-def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, seed: int, horizon: int):
+_POLICIES: dict = {}
+
+
+def nominal_policy(system, kind: str):
+    """The system's nominal policy ``kind``, built once per process."""
+    refs = type(system).nominal_policies
+    if kind not in refs:
+        known = ", ".join(["uniform random", "checkpoint policy", *refs])
+        raise InputError(f"nominal policy {kind!r} is not one of {system.name}'s: {known}", param="nominal")
+    key = (system.name, repr(system.describe()), kind)
+    if key not in _POLICIES:
+        _POLICIES[key] = load(refs[kind], "nominal policy")(system)
+    return _POLICIES[key]
+
+
+def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, seed: int, horizon: int,
+                 returns: list | None = None):
     """Episodes from ``starts`` under the least-restrictive filter on ``q_fn`` (``[N, d] -> [N, A]``) with the
-    nominal policy ``nominal`` (of ``critic``); returns ``(failed, steps, overrides, total steps)``."""
+    nominal policy ``nominal`` (of ``critic``); returns ``(failed, steps, overrides, total steps)``. ``returns``,
+    if given, receives each episode's return (e.g. the kart's progress in metres); ``threshold = -inf`` is no
+    filter."""
     n = len(starts)
     link = env_link(system)
     envs, obs = [], []
@@ -68,7 +91,7 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
         envs.append(env)
     rng = np.random.default_rng(seed)
     obs = np.array(obs, np.float32).reshape(n, -1)
-    alive, failed, steps = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
+    alive, failed, steps, ret = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int), np.zeros(n)
     overrides = total = 0
     for _ in range(horizon):
         check_interrupt()
@@ -79,16 +102,19 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
         overrides += int(over.sum())
         total += len(idx)
         for j, a in zip(idx, act):
-            obs[j], _, failed[j], done = link.step(envs[j], int(a))
+            obs[j], r, failed[j], done = link.step(envs[j], int(a))
+            ret[j] += r
             steps[j] += 1
             alive[j] = not done
     for e in envs:
         e.close()
+    if returns is not None:
+        returns.extend(ret.tolist())
     return failed, steps, overrides, total
 
 
 def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, cache=None, witnesses=None,
-               strategy=None):
+               strategy=None, returns: list | None = None):
     """Episodes under the certified shield (:class:`.shield.SafetyShield`) with the same starts and nominal seeds
     as :func:`run_filtered`: the episodes advance in lockstep and each step's nominal actions are drawn for the
     episodes alive, in order. ``witnesses[i]`` (optional, e.g. a certificate's; None for none) is offered to
@@ -107,13 +133,14 @@ def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, ca
         shields.append(env)
     rng = np.random.default_rng(seed)
     obs = np.array(obs, np.float32).reshape(n, -1)
-    alive, failed, steps = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
+    alive, failed, steps, ret = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int), np.zeros(n)
     overrides = total = 0
     while alive.any():
         check_interrupt()
         idx = np.flatnonzero(alive)
         for j, a in zip(idx, nominal_actions(nominal, critic, obs[idx], rng)):
-            o, _, term, trunc, info = shields[j].step(int(a))
+            o, r, term, trunc, info = shields[j].step(int(a))
+            ret[j] += float(r)
             obs[j] = link.observation(shields[j], o)  # what the nominal policy sees, as in run_filtered
             steps[j] += 1
             total += 1
@@ -122,11 +149,13 @@ def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, ca
             alive[j] = not (term or trunc or info["shield"]["failed"])
     for e in shields:
         e.close()
+    if returns is not None:
+        returns.extend(ret.tolist())
     return failed, steps, overrides, total
 
 
 def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, beta, certified=None,
-         only_certified=False) -> dict:
+         only_certified=False, returns=None) -> dict:
     """One closed-loop row. ``certified``: which starts are certified safe for the episode; the row says how
     many, and with ``only_certified`` (the shield, which vouches only where it holds a witness) its failure count
     is over those starts alone, the others' failures reported beside it."""
@@ -135,6 +164,9 @@ def _row(filter_name, starts_name, nominal, failed, steps, overrides, total, bet
     if only_certified:
         extra["uncertified_starts_failed"] = int(np.sum(failed[~certified]))
         failed, steps = failed[certified], steps[certified]
+        returns = None if returns is None else np.asarray(returns)[certified]
+    if returns is not None and len(returns):
+        extra["mean_return"] = float(np.mean(returns))
     n, k = len(failed), int(np.sum(failed))
     lo, hi = clopper_pearson(k, n) if n else (float("nan"), float("nan"))
     row = {"filter": filter_name, "starts": starts_name, "nominal": nominal, "episodes": n, "failures": k,
@@ -166,14 +198,19 @@ def _witnesses(cert, starts, horizon: int):
 
 
 def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: float = 1e-6,
-                filters=("critic", "grid Q_gamma", "certified shield"), cache=None) -> dict:
+                filters=("critic", "grid Q_gamma", "certified shield"), cache=None, nominals_extra=(),
+                extra_episodes: int | None = None) -> dict:
     """The closed-loop table: every start kind × nominal policy × filter, with the same starts and seeds. The
     starts of each kind are certified for the episode (the "certified safe" ones already are); every row says how
-    many of its starts were certified, and the shield's row counts failures over those alone."""
+    many of its starts were certified, and the shield's row counts failures over those alone. Every row has the
+    episodes' mean return. ``nominals_extra``: the system's own nominal policies (e.g. the kart's
+    ``"mpc racing"``), run on the first ``extra_episodes`` starts of each kind, also with no filter at all."""
     system = discounted.system
     horizon = system.episode_steps
     grid_q = grid_critic(discounted)
-    nominals = (["checkpoint policy"] if critic.agent is not None else []) + ["uniform random"]
+    nominals = (["checkpoint policy"] if critic.agent is not None else []) + ["uniform random"] + list(nominals_extra)
+    for kind in nominals_extra:
+        nominal_policy(system, kind)  # an unknown name: refused before any episode
     strategy = strategy_for(system, cache) if "certified shield" in filters else None
     rows, counts = [], {}
     for s_i, starts_name in enumerate(("reset", "certified safe", "critic safe")):
@@ -188,21 +225,23 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
         for nominal in nominals:
             check_interrupt()
             run_seed = seed + 1000 * s_i
-            if "critic" in filters:
-                rows.append(_row("critic", starts_name, nominal,
-                                 *run_filtered(system, critic, critic.threshold, starts, nominal, critic, run_seed,
-                                                horizon), beta, certified))
-            if "grid Q_gamma" in filters:
-                rows.append(_row("grid Q_gamma", starts_name, nominal,
-                                 *run_filtered(system, grid_q, critic.threshold, starts, nominal, critic, run_seed,
-                                                horizon), beta, certified))
+            extra = nominal in nominals_extra
+            m = min(len(starts), extra_episodes or len(starts)) if extra else len(starts)
+            st, cf, wt = starts[:m], certified[:m], witnesses[:m]
+            for name in (["none"] if extra else []) + [f for f in ("critic", "grid Q_gamma") if f in filters]:
+                q_fn, thr = {"none": (critic, -np.inf), "critic": (critic, critic.threshold),
+                             "grid Q_gamma": (grid_q, critic.threshold)}[name]
+                ret: list = []
+                rows.append(_row(name, starts_name, nominal,
+                                 *run_filtered(system, q_fn, thr, st, nominal, critic, run_seed, horizon, ret),
+                                 beta, cf, returns=ret))
             if "certified shield" in filters:
+                ret = []
                 rows.append(_row("certified shield", starts_name, nominal,
-                                 *run_shield(system, starts, nominal, critic, run_seed, horizon, cache, witnesses,
-                                             strategy), beta,
-                                 certified, only_certified=True))
+                                 *run_shield(system, st, nominal, critic, run_seed, horizon, cache, wt, strategy, ret),
+                                 beta, cf, only_certified=True, returns=ret))
     return {"episodes": episodes, "horizon": horizon, "beta": beta, "threshold": critic.threshold,
             "start_counts": counts, "rows": rows}
 
 
-__all__ = ["closed_loop", "nominal_actions", "run_filtered", "run_shield", "start_states"]
+__all__ = ["closed_loop", "nominal_actions", "nominal_policy", "run_filtered", "run_shield", "start_states"]

@@ -41,6 +41,7 @@ from ..solving import SolverSettings
 from ..solving.grid import Grid
 from ..stats import bootstrap_ci
 from ..systems import get_system
+from .jax_train import train_seeds
 from .settings import COLORS, CONFIGS, LABELS, SHIELD_ROLLOUTS, ExperimentSettings
 from .threshold import training_certificates
 from .train import train
@@ -84,6 +85,23 @@ def _run_one(args):
     return {"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(), "evaluation": ev}
 
 
+def _run_config(args):
+    """Every seed of one configuration trained together by the compiled trainer, then each evaluated (a worker's
+    entry point, like :func:`_run_one`)."""
+    system_name, name, cfg_dicts, rollouts, eval_samples = args
+    cfgs = [TrainConfig(**{**d, "hidden": tuple(d["hidden"]), "updates": "jax"}) for d in cfg_dicts]
+    torch.set_num_threads(int(cfgs[0].torch_threads))
+    system = get_system(system_name)
+    runs = train_seeds(system, cfgs, certificates=training_certificates(system, cfgs[0]))
+    cert = DiskCache().certified_sample(system, eval_samples, 0)
+    out = []
+    for cfg, res in zip(cfgs, runs):
+        ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed)
+        out.append({"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(),
+                    "evaluation": ev})
+    return out
+
+
 def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -> dict | None:
     """The exact grid ``Q_γ`` (γ: the annealed critic's final value) behind each annealed run's threshold, from
     that run's starts: what a perfect critic of the same equation does behind the same filter."""
@@ -108,16 +126,16 @@ def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -
     return out
 
 
-def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None) -> list[dict]:
+def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn=_run_one) -> list:
     """Every job's result, in order: on a Dask cluster (``cluster``), in ``workers`` processes, or here."""
     if cluster is not None:
         with connect(cluster) as client:
-            return run_jobs(_run_one, jobs, client, progress)
+            return run_jobs(fn, jobs, client, progress)
     if workers <= 1:
-        return run_jobs(_run_one, jobs, None, progress)
+        return run_jobs(fn, jobs, None, progress)
     results = []
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-        for r in ex.map(_run_one, jobs):
+        for r in ex.map(fn, jobs):
             results.append(r)
             if progress:
                 progress(len(results), len(jobs))
@@ -128,17 +146,22 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     """Train and evaluate every configuration of ``settings`` for its seeds (in ``settings.workers`` processes)."""
     settings, base = (settings or ExperimentSettings()).resolved()
     system = get_system(system_name)
-    jobs = []
+    jobs, grouped = [], []
     for name in settings.configs:
-        for s in range(settings.seeds):
-            cfg = replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes)
-            # workers import the system by its reference: one registered in this process only is found there too
-            jobs.append((system.reference(), name, cfg.describe(), settings.rollouts, settings.eval_samples))
+        cfgs = [replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes) for s in range(settings.seeds)]
+        # workers import the system by its reference: one registered in this process only is found there too
+        jobs += [(system.reference(), name, c.describe(), settings.rollouts, settings.eval_samples) for c in cfgs]
+        grouped.append((system.reference(), name, [c.describe() for c in cfgs], settings.rollouts,
+                        settings.eval_samples))
     # the certified samples, once, before the workers start (they read them from the cache)
     DiskCache().certified_sample(system, settings.eval_samples, 0)
     for name in settings.configs:
         training_certificates(system, replace(base, **CONFIGS[name]))
-    results = _run_jobs(jobs, settings.workers, progress, settings.cluster)
+    if settings.trainer == "jax":  # a configuration's seeds in one compiled program
+        results = [r for rs in _run_jobs(grouped, settings.workers, progress, settings.cluster, _run_config)
+                   for r in rs]
+    else:
+        results = _run_jobs(jobs, settings.workers, progress, settings.cluster)
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
     return {"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
@@ -217,17 +240,7 @@ def _figure(analysis: dict, path: Path) -> Path:
     axes = fig.subplots(2, 2).ravel()
     data: dict = {"return": {}, "monitor": {}, "bars": {}}
     drawn: list = []  # (curve, [labels], config) of the return curves drawn
-    mon_drawn: list = []  # the same for the monitor's curves
     for f, a in agents.items():
-        if "monitor" in a:  # drawn whether or not its return curve coincides with another's
-            mon = a["monitor"]
-            key = (tuple(mon["episodes"]), tuple(mon["false_safe_upper"]), tuple(mon["false_safe_lower"]))
-            same = next((d for d in mon_drawn if d[0] == key), None)
-            if same is not None:
-                same[1].append(LABELS[f])
-            else:
-                mon_drawn.append((key, [LABELS[f]], f))
-            data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
         curve = np.asarray(a["return_mean"], float)
         same = next((d for d in drawn if d[0].shape == curve.shape and np.array_equal(d[0], curve)), None)
         if same is not None:
@@ -239,9 +252,7 @@ def _figure(analysis: dict, path: Path) -> Path:
         axes[0].plot(ep, curve, color=COLORS[f], lw=1.4)
         axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=COLORS[f], alpha=0.15)
         data["return"][f] = {"mean": curve.tolist()}
-    for (eps, up, lo), labs, f in mon_drawn:
-        axes[1].plot(eps, up, "o-", color=COLORS[f], label=_together(labs) + ": upper")
-        axes[1].plot(eps, lo, "o--", color=COLORS[f], label="lower")
+    _monitor_curves(axes[1], agents, data)
     axes[0].legend(handles=[Line2D([], [], color=COLORS[f], label=_together(labs)) for _, labs, f in drawn],
                    fontsize=7)
     axes[0].set(xlabel="episode", ylabel="return")
@@ -270,6 +281,26 @@ def _figure(analysis: dict, path: Path) -> Path:
                  "configuration", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path, data)
+
+
+def _monitor_curves(ax, agents: dict, data: dict) -> None:
+    """Every configuration's monitor curve (whether or not its return curve coincides with another's); curves
+    that coincide are drawn once, their labels stacked."""
+    drawn: list = []
+    for f, a in agents.items():
+        if "monitor" not in a:
+            continue
+        mon = a["monitor"]
+        key = (tuple(mon["episodes"]), tuple(mon["false_safe_upper"]), tuple(mon["false_safe_lower"]))
+        same = next((d for d in drawn if d[0] == key), None)
+        if same is not None:
+            same[1].append(LABELS[f])
+        else:
+            drawn.append((key, [LABELS[f]], f))
+        data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
+    for (eps, up, lo), labs, f in drawn:
+        ax.plot(eps, up, "o-", color=COLORS[f], label=_together(labs) + ": upper")
+        ax.plot(eps, lo, "o--", color=COLORS[f], label="lower")
 
 
 def _together(labels: list[str]) -> str:

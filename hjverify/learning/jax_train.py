@@ -17,9 +17,12 @@ floating-point order of the compiled arithmetic: the two trainers agree in distr
 reference for the same seed, and the trained parameters are written back into a torch :class:`Agent`, so
 checkpoints, the threshold rule, the audit and the experiment are unchanged.
 
-Seeds are mapped over with ``jax.lax.map`` on a CPU (one seed's updates after another: its branches stay
-branches, so a seed that does not learn this step costs nothing) and with ``jax.vmap`` on an accelerator (all
-seeds in one batched program); ``mapping`` overrides the choice.
+On a CPU each seed has its own compiled program (``mapping="loop"``): the seeds' calls are dispatched
+asynchronously, so they run on the cores side by side, and a seed that does not learn this step skips its
+updates. On an accelerator all seeds are one batched program (``mapping="vmap"``). ``mapping`` overrides the
+choice. The arithmetic per environment step is what it is in the reference (five updates of a 256-row minibatch
+through 64 × 64 networks, about 52 MFLOP counted by XLA), so on a CPU the gain is bounded by the machine's
+matrix-multiply rate; ``hjverify bench --train`` prints it.
 """
 
 from __future__ import annotations
@@ -275,8 +278,8 @@ class _Program:
             return self._learn(state, trans, add, gamma, active)
         out = [self._learn(st, {k: v[i] for k, v in trans.items()}, add[i], gamma[i], active[i])
                for i, st in enumerate(state)]  # dispatched asynchronously: the seeds' programs overlap
-        return [o[0] for o in out], (np.stack([np.asarray(o[1][0]) for o in out]),
-                                     np.array([bool(o[1][1]) for o in out]))
+        got = self.jax.device_get([o[1] for o in out])  # one wait for all
+        return [o[0] for o in out], (np.stack([g[0] for g in got]), np.array([bool(g[1]) for g in got]))
 
     def act(self, state, obs, threshold, explore):
         """Every seed's action and whether the filter overrode it: ``(state, actions, overridden)``."""
@@ -286,8 +289,9 @@ class _Program:
             return {**state, "key": key}, np.asarray(acts), np.asarray(over)
         out = [self._act(st["nets"]["pol"], st["nets"]["s"], st["key"], obs[i], threshold[i], explore[i])
                for i, st in enumerate(state)]
-        return ([{**st, "key": o[0]} for st, o in zip(state, out)], np.array([int(o[1]) for o in out]),
-                np.array([bool(o[2]) for o in out]))
+        got = self.jax.device_get([(o[1], o[2]) for o in out])
+        return ([{**st, "key": o[0]} for st, o in zip(state, out)], np.array([int(g[0]) for g in got]),
+                np.array([bool(g[1]) for g in got]))
 
     def q_max(self, state, states: np.ndarray) -> np.ndarray:
         """``max_a Q̂_safe`` of every seed at ``states``: ``[S, N]``."""

@@ -40,6 +40,8 @@ class ExperimentSettings:
     cluster: str | None = setting(None, "run the seeds x configurations on a Dask cluster instead: local:N (N worker "
                                   "processes) or a scheduler address (needs the distributed extra)",
                                   parse=address_option, metavar="ADDRESS")
+    trainer: str = setting("numpy", "numpy (the reference trainer, one run per process) or jax (the compiled "
+                           "trainer: each configuration's seeds in one program)", choices=("numpy", "jax"))
     configs: tuple[str, ...] = setting(tuple(CONFIGS), "comma-separated subset of " + ",".join(CONFIGS))
     no_grid_baseline: bool = setting(False, "skip the exact grid critic's closed loop (it needs the V_γ solve at "
                                      "the annealed γ)")
@@ -49,6 +51,8 @@ class ExperimentSettings:
     def __post_init__(self):
         if any(c not in CONFIGS for c in self.configs) or not self.configs:
             raise InputError(f"configs {','.join(self.configs)!r}: choose from {', '.join(CONFIGS)}", param="configs")
+        if self.trainer not in ("numpy", "jax"):
+            raise InputError(f"trainer {self.trainer!r}: choose numpy or jax", param="trainer")
         if self.quick:
             return
         if self.seeds < 2:

@@ -73,6 +73,9 @@ class System(ABC):
     #: the slice on which an audit pictures a critic against certified verdicts: (axes, {other axis: value})
     verdict_slice: ClassVar[tuple[tuple[int, int], dict[int, float]]] = ((0, 1), {})
     bench_grids: ClassVar[tuple[tuple[int, ...], ...]] = ()  #: grid shapes timed by ``hjverify bench``
+    #: nominal policies of the system's own, by name: ``"module:Class"`` built as ``Class(system)`` and called as
+    #: ``policy(obs [B, d]) -> action indices [B]`` (the closed loop's ``--nominal NAME``; e.g. the kart's MPC)
+    nominal_policies: ClassVar[dict[str, str]] = {}
     #: ``"module:Class"`` of the system's own :class:`~hjverify.certify.strategy.Strategy` subclass; None: the
     #: generic strategy (viability kernels, a grid-value heuristic, beam search, interval enumeration)
     certifier: ClassVar[str | None] = None

@@ -144,6 +144,7 @@ class Kart(System):
     episode_steps = 300  # Kart-v0's time limit (30 s)
     plot = PlotSpec(axes=(0, 1), cuts={2: (4.0, 8.0, 12.0, 16.0)})
     verdict_slice = ((0, 1), {2: 8.0})  # e_y–e_ψ at 8 m/s
+    nominal_policies = {"mpc racing": "hjverify.systems.kart_mpc:KartRacingMPC"}  # pushes the limits
     bench_grids = ((77, 49, 29), (153, 97, 57))  # the default grid and about twice the nodes per axis
     viability_cells = (76, 48, 28)  # one cell between neighbouring nodes of the default grid
     action_labels = tuple(
