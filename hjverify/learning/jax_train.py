@@ -17,9 +17,9 @@ floating-point order of the compiled arithmetic: the two trainers agree in distr
 reference for the same seed, and the trained parameters are written back into a torch :class:`Agent`, so
 checkpoints, the threshold rule, the audit and the experiment are unchanged.
 
-On a CPU each seed has its own compiled program (``mapping="loop"``): the seeds' calls are dispatched
-asynchronously, so they run on the cores side by side, and a seed that does not learn this step skips its
-updates. On an accelerator all seeds are one batched program (``mapping="vmap"``). ``mapping`` overrides the
+On a CPU each seed has its own compiled program (``mapping="loop"``), the seeds dealt to one thread per core
+(compiled calls from one thread run one after another; from several threads, side by side), and a seed that
+does not learn this step skips its updates. On an accelerator all seeds are one batched program (``mapping="vmap"``). ``mapping`` overrides the
 choice. The arithmetic per environment step is what it is in the reference (five updates of a 256-row minibatch
 through 64 × 64 networks, about 52 MFLOP counted by XLA), so on a CPU the gain is bounded by the machine's
 matrix-multiply rate; ``hjverify bench --train`` prints it.
@@ -27,8 +27,11 @@ matrix-multiply rate; ``hjverify bench --train`` prints it.
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import replace
 
 import numpy as np
@@ -420,7 +423,7 @@ def train_seeds(
         seeds = [_Seed(system, link, c, trace) for c in configs]
     with stages(f"training ({cfg0.episodes} episodes x {len(configs)} seeds)"):
         t0 = time.perf_counter()
-        state, updates = _loop(prog, state, seeds, certs, progress, t0)
+        state, updates = _run_loops(prog, state, seeds, certs, progress, t0)
         seconds = time.perf_counter() - t0
     results = []
     with stages("threshold (certified rule and closed-loop check)"):
@@ -437,8 +440,49 @@ def train_seeds(
     return results
 
 
-def _loop(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: float):
-    """Step every seed's environment until each has run its episodes; returns the state and updates per seed."""
+class _Stopped(Exception):
+    """Another thread saw an interrupt: this seed group stops."""
+
+
+def _run_loops(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: float):
+    """:func:`_loop` over all seeds: on a CPU (``loop``) the seeds are dealt to one thread per core, since
+    compiled calls dispatched from one thread run one after another and from several threads side by side (the
+    interrupt is checked here, in the main thread); vmapped, one loop."""
+    workers = min(len(seeds), os.cpu_count() or 1)
+    if prog.mapping == "vmap" or workers <= 1:
+        return _loop(prog, state, seeds, certs, progress, t0, check_interrupt)
+    stop = threading.Event()
+
+    def check():
+        if stop.is_set():
+            raise _Stopped()
+
+    groups = [list(range(k, len(seeds), workers)) for k in range(workers)]
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        futures = [ex.submit(_loop, prog, [state[i] for i in g], [seeds[i] for i in g], certs, progress, t0, check)
+                   for g in groups]
+        try:
+            while not all(f.done() for f in futures):
+                check_interrupt()
+                wait(futures, timeout=0.2, return_when=FIRST_EXCEPTION)
+                for f in futures:
+                    if f.done() and f.exception() is not None:
+                        raise f.exception()
+        except BaseException:
+            stop.set()
+            wait(futures)
+            raise
+        results = [f.result() for f in futures]
+    out_state, updates = [None] * len(seeds), np.zeros(len(seeds), np.int64)
+    for g, (st, up) in zip(groups, results):
+        for j, i in enumerate(g):
+            out_state[i], updates[i] = st[j], up[j]
+    return out_state, updates
+
+
+def _loop(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: float, check=check_interrupt):
+    """Step every seed's environment until each has run its episodes; returns the state and updates per seed.
+    ``check()`` raises to stop (an interrupt)."""
     cfg, n = prog.cfg, len(seeds)
     per_update = cfg.safety_updates_per_step + cfg.updates_per_step
     updates = np.zeros(n, np.int64)
@@ -446,7 +490,7 @@ def _loop(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: 
     empty = {"obs": np.zeros(d, np.float32), "act": np.int32(0), "rew": np.float32(0), "obs2": np.zeros(d, np.float32),
              "term": False, "failed": False, "g": np.float32(0), "g2": np.float32(0)}
     while True:
-        check_interrupt()
+        check()
         pend = [s.pending if s.pending is not None else empty for s in seeds]
         add = np.array([s.pending is not None for s in seeds])
         if add.any():
