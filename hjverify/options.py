@@ -146,7 +146,33 @@ def table(rows) -> str:
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {f'{v:.6g}' if isinstance(v, float) else v}" for k, v in rows)
 
+def _usage_part(a) -> str:
+    if not a.option_strings:
+        name = a.metavar or a.dest.upper()
+        return f"[{name} …]" if a.nargs == "*" else f"{name} [{name} …]" if a.nargs == "+" else name
+    flag = a.option_strings[0]
+    if a.nargs == 0:
+        return f"[{flag}]"
+    meta = a.metavar or ("{" + "|".join(map(str, a.choices)) + "}" if a.choices else a.dest.upper())
+    return f"{flag} {meta}" if a.required else f"[{flag} {meta}]"
 
-__all__ = ["MAX_SEED", "Parser", "UsageError", "add_field_options", "field_values", "finite_float", "flag_for",
+
+def usage_block(parser, skip=(), prefix: str = "", width: int = 116) -> str:
+    """Every subcommand of ``parser`` with all its options but ``skip``, wrapped at ``width`` (an option and its
+    value stay on one line): the form README's Commands block takes."""
+    import textwrap
+
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    lines = []
+    for name, sp in sub.choices.items():
+        parts = [f"{prefix}{name}"] + [_usage_part(a) for a in sp._actions
+                                      if not (a.option_strings and a.option_strings[0] in skip)]
+        glued = " ".join(p.replace(" ", "\0") for p in parts)
+        lines += [w.replace("\0", " ") for w in textwrap.wrap(glued, width=width, subsequent_indent="    ",
+                                                               break_on_hyphens=False, break_long_words=False)]
+    return "\n".join(lines)
+
+
+__all__ = ["usage_block", "MAX_SEED", "Parser", "UsageError", "add_field_options", "field_values", "finite_float", "flag_for",
            "json_object",
            "int_tuple", "parse_grid", "seed_int", "setting", "str_tuple", "table"]

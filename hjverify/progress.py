@@ -136,6 +136,30 @@ class Bar:
         self.close()
 
 
+class CertifyLines:
+    """``(done, total, stage)`` from a cache's certification, as a progress bar (or plain lines) per total."""
+
+    def __init__(self):
+        self.bar, self.total = None, None
+
+    def __call__(self, done: int, total: int, stage: str) -> None:
+        if self.bar is None or total != self.total:
+            self.close()
+            self.bar, self.total = Bar("certify", total=total, unit="state"), total
+        self.bar.set(done, stage=stage)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def announce_compute(path) -> None:
+    """A cache's ``on_compute``: say on stderr that a result is not cached and is being computed."""
+    if enabled():
+        print(f"hjverify: no cached result at {path}; computing it now", file=sys.stderr)
+
+
 def sweeps_left(change: float, gamma: float, tol: float) -> int:
     """Sweeps the contraction predicts until the a-posteriori bound ``γ/(1−γ)·change`` reaches ``tol``:
     the change shrinks by at least γ per sweep, so about ``log(tol / bound) / log γ`` more."""

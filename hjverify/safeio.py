@@ -204,6 +204,24 @@ def check_output(path, param: str = "out") -> Path:
     return path
 
 
+def fresh_output(path, force: bool, param: str = "out") -> Path:
+    """``path`` if hjverify may write there and it does not exist yet (or ``force`` says to replace it)."""
+    path = check_output(path, param=param)
+    if path.exists() and not force:
+        raise InputError(f"{str(path)!r} already exists; pass --force to replace it, or choose another path",
+                         param=param)
+    return path
+
+
+def fresh_folder(folder, marker: str, force: bool, param: str) -> Path:
+    """An output folder whose earlier result (any file matching ``marker``) is replaced only with ``force``."""
+    folder = Path(folder)
+    if folder.is_dir() and any(folder.glob(marker)) and not force:
+        raise InputError(f"{str(folder)!r} already holds a result ({marker}); pass --force to replace it, or choose "
+                         "another folder", param=param)
+    return folder
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -22,7 +22,7 @@ from ..cluster import address_option
 from ..errors import HjverifyError
 from ..evaluate.audit import AuditSettings
 from ..learning.settings import ExperimentSettings
-from ..options import Parser, add_field_options, finite_float, flag_for, json_object, seed_int
+from ..options import Parser, add_field_options, finite_float, flag_for, json_object, seed_int, usage_block
 from ..progress import MODES, Stages, set_mode
 from ..safeio import Terminated, interrupts_at_safe_points
 from ..solving import SolverSettings
@@ -162,30 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
 COMMON_OPTIONS = ("-h", "--format", "--progress", "--force")  #: every command's, said once in README's prose
 
 
-def _usage_part(a) -> str:
-    if not a.option_strings:
-        name = a.metavar or a.dest.upper()
-        return f"[{name} …]" if a.nargs == "*" else f"{name} [{name} …]" if a.nargs == "+" else name
-    flag = a.option_strings[0]
-    if a.nargs == 0:
-        return f"[{flag}]"
-    meta = a.metavar or ("{" + "|".join(map(str, a.choices)) + "}" if a.choices else a.dest.upper())
-    return f"{flag} {meta}" if a.required else f"[{flag} {meta}]"
-
-
 def commands_block(width: int = 116) -> str:
     """README's Commands block: every command with all its options but the common ones, from this parser."""
-    import textwrap
-
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    lines = []
-    for name, sp in sub.choices.items():
-        parts = [f"hjverify {name}"] + [_usage_part(a) for a in sp._actions
-                                        if not (a.option_strings and a.option_strings[0] in COMMON_OPTIONS)]
-        glued = " ".join(p.replace(" ", "\0") for p in parts)  # an option and its value stay on one line
-        lines += [w.replace("\0", " ") for w in textwrap.wrap(glued, width=width, subsequent_indent="    ",
-                                                               break_on_hyphens=False, break_long_words=False)]
-    return "\n".join(lines)
+    return usage_block(build_parser(), COMMON_OPTIONS, "hjverify ", width)
 
 
 def main(argv: list[str] | None = None) -> int:

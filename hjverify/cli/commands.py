@@ -27,7 +27,7 @@ from ..certify import CertifySettings, certify_states, sample_states, validate
 from ..certify.chunks import certify_in_chunks
 from ..certify.validation import validation_rows
 from ..cluster import connect
-from ..errors import CriticError, InputError
+from ..errors import CriticError
 from ..evaluate.audit import AuditSettings, run_audit
 from ..evaluate.critics import load_critic
 from ..evaluate.report import check_report_folder, write_audit_report
@@ -35,8 +35,8 @@ from ..io import load_certificate, load_solution, load_states, save_certificate,
 from ..learning.settings import ExperimentSettings
 from ..options import UsageError, field_values, parse_grid, table
 from ..plotting import plot_solutions
-from ..progress import Bar, SolveProgress, enabled
-from ..safeio import check_output, regular_file
+from ..progress import Bar, CertifyLines, SolveProgress, announce_compute, enabled
+from ..safeio import check_output, fresh_folder, fresh_output, regular_file
 from ..solving import SolverSettings, solve
 from ..solving.grid import Grid
 from ..systems import get_system, system_class, trainable
@@ -55,44 +55,11 @@ def emit(args, data: dict, rows) -> int:
 
 
 def fresh(args, path, param: str = "out") -> Path:
-    """``path`` if hjverify may write there and it does not exist yet (or ``--force`` says to replace it)."""
-    path = check_output(path, param=param)
-    if path.exists() and not args.force:
-        raise InputError(f"{str(path)!r} already exists; pass --force to replace it, or choose another path",
-                         param=param)
-    return path
+    return fresh_output(path, args.force, param)
 
 
-def fresh_folder(args, folder, marker: str, param: str) -> Path:
-    """An output folder whose earlier result (any file matching ``marker``) is replaced only with ``--force``."""
-    folder = Path(folder)
-    if folder.is_dir() and any(folder.glob(marker)) and not args.force:
-        raise InputError(f"{str(folder)!r} already holds a result ({marker}); pass --force to replace it, or choose "
-                         "another folder", param=param)
-    return folder
-
-
-class _CertifyLines:
-    """``(done, total, stage)`` from a cache's certification, as a progress bar (or plain lines) per total."""
-
-    def __init__(self):
-        self.bar, self.total = None, None
-
-    def __call__(self, done: int, total: int, stage: str) -> None:
-        if self.bar is None or total != self.total:
-            self.close()
-            self.bar, self.total = Bar("certify", total=total, unit="state"), total
-        self.bar.set(done, stage=stage)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
-
-
-def _announce(path) -> None:
-    if enabled():
-        print(f"hjverify: no cached result at {path}; computing it now", file=sys.stderr)
+def fresh_folder_(args, folder, marker: str, param: str) -> Path:
+    return fresh_folder(folder, marker, args.force, param)
 
 
 def _trainable(name: str):
@@ -128,7 +95,7 @@ def cmd_plot(args) -> int:
     _register_system(args)
     with args.stages("load"):
         sols = [load_solution(p) for p in args.solutions]
-    out = fresh_folder(args, args.out or default_plot_dir(sols[0].system.name), "*.png", "out")
+    out = fresh_folder_(args, args.out or default_plot_dir(sols[0].system.name), "*.png", "out")
     with args.stages("plot"):
         paths = plot_solutions(sols, out)
     return emit(args, {"figures": [str(p) for p in paths]}, [("figure", str(p)) for p in paths])
@@ -147,10 +114,10 @@ def cmd_train(args) -> int:
         from ..learning.threshold import training_certificates
         from ..learning.train import train
     torch.set_num_threads(cfg.torch_threads)
-    lines = _CertifyLines()  # the held-out certificates can take minutes on a fresh machine: say how far they are
+    lines = CertifyLines()  # the held-out certificates can take minutes on a fresh machine: say how far they are
     try:
         with args.stages("held-out certificates"):
-            certs = training_certificates(system, cfg, DiskCache(on_compute=_announce,
+            certs = training_certificates(system, cfg, DiskCache(on_compute=announce_compute,
                                                                  certify_progress=lines if enabled() else None))
     finally:
         lines.close()
@@ -194,7 +161,7 @@ def cmd_export(args) -> int:
 def cmd_experiment(args) -> int:
     _trainable(args.system)
     settings = ExperimentSettings(**field_values(args, ExperimentSettings))
-    out_dir = fresh_folder(args, args.out or default_experiment_dir(args.system), "experiment.md", "out")
+    out_dir = fresh_folder_(args, args.out or default_experiment_dir(args.system), "experiment.md", "out")
     check_output(out_dir / "experiment.md", param="out")
     from ..learning.experiment import (  # torch: after the checks
         analyse,
@@ -224,14 +191,14 @@ def cmd_audit(args) -> int:
                              params=args.system_params)
     if args.threshold is not None:
         critic.threshold = float(args.threshold)
-    report_dir = fresh_folder(args, args.report or default_report_dir(critic.system.name), "report.md", "report")
+    report_dir = fresh_folder_(args, args.report or default_report_dir(critic.system.name), "report.md", "report")
     check_report_folder(report_dir)  # before the work, not after it
     grid = None if args.solution else Grid.for_system(critic.system, parse_grid(args.grid))
-    lines = _CertifyLines()
+    lines = CertifyLines()
     try:
         rep = run_audit(critic, settings, grid=grid, discounted_path=args.solution,
                         undiscounted_path=args.solution_inf, stages=args.stages,
-                        cache=DiskCache(on_compute=_announce, certify_progress=lines if enabled() else None))
+                        cache=DiskCache(on_compute=announce_compute, certify_progress=lines if enabled() else None))
     finally:
         lines.close()
     with args.stages("report and figures"):
@@ -295,4 +262,4 @@ def cmd_bench(args) -> int:
 
 
 __all__ = ["cmd_audit", "cmd_bench", "cmd_certify", "cmd_experiment", "cmd_export", "cmd_plot", "cmd_solve",
-           "cmd_train", "cmd_validate", "emit", "fresh", "fresh_folder"]
+           "cmd_train", "cmd_validate", "emit", "fresh"]
