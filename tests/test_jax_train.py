@@ -137,3 +137,16 @@ def test_the_experiment_runs_on_the_compiled_trainer():
     assert set(analyse(exp)["agents"]) == {"sac", "annealed"}
     with pytest.raises(InputError, match="trainer"):
         ExperimentSettings(trainer="tensorflow")
+
+
+def test_the_batched_program_of_an_accelerator_runs_here_too():
+    """mapping="vmap" (the accelerator's one batched program) gives the same bookkeeping as the CPU's loop: one
+    record per episode, updates counted as the reference counts them, parameters back in torch."""
+    cfgs = [TrainConfig(**RECIPES["paper"], episodes=3, seed=s, updates="jax", batch_size=16, learning_starts=10)
+            for s in (0, 1)]
+    runs = J.train_seeds("cartpole", cfgs, mapping="vmap")
+    for cfg, r in zip(cfgs, runs):
+        assert len(r.log) == 3 and r.env_steps == sum(e["length"] for e in r.log)
+        assert r.gradient_updates == 5 * (r.env_steps - max(cfg.learning_starts, cfg.batch_size) + 1)
+        q = r.agent.q_safe(np.zeros(4, np.float32))
+        assert q.shape == (2,) and np.all(np.isfinite(q))
