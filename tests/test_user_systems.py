@@ -98,8 +98,11 @@ def test_a_module_class_reference_goes_through_every_file_command(tmp_path):
     assert res["samples"] == 60 and res["certificate"]["undecided"] == 0
     rc, out, err = _run(["plot", "v.npz", "--system", ref, "--out", "figs"], tmp_path, env)
     assert rc == 0 and list((tmp_path / "figs").glob("*.png")), err
-    rc, out, err = _run(["bench", ref, "--certify", "10"], tmp_path, env)
-    assert rc == 2 and "no benchmark grids" in err  # a system without bench_grids, said in one line
+    rc, out, err = _run(["bench", ref, "--certify", "10", "--format", "json"], tmp_path, env)
+    assert rc == 0, err  # certification benchmarks run on any system
+    assert {r["system"] for r in json.loads(out)["certify"]} == {"line-a"}
+    rc, out, err = _run(["bench", ref], tmp_path, env)
+    assert rc == 2 and "no benchmark grids" in err  # the sweeps need bench_grids, said in one line
 
 
 def test_artifacts_record_the_system_and_a_stale_cache_is_never_reused(tmp_path, monkeypatch):
