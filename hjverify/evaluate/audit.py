@@ -191,7 +191,7 @@ class AuditReport:
                          f"{row['failures']}/{row['episodes']} failed"
                          f"{' of the certified starts' if 'uncertified_starts_failed' in row else ''}, "
                          f"{row.get('certified_starts', '?')} starts certified, "
-                         f"shield rate {100 * row['shield_rate']:.1f} %" if row["episodes"] else "shield rate n/a"))
+                         + (f"shield rate {100 * row['shield_rate']:.1f} %" if row["episodes"] else "shield rate n/a")))
         return rows + [("Bellman residual", self.contraction["bellman_residual"]),
                        ("error bound r/(1-gamma)", self.contraction["error_bound"])]
 

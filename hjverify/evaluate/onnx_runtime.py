@@ -60,15 +60,15 @@ class OnnxFunction:
             return self._rows(x)
         outs, i = [], 0
         while i < len(x):
-            # the batch the cost model allows, cut to about a second of the time rows were measured to take (an
-            # operator that costs more than the model says only makes the batches smaller, never a long one)
+            # batches of about a second of the time rows were measured to take (an operator that costs more than
+            # the gate's model says only makes the batches smaller, never a long one)
             n = len(x) - i if self._row_seconds is None else max(2, int(TARGET_BATCH_SECONDS / self._row_seconds))
             if self._row_seconds is None:
                 n = min(n, PROBE_ROWS)
             part = x[i: i + n]
-            t0 = time.monotonic()
+            t0 = time.perf_counter()
             out = self._stoppable(lambda opts, stop, part=part: self._run(part, opts), len(part))
-            self._row_seconds = max(self._row_seconds or 0.0, (time.monotonic() - t0) / len(part))
+            self._row_seconds = max(self._row_seconds or 0.0, (time.perf_counter() - t0) / len(part), 1e-9)
             bad = self._spot_check(part, out)
             if bad:
                 self.rows_why = bad

@@ -98,7 +98,11 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
         idx = np.flatnonzero(alive)
         if not len(idx):
             break
-        act, over = least_restrictive(q_fn(obs[idx]), nominal_actions(nominal, critic, obs[idx], rng), threshold)
+        nom = nominal_actions(nominal, critic, obs[idx], rng)
+        if threshold == -np.inf:  # no filter: the nominal actions as they are (the critic is not evaluated)
+            act, over = nom, np.zeros(len(idx), bool)
+        else:
+            act, over = least_restrictive(q_fn(obs[idx]), nom, threshold)
         overrides += int(over.sum())
         total += len(idx)
         for j, a in zip(idx, act):

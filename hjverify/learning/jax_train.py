@@ -4,8 +4,8 @@ The torch / numpy trainer (:mod:`.train`) stays the reference; this one runs the
 critic's regression on the discounted safety target, discrete SAC's twin-Q regression, policy and temperature
 steps, the soft-penalty actor, Adam as ``torch.optim.Adam`` defines it, Polyak steps, the least-restrictive filter
 with an annealed γ and an adaptive threshold, the monitor — with the networks, the optimisers and the replay buffer
-as JAX arrays that stay on the device. Per environment step there are two compiled calls for all seeds at once:
-``learn`` (add each seed's last transition to its replay, then that step's gradient updates) and ``act`` (the
+as JAX arrays that stay on the device. Per environment step there are two compiled calls (for all seeds at
+once when vmapped, per seed otherwise): ``learn`` (add each seed's last transition to its replay, then that step's gradient updates) and ``act`` (the
 policy's sample and the filter's verdict). The environments stay Gymnasium's own: each seed steps the environment
 its system's :class:`~hjverify.systems.env.EnvLink` makes (``gym.make``, wrappers and the shield included), so the
 step, termination and truncation are Gymnasium's by construction; ``tests/test_jax_train.py`` replays a run's
@@ -402,7 +402,8 @@ def train_seeds(
     certificates: dict | None = None, stages: Stages | None = None, mapping: str | None = None, trace: bool = False,
 ) -> list[TrainingResult]:
     """Train one configuration for several seeds in one compiled program; one :class:`TrainingResult` per
-    config, in order. ``progress(record)`` is called after each seed's episode (the record has ``seed``).
+    config, in order. ``progress(record)`` is called after each seed's episode (the record has ``seed``); on a CPU
+    with several seeds it is called from the seeds' threads, so it must be safe to call from any thread.
     ``seconds`` of each result is the whole program's wall time (the seeds ran together), so the seeds'
     ``env_steps / seconds`` add up to the aggregate rate. ``trace`` keeps every episode's observations and
     executed actions in its record (``trace``), for replaying it."""

@@ -4,7 +4,7 @@ A filter is judged by what it does to a controller that drives at the edge, not 
 :class:`KartRacingMPC` solves, at every step, a nonlinear program over the kart's own model (``systems/kart.py``)
 with casadi and ipopt: over ``horizon`` control periods (default 10 = 1 s) it maximises the progress along the
 centre line, ``Σ Δs``, subject to the RK4 step of the kinematic bicycle, the speed bounds, and the track and
-heading limits of the margin (``|e_y| ≤ w − tightening``, ``|e_ψ| ≤ ψ_max − tightening/w``); the limits are soft
+heading limits of the margin (``|e_y| ≤ w − tightening``, ``|e_ψ| ≤ ψ_max·(1 − tightening/w)``); the limits are soft
 (a slack with a quadratic penalty of 1000 per m²) so the program is always feasible. Steering and acceleration are
 continuous in ``[−0.45, 0.45]`` rad × ``[−6, 2.5]`` m/s²; the first control of the solution is mapped to the
 nearest of the 15 actions (steering and acceleration each to their nearest level).
@@ -32,15 +32,18 @@ class KartRacingMPC:
     def __init__(self, system: Kart, horizon: int = 10, tightening: float = 0.0, max_iter: int = 60):
         if not isinstance(system, Kart):
             raise InputError(f"the racing MPC drives the kart, not {system.name!r}", param="nominal")
-        if not (isinstance(horizon, int) and 1 <= horizon <= 100):
+        if not (isinstance(horizon, (int, np.integer)) and 1 <= horizon <= 100):
             raise InputError(f"MPC horizon must be 1 to 100 steps, got {horizon!r}", param="horizon")
-        self.system, self.horizon, self.tightening = system, horizon, float(tightening)
+        if not (0.0 <= float(tightening) < system.params.width):
+            raise InputError(f"MPC tightening must be in [0, {system.params.width:g}) m, got {tightening!r}",
+                             param="tightening")
+        self.system, self.horizon, self.tightening = system, int(horizon), float(tightening)
         self._build(max_iter)
-        self._warm: dict = {}
 
     def describe(self) -> dict:
         return {"kind": "racing MPC (casadi + ipopt)", "horizon_steps": self.horizon,
-                "tightening_m": self.tightening, "objective": "progress along the centre line"}
+                "tightening_m": self.tightening, "objective": "progress along the centre line",
+                "no_solution": "straight ahead, coasting"}
 
     def _build(self, max_iter: int) -> None:
         import casadi as ca
@@ -96,9 +99,11 @@ class KartRacingMPC:
         try:
             sol = opti.solve()
             xs, us = sol.value(x), sol.value(u)
-        except RuntimeError:  # ipopt stopped early (iteration limit): its last iterate is still a usable control
+        except RuntimeError:  # ipopt did not converge (iteration limit, restoration failed): its last iterate
             xs, us = opti.debug.value(x), opti.debug.value(u)
-        us = np.asarray(us).reshape(2, self.horizon)
+        us = np.asarray(us, np.float64).reshape(2, self.horizon)
+        if not np.all(np.isfinite(us[:, 0])):  # no usable iterate: straight ahead, coasting (said in describe)
+            us[:, 0] = 0.0
         xs = np.asarray(xs).reshape(3, self.horizon + 1)
         shifted = (np.hstack([xs[:, 1:], xs[:, -1:]]), np.hstack([us[:, 1:], us[:, -1:]]))
         return us[:, 0], shifted
