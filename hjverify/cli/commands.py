@@ -58,7 +58,7 @@ def fresh(args, path, param: str = "out") -> Path:
     return fresh_output(path, args.force, param)
 
 
-def fresh_folder_(args, folder, marker: str, param: str) -> Path:
+def _fresh_folder(args, folder, marker: str, param: str) -> Path:
     return fresh_folder(folder, marker, args.force, param)
 
 
@@ -95,7 +95,7 @@ def cmd_plot(args) -> int:
     _register_system(args)
     with args.stages("load"):
         sols = [load_solution(p) for p in args.solutions]
-    out = fresh_folder_(args, args.out or default_plot_dir(sols[0].system.name), "*.png", "out")
+    out = _fresh_folder(args, args.out or default_plot_dir(sols[0].system.name), "*.png", "out")
     with args.stages("plot"):
         paths = plot_solutions(sols, out)
     return emit(args, {"figures": [str(p) for p in paths]}, [("figure", str(p)) for p in paths])
@@ -161,7 +161,7 @@ def cmd_export(args) -> int:
 def cmd_experiment(args) -> int:
     _trainable(args.system)
     settings = ExperimentSettings(**field_values(args, ExperimentSettings))
-    out_dir = fresh_folder_(args, args.out or default_experiment_dir(args.system), "experiment.md", "out")
+    out_dir = _fresh_folder(args, args.out or default_experiment_dir(args.system), "experiment.md", "out")
     check_output(out_dir / "experiment.md", param="out")
     from ..learning.experiment import (  # torch: after the checks
         analyse,
@@ -191,7 +191,7 @@ def cmd_audit(args) -> int:
                              params=args.system_params)
     if args.threshold is not None:
         critic.threshold = float(args.threshold)
-    report_dir = fresh_folder_(args, args.report or default_report_dir(critic.system.name), "report.md", "report")
+    report_dir = _fresh_folder(args, args.report or default_report_dir(critic.system.name), "report.md", "report")
     check_report_folder(report_dir)  # before the work, not after it
     grid = None if args.solution else Grid.for_system(critic.system, parse_grid(args.grid))
     lines = CertifyLines()

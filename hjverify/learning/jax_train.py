@@ -216,7 +216,7 @@ class _Program:
             sums = sums.at[1:].set(ls.sum(axis=0))
         return nets, sums
 
-    def _learn_one(self, st, tr, add, gamma, active):
+    def _learn_one(self, st, tr, add, gamma):
         """Add the transition ``tr`` (if ``add``), then this step's updates if the seed learns now."""
         jax, jnp, cfg = self.jax, self.jnp, self.cfg
         key, sub = jax.random.split(st["key"])
@@ -224,7 +224,7 @@ class _Program:
         buf = {k: v.at[i].set(jnp.where(add, tr[k], v[i])) for k, v in st["buf"].items()}
         n = jnp.where(add, jnp.minimum(st["n"] + 1, cfg.buffer_size), st["n"])
         steps = st["steps"] + add.astype(jnp.int32)
-        learn = add & active & (steps >= cfg.learning_starts) & (n >= cfg.batch_size)
+        learn = add & (steps >= cfg.learning_starts) & (n >= cfg.batch_size)
         nets, sums = jax.lax.cond(learn, lambda c: self._updates(c, buf, n, sub, gamma),
                                   lambda c: (c, jnp.zeros(4, jnp.float32)), st["nets"])
         st = {"nets": nets, "buf": buf, "i": jnp.where(add, (i + 1) % cfg.buffer_size, i), "n": n, "steps": steps,
@@ -274,12 +274,12 @@ class _Program:
             return jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *states))
         return [jax.device_put(x) for x in states]
 
-    def learn(self, state, trans: dict, add, gamma, active):
+    def learn(self, state, trans: dict, add, gamma):
         """Every seed's ``learn`` step: ``(state, (loss sums [S, 4], learned [S]))`` (the state passed in is
         donated: use the one returned)."""
         if self.mapping == "vmap":
-            return self._learn(state, trans, add, gamma, active)
-        out = [self._learn(st, {k: v[i] for k, v in trans.items()}, add[i], gamma[i], active[i])
+            return self._learn(state, trans, add, gamma)
+        out = [self._learn(st, {k: v[i] for k, v in trans.items()}, add[i], gamma[i])
                for i, st in enumerate(state)]  # dispatched asynchronously: the seeds' programs overlap
         got = self.jax.device_get([o[1] for o in out])  # one wait for all
         return [o[0] for o in out], (np.stack([g[0] for g in got]), np.array([bool(g[1]) for g in got]))
@@ -340,6 +340,7 @@ class _Seed:
         self.threshold = float(cfg.threshold)
         self.pending = None  #: the last transition, added to the replay by the next ``learn`` call
         self.done = False  #: every episode ran (its last transition may still be pending)
+        self.ended = False  #: the episode ended at the last step (logged once its transition is learned from)
         self._reset()
 
     def _reset(self):
@@ -498,7 +499,7 @@ def _loop(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: 
             trans = {k: np.stack([np.asarray(p[k]) for p in pend]).astype(_DTYPES[k]) for k in empty}
             gamma = np.array([s.cfg.safety_gamma_at(min(s.ep, cfg.episodes - 1) if not s.done else cfg.episodes - 1)
                               for s in seeds], np.float32)
-            state, (sums, learned) = prog.learn(state, trans, add, gamma, add.copy())
+            state, (sums, learned) = prog.learn(state, trans, add, gamma)
             sums, learned = np.asarray(sums), np.asarray(learned)
             updates += learned * per_update
             for i, s in enumerate(seeds):
@@ -522,7 +523,7 @@ def _loop(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: 
 def _episode_ends(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: float) -> None:
     """The seeds whose episode ended at the last step (its transition now learned from): log, monitor, reset."""
     cfg = prog.cfg
-    ended = [s for s in seeds if getattr(s, "ended", False)]
+    ended = [s for s in seeds if s.ended]
     if not ended:
         return
     alpha = np.exp(prog.log_alpha(state))

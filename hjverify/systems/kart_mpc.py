@@ -84,29 +84,20 @@ class KartRacingMPC:
                                                       "sb": "yes"})
         self._opti, self._x, self._u, self._x0 = opti, x, u, x0
 
-    def control(self, state: np.ndarray, warm=None) -> tuple[np.ndarray, tuple]:
-        """The continuous ``(δ, a)`` of the first step for one state, and the solution to warm-start the next."""
+    def control(self, state: np.ndarray) -> np.ndarray:
+        """The continuous ``(δ, a)`` of the first step for one state, solved from the state held still."""
         opti, x, u = self._opti, self._x, self._u
         s = np.clip(np.asarray(state, np.float64), [-np.inf, -np.inf, self.system.params.v_min],
                     [np.inf, np.inf, self.system.params.v_max])
         opti.set_value(self._x0, s)
-        if warm is None:
-            opti.set_initial(x, np.repeat(s[:, None], self.horizon + 1, axis=1))
-            opti.set_initial(u, 0.0)
-        else:
-            opti.set_initial(x, warm[0])
-            opti.set_initial(u, warm[1])
+        opti.set_initial(x, np.repeat(s[:, None], self.horizon + 1, axis=1))
+        opti.set_initial(u, 0.0)
         try:
-            sol = opti.solve()
-            xs, us = sol.value(x), sol.value(u)
+            us = opti.solve().value(u)
         except RuntimeError:  # ipopt did not converge (iteration limit, restoration failed): its last iterate
-            xs, us = opti.debug.value(x), opti.debug.value(u)
-        us = np.asarray(us, np.float64).reshape(2, self.horizon)
-        if not np.all(np.isfinite(us[:, 0])):  # no usable iterate: straight ahead, coasting (said in describe)
-            us[:, 0] = 0.0
-        xs = np.asarray(xs).reshape(3, self.horizon + 1)
-        shifted = (np.hstack([xs[:, 1:], xs[:, -1:]]), np.hstack([us[:, 1:], us[:, -1:]]))
-        return us[:, 0], shifted
+            us = opti.debug.value(u)
+        first = np.asarray(us, np.float64).reshape(2, self.horizon)[:, 0].copy()
+        return first if np.all(np.isfinite(first)) else np.zeros(2)  # no usable iterate: straight, coasting
 
     @staticmethod
     def nearest_action(control: np.ndarray) -> int:
@@ -118,7 +109,7 @@ class KartRacingMPC:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """One solve per row, each from the state held still (rows are independent episodes)."""
         obs = np.atleast_2d(np.asarray(obs, np.float64))
-        return np.array([self.nearest_action(self.control(s)[0]) for s in obs], np.int64)
+        return np.array([self.nearest_action(self.control(s)) for s in obs], np.int64)
 
 
 __all__ = ["KartRacingMPC"]
