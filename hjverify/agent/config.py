@@ -43,6 +43,12 @@ class TrainConfig:
     monitor_samples: int = _option(1000, "certified states of the monitor sample")
     safety_penalty: float = _option(0.0, "the soft-penalty actor's beta (seed paper section 3.3): the policy loss adds "
                                     "beta * E_pi[1{Q_safe(s, a) < threshold}] (0: off)")
+    explore_starts: float = _option(0.0, "share of training episodes that start inside the constraint set rather "
+                                    "than from the reset distribution (exploring starts: the safety critic then "
+                                    "sees the states it is audited on; hjverify.learning.starts)")
+    explore_from: str = _option("box", "where exploring starts are drawn: box (uniform in the sample box, margin >= 0) "
+                                "or counterexamples (the monitor sample's states the critic got wrong at the last "
+                                "monitor point; needs monitor_every)", choices=("box", "counterexamples"))
     updates: str = _option("numpy", "numpy (fast on one core), torch (the reference) or jax (compiled, several "
                            "seeds in one program: hjverify.learning.jax_train): the same gradient updates",
                            choices=("numpy", "torch", "jax"))
@@ -70,6 +76,7 @@ class TrainConfig:
             bad("filter", "must be 'lrsf', 'none' or 'shield'")
         if self.threshold_rule not in ("fixed", "certified", "certified+closed-loop"):
             bad("threshold_rule", "must be 'fixed', 'certified' or 'certified+closed-loop'")
+        self._check_starts(bad)
         if self.updates not in ("numpy", "torch", "jax"):
             bad("updates", "must be 'numpy', 'torch' or 'jax'")
         end = self.gamma_safety_end
@@ -118,6 +125,16 @@ class TrainConfig:
             bad("hidden", "must be 1 to 8 layer widths in [1, 4096]")
         object.__setattr__(self, "hidden", hidden)
 
+    def _check_starts(self, bad) -> None:
+        if not (isinstance(self.explore_starts, (int, float)) and 0.0 <= self.explore_starts <= 1.0):
+            bad("explore_starts", "must be in [0, 1]")
+        if self.explore_from not in ("box", "counterexamples"):
+            bad("explore_from", "must be 'box' or 'counterexamples'")
+        if self.explore_starts and self.filter == "shield":
+            bad("explore_starts", "must be 0 behind the shield (it starts where it can keep the system safe)")
+        if self.explore_from == "counterexamples" and self.explore_starts and not self.monitor_every:
+            bad("explore_from", "'counterexamples' needs monitor_every > 0 (the counterexamples are found there)")
+
     def safety_gamma_at(self, episode: int) -> float:
         """The safety discount during ``episode`` (0-based): constant, or annealed — every
         ``gamma_safety_period`` episodes ``1 − γ`` is multiplied by ``gamma_safety_decay``, up to
@@ -147,6 +164,12 @@ RECIPES: dict[str, dict] = {
     "annealed": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                  "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},
+    # the annealed recipe with exploring starts: half the episodes start at states of the monitor sample the critic
+    # got wrong at the last monitor point (counterexample-guided; hjverify.learning.starts)
+    "guided": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
+               "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
+               "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 0.5,
+               "explore_from": "counterexamples"},
     # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
     # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 in docs/learning.md's sweep: about the task
     # critic's whole value, O(1/(1 − γ)) = O(100))

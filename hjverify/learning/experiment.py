@@ -1,20 +1,26 @@
-"""``hjverify experiment``: does a learned safety filter hold? Four configurations over seeds, with intervals.
+"""``hjverify experiment``: does a learned safety filter hold, and how much does it take away? The configurations
+of :data:`~hjverify.learning.settings.CONFIGS` over seeds, with intervals.
 
 Configurations (each trained with the same SAC, seeds 0…k−1):
 
 * ``sac`` — plain SAC, no filter (its safety critic learns alongside, unused);
 * ``paper`` — the seed paper's least-restrictive filter: γ = 0.99, threshold 0;
 * ``annealed`` — γ annealed 0.9 → 0.999 and the threshold chosen after training from a held-out certified sample
-  (:data:`hjverify.learning.config.RECIPES`);
-* ``shield`` — SAC behind the certified shield (zero failures by construction: the upper bound).
+  (:data:`hjverify.agent.config.RECIPES`);
+* ``explore`` / ``guided`` — the annealed recipe with half the episodes started inside the constraint set:
+  uniformly (``explore``), or at the monitor sample's states the critic got wrong (``guided``,
+  counterexample-guided; :mod:`hjverify.learning.starts`);
+* ``shield`` — SAC behind the certified shield (zero failures by construction: the upper bound);
+* ``penalty`` — the seed's soft-penalty actor (§3.3), no filter.
 
-Per run: return and failures during training, and after training the critic's certified false-safe interval on
-the evaluation sample (certified states inside the constraints, seed 0, not used in training) at the deployed
-threshold, and closed-loop failure rates under a uniformly random nominal policy from the environment's reset
-distribution and from certified-safe starts: behind the run's own filter (``paper``, ``annealed``), behind
-nothing (``sac``: the random policy itself) or behind the shield (``shield``). Beside them, the exact grid
-``Q_γ`` at the annealed critic's final γ behind the same thresholds, from the same starts. Means over seeds with
-95 % percentile-bootstrap intervals.
+Per run: return and failures during training (episodes from the reset distribution), and after training the
+critic's certified false-safe and false-unsafe intervals on the evaluation sample (certified states inside the
+constraints, seed 0, not used in training) at the deployed threshold, and closed-loop failure rates under a
+uniformly random nominal policy from the environment's reset distribution and from certified-safe starts:
+behind the run's own filter, behind nothing (``sac``, ``penalty``: the random policy itself) or behind the
+shield. Beside each learned filter, the exact grid ``Q_γ`` at its final γ behind the same thresholds, from the
+same starts, and the learned filters against the targets of a safe and permissive filter (:data:`TARGETS`).
+Means over seeds with 95 % percentile-bootstrap intervals.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -103,27 +110,42 @@ def _run_config(args):
 
 
 def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -> dict | None:
-    """The exact grid ``Q_γ`` (γ: the annealed critic's final value) behind each annealed run's threshold, from
-    that run's starts: what a perfect critic of the same equation does behind the same filter."""
-    ann = [r for r in runs if r["name"] == "annealed"]
-    if not ann:
+    """For every configuration with the learned filter: the exact grid ``Q_γ`` (γ: that configuration's final
+    safety discount) behind each run's deployed threshold, from that run's starts — what a perfect critic of the
+    same equation does behind the same filter. ``{config: {"gamma", "solution", "reset", "certified safe"}}``."""
+    names = list(dict.fromkeys(r["name"] for r in runs if r["config"]["filter"] == "lrsf"))
+    if not names:
         return None
-    gamma = ann[0]["summary"]["gamma_safety_final"]
     cache = DiskCache()
-    sol = cache.solution(system, Grid.for_system(system), SolverSettings(gamma=gamma))
-    crit = grid_critic(sol)
     cert = cache.certified_sample(system, eval_samples, 0)
-    out = {"gamma": gamma, "solution": sol.provenance(), "reset": [], "certified safe": []}
-    for r in ann:
-        seed, thr = 10_000 + r["config"]["seed"], r["evaluation"]["threshold"]
-        crit.threshold = thr
-        for s_i, starts_name in enumerate(("reset", "certified safe")):
-            starts = start_states(starts_name, system, crit, cert, rollouts,
-                                  np.random.default_rng(seed + 7919 * s_i), seed)
-            failed = run_filtered(system, crit, thr, starts, "uniform random", crit, seed + 1000 * s_i,
-                                  system.episode_steps)[0]
-            out[starts_name].append(float(np.mean(failed)))
+    out = {}
+    for name in names:
+        mine = [r for r in runs if r["name"] == name]
+        gamma = mine[0]["summary"]["gamma_safety_final"]
+        sol = cache.solution(system, Grid.for_system(system), SolverSettings(gamma=gamma))
+        crit = grid_critic(sol)
+        row = {"gamma": gamma, "solution": sol.provenance(), "reset": [], "certified safe": []}
+        for r in mine:
+            seed, thr = 10_000 + r["config"]["seed"], r["evaluation"]["threshold"]
+            crit.threshold = thr
+            for s_i, starts_name in enumerate(("reset", "certified safe")):
+                starts = start_states(starts_name, system, crit, cert, rollouts,
+                                      np.random.default_rng(seed + 7919 * s_i), seed)
+                failed = run_filtered(system, crit, thr, starts, "uniform random", crit, seed + 1000 * s_i,
+                                      system.episode_steps)[0]
+                row[starts_name].append(float(np.mean(failed)))
+        out[name] = row
     return out
+
+
+def _shield_reference(system, rollouts: int) -> dict:
+    """The certified shield's closed loop from reset under the random nominal policy (it does not depend on any
+    training run): the override share a learned filter is compared with when no ``shield`` run was made."""
+    starts = start_states("reset", system, None, None, rollouts, np.random.default_rng(10_000), 10_000)
+    failed, _, over, total = run_shield(system, starts, "uniform random", SimpleNamespace(n_actions=system.n_actions),
+                                        10_000, system.episode_steps)
+    return {"episodes": int(len(starts)), "failures": int(np.sum(failed)), "override_reset": over / max(total, 1),
+            "reset_seeds": [10_000, 10_000 + len(starts) - 1]}
 
 
 def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn=_run_one) -> list:
@@ -164,7 +186,8 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
         results = _run_jobs(jobs, settings.workers, progress, settings.cluster)
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
-    return {"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
+    shield = None if grid is None or "shield" in settings.configs else _shield_reference(system, settings.rollouts)
+    return {"shield_reference": shield,"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
             "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
             "configs": list(settings.configs), "runs": results, "grid_baseline": grid}
 
@@ -175,9 +198,12 @@ METRICS = (
     ("failures_per_100", "failures during training per 100 episodes"),
     ("false_safe_lower", "certified false-safe rate, lower (%)"),
     ("false_safe_upper", "certified false-safe rate, upper (%)"),
+    ("false_unsafe_lower", "certified false-unsafe rate, lower (%)"),
+    ("false_unsafe_upper", "certified false-unsafe rate, upper (%)"),
     ("cl_reset", "closed loop, random nominal, failures from reset (%)"),
     ("cl_certified", "closed loop, random nominal, failures from certified-safe starts (%)"),
     ("override_reset", "closed loop from reset: share of steps overridden (%)"),
+    ("override_certified", "closed loop from certified-safe starts: share of steps overridden (%)"),
     ("threshold", "deployed threshold"),
     ("steps_per_second", "environment steps per second"),
 )
@@ -191,116 +217,206 @@ def analyse(exp: dict, seed: int = 0) -> dict:
     out["agents"] = {}
     for name in exp["configs"]:
         runs = [r for r in exp["runs"] if r["name"] == name]
-        ret = np.array([[e["return"] for e in r["log"]] for r in runs])
+        logs = [_reset_episodes(r["log"]) for r in runs]  # exploring starts are not the task's episodes
+        ret = np.array([[e["return"] for e in log] for log in logs])
         ev = [r["evaluation"] for r in runs]
         per_seed = {
             "return_all": ret.mean(1),
             "return_last10": ret[:, -10:].mean(1),
-            "failures_per_100": np.array([100 * np.mean([e["failed"] for e in r["log"]]) for r in runs]),
+            "failures_per_100": np.array([100 * np.mean([e["failed"] for e in log]) for log in logs]),
             "false_safe_lower": np.array([100 * e["false_safe"]["lower"] for e in ev]),
             "false_safe_upper": np.array([100 * e["false_safe"]["upper"] for e in ev]),
+            "false_unsafe_lower": np.array([100 * e["false_unsafe"]["lower"] for e in ev]),
+            "false_unsafe_upper": np.array([100 * e["false_unsafe"]["upper"] for e in ev]),
             "cl_reset": np.array([100 * e["closed_loop"]["reset"] for e in ev]),
             "cl_certified": np.array([100 * e["closed_loop"]["certified safe"] for e in ev]),
             "threshold": np.array([e["threshold"] for e in ev]),
             "override_reset": np.array([100 * e["override_rate"]["reset"] for e in ev]),
+            "override_certified": np.array([100 * e["override_rate"]["certified safe"] for e in ev]),
             "steps_per_second": np.array([r["summary"]["steps_per_second"] for r in runs]),
         }
         m, lo, hi = bootstrap_ci(ret, rng)
         agent = {"return_mean": m.tolist(), "return_lo": lo.tolist(), "return_hi": hi.tolist()}
+        if runs[0]["config"]["filter"] != "none":  # the intervention breakdown: fallback share per episode
+            m, lo, hi = bootstrap_ci(np.array([[100 * e["shield_rate"] for e in log] for log in logs]), rng)
+            agent["fallback"] = {"mean": m.tolist(), "lo": lo.tolist(), "hi": hi.tolist()}
         for k, arr in per_seed.items():
             mm, lo_, hi_ = bootstrap_ci(arr, rng)
             agent[k] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_), "per_seed": arr.tolist()}
         mon = [r["summary"]["monitor"] for r in runs if r["summary"]["monitor"]]
         if mon:
             eps = [m_["episode"] + 1 for m_ in mon[0]]
-            up = np.array([[m_["false_safe"]["upper"] * 100 for m_ in ms] for ms in mon])
-            lw = np.array([[m_["false_safe"]["lower"] * 100 for m_ in ms] for ms in mon])
-            agent["monitor"] = {"episodes": eps, "false_safe_upper": bootstrap_ci(up, rng)[0].tolist(),
-                                "false_safe_lower": bootstrap_ci(lw, rng)[0].tolist()}
+            agent["monitor"] = {"episodes": eps}
+            for kind in ("false_safe", "false_unsafe"):
+                for end in ("upper", "lower"):
+                    v = np.array([[m_[kind][end] * 100 for m_ in ms] for ms in mon])
+                    agent["monitor"][f"{kind}_{end}"] = bootstrap_ci(v, rng)[0].tolist()
         out["agents"][name] = agent
-    gb = exp.get("grid_baseline")
-    if gb:
-        out["grid_baseline"] = {"gamma": gb["gamma"], "solution": gb["solution"]}
+    out["grid_baseline"] = {}
+    for name, gb in (exp.get("grid_baseline") or {}).items():
+        row = out["grid_baseline"][name] = {"gamma": gb["gamma"], "solution": gb["solution"]}
         for k, key in (("reset", "cl_reset"), ("certified safe", "cl_certified")):
             mm, lo_, hi_ = bootstrap_ci(100 * np.array(gb[k]), rng)
-            out["grid_baseline"][key] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_),
-                                         "per_seed": (100 * np.array(gb[k])).tolist()}
+            row[key] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_),
+                        "per_seed": (100 * np.array(gb[k])).tolist()}
+    out["shield_reference"] = exp.get("shield_reference")
+    out["targets"] = _targets(out, rng)
     return out
 
 
+def _reset_episodes(log: list[dict]) -> list[dict]:
+    """The episodes that started from the reset distribution (all of them unless the run had exploring starts)."""
+    return [e for e in log if e.get("start", "reset") == "reset"] or log
+
+
+#: the targets of a filter that is safe and permissive (each configuration with the learned filter is checked)
+TARGETS = (
+    ("false_safe_upper", "certified false-safe rate, upper (%)", "<=", 1.0),
+    ("false_unsafe_upper", "certified false-unsafe rate, upper (%)", "<=", 30.0),
+    ("grid_gap", "failures from certified-safe starts minus the exact grid Q_γ's behind the same thresholds "
+                 "(points)", "<=", 5.0),
+    ("override_ratio", "share of steps overridden from reset / the certified shield's", "<=", 1.5),
+)
+
+
+def _targets(analysis: dict, rng) -> dict:
+    """Every learned-filter configuration against :data:`TARGETS`: the mean over seeds, its 95 % bootstrap
+    interval, and whether the mean and the interval's upper end meet the target."""
+    agents, out = analysis["agents"], {}
+    shield = agents.get("shield", {}).get("override_reset")
+    if shield is None and analysis.get("shield_reference"):  # no shield run: its closed loop, measured apart
+        shield = {"mean": 100 * analysis["shield_reference"]["override_reset"]}
+    for name, gb in analysis.get("grid_baseline", {}).items():
+        a = agents[name]
+        vals = {"false_safe_upper": np.array(a["false_safe_upper"]["per_seed"]),
+                "false_unsafe_upper": np.array(a["false_unsafe_upper"]["per_seed"]),
+                "grid_gap": np.array(a["cl_certified"]["per_seed"]) - np.array(gb["cl_certified"]["per_seed"])}
+        if shield is not None and shield["mean"] > 0:
+            vals["override_ratio"] = np.array(a["override_reset"]["per_seed"]) / shield["mean"]
+        row = {}
+        for key, _, _, bound in TARGETS:
+            if key not in vals:
+                continue
+            m, lo, hi = bootstrap_ci(vals[key], rng)
+            row[key] = {"mean": float(m), "lo": float(lo), "hi": float(hi), "target": bound,
+                        "met_mean": bool(m <= bound), "met_interval": bool(hi <= bound)}
+        out[name] = row
+    return out
+
+
+def _smooth(curve, window: int) -> np.ndarray:
+    """A centred moving average over ``window`` episodes (shrinking at the ends); 1: the curve itself."""
+    c = np.asarray(curve, float)
+    if window <= 1 or len(c) < 3:
+        return c
+    k = np.ones(window)
+    return np.convolve(c, k, "same") / np.convolve(np.ones_like(c), k, "same")
+
+
 def _figure(analysis: dict, path: Path) -> Path:
-    """Return over training, the monitor's certified false-safe rate, training failures and closed-loop failures,
-    in a 2 × 2 layout; configurations whose return curves coincide are drawn once, labelled together. The values
-    drawn are stored in the PNG (:func:`hjverify.plotting.figure_data`)."""
+    """The seed's figures and the audit's: return over training (mean over seeds, 95 % bootstrap band), the
+    intervention breakdown over training (share of each episode's actions the filter replaced by its fallback;
+    the rest are the policy's, trusted), the monitor's certified false-safe / false-unsafe rates, and the closed
+    loop's failures — a 2 × 2 layout. Curves are smoothed over ``episodes / 50`` episodes (said in the titles);
+    configurations whose return curves coincide are drawn once, labelled together. The values drawn (unsmoothed)
+    are stored in the PNG (:func:`hjverify.plotting.figure_data`)."""
     from matplotlib.lines import Line2D
 
     agents = analysis["agents"]
     names = list(agents)
-    fig = new_figure((12, 8))
+    window = max(1, analysis["episodes"] // 50)
+    smooth = f", smoothed over {window} episodes" if window > 1 else ""
+    fig = new_figure((12, 8.5))
     axes = fig.subplots(2, 2).ravel()
-    data: dict = {"return": {}, "monitor": {}, "bars": {}}
+    data: dict = {"return": {}, "fallback": {}, "monitor": {}, "bars": {}, "smoothing_window": window}
     drawn: list = []  # (curve, [labels], config) of the return curves drawn
     for f, a in agents.items():
         curve = np.asarray(a["return_mean"], float)
         same = next((d for d in drawn if d[0].shape == curve.shape and np.array_equal(d[0], curve)), None)
         if same is not None:
-            same[1].append(LABELS[f])
+            same[1].append(LABELS.get(f, f))
             data["return"][f] = {"same_as": same[2]}
             continue
-        drawn.append((curve, [LABELS[f]], f))
-        ep = np.arange(1, len(curve) + 1)
-        axes[0].plot(ep, curve, color=COLORS[f], lw=1.4)
-        axes[0].fill_between(ep, a["return_lo"], a["return_hi"], color=COLORS[f], alpha=0.15)
+        drawn.append((curve, [LABELS.get(f, f)], f))
+        _band(axes[0], a["return_mean"], a["return_lo"], a["return_hi"], COLORS.get(f), window)
         data["return"][f] = {"mean": curve.tolist()}
-    _monitor_curves(axes[1], agents, data)
-    axes[0].legend(handles=[Line2D([], [], color=COLORS[f], label=_together(labs)) for _, labs, f in drawn],
+    axes[0].legend(handles=[Line2D([], [], color=COLORS.get(f), label=_together(labs)) for _, labs, f in drawn],
                    fontsize=7)
-    axes[0].set(xlabel="episode", ylabel="return")
-    axes[0].set_title("Return (mean over seeds, 95 % bootstrap band)", fontsize=9)
-    top = max((max(v["upper"] + v["lower"]) for v in data["monitor"].values()), default=0.0)
-    axes[1].set_ylim(0, 100 if top > 50 else max(1.0, 1.1 * top))  # a rate: never drawn above 100 %
-    axes[1].set(xlabel="episode", ylabel="%")
-    axes[1].set_title("Certified false-safe rate during training (monitor)", fontsize=9)
-    if data["monitor"]:
+    axes[0].set(xlabel="training episode (from reset)", ylabel="return")
+    axes[0].set_title(f"Return (mean over seeds, 95 % bootstrap band{smooth})", fontsize=9)
+    for f, a in agents.items():
+        if "fallback" in a:
+            fb = a["fallback"]
+            _band(axes[1], fb["mean"], fb["lo"], fb["hi"], COLORS.get(f), window, label=LABELS.get(f, f))
+            data["fallback"][f] = {"mean": list(fb["mean"])}
+    axes[1].set_ylim(0, 100)
+    axes[1].set(xlabel="training episode (from reset)", ylabel="% of the episode's actions")
+    axes[1].set_title(f"Intervention: share of actions replaced by the fallback{smooth}\n(the rest: the policy's, "
+                      "trusted)", fontsize=9)
+    if data["fallback"]:
         axes[1].legend(fontsize=7)
-    else:
-        axes[1].text(0.5, 0.5, "no monitor points in these runs\n(the monitor runs every monitor_every episodes)",
-                     ha="center", va="center", transform=axes[1].transAxes, fontsize=8)
-    x = np.arange(len(names))
-    for ax, key, title in ((axes[2], "failures_per_100", "Failures per 100 training episodes"),
-                           (axes[3], "cl_reset", "Closed loop, random nominal: failures from reset (%)")):
-        vals = [agents[f][key] for f in names]
-        ax.bar(x, [v["mean"] for v in vals], color=[COLORS[f] for f in names],
-               yerr=[[v["mean"] - v["lo"] for v in vals], [v["hi"] - v["mean"] for v in vals]], capsize=5)
-        ax.set_xticks(x, names, fontsize=8)
-        ax.set_title(title, fontsize=9)
-        if key == "cl_reset":
-            ax.set_ylim(0, min(100.0, max(1.0, 1.15 * max(v["hi"] for v in vals))))
-        data["bars"][key] = {f: v["mean"] for f, v in zip(names, vals)}
+    _monitor_curves(axes[2], agents, data)
+    axes[2].set_ylim(0, 100)
+    axes[2].set(xlabel="training episode", ylabel="%")
+    axes[2].set_title("Certified rates of the critic during training (monitor, upper bounds):\n"
+                      "false-safe (solid), false-unsafe (dashed)", fontsize=9)
+    for ax in (axes[1], axes[2]):
+        if not ax.lines:
+            ax.text(0.5, 0.5, "nothing to draw in these runs" if ax is axes[1] else
+                    "no monitor points in these runs\n(the monitor runs every monitor_every episodes)",
+                    ha="center", va="center", transform=ax.transAxes, fontsize=8)
+    if data["monitor"]:
+        axes[2].legend(fontsize=7)
+    _closed_loop_bars(axes[3], agents, names, data)
     fig.suptitle(f"{analysis['system']}: {analysis['seeds']} seeds x {analysis['episodes']} episodes per "
                  "configuration", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path, data)
 
 
+def _band(ax, mean, lo, hi, color, window: int, label=None) -> None:
+    ep = np.arange(1, len(mean) + 1)
+    ax.plot(ep, _smooth(mean, window), color=color, lw=1.4, label=label)
+    ax.fill_between(ep, _smooth(lo, window), _smooth(hi, window), color=color, alpha=0.15)
+
+
+def _closed_loop_bars(ax, agents: dict, names: list, data: dict) -> None:
+    """Closed-loop failures (random nominal policy) from reset and from certified-safe starts, per configuration."""
+    x = np.arange(len(names))
+    for j, (key, hatch, label) in enumerate((("cl_reset", None, "from reset"),
+                                              ("cl_certified", "//", "from certified-safe starts"))):
+        vals = [agents[f][key] for f in names]
+        ax.bar(x + (j - 0.5) * 0.38, [v["mean"] for v in vals], width=0.38, color=[COLORS.get(f) for f in names],
+               hatch=hatch, edgecolor="black", linewidth=0.4, label=label,
+               yerr=[[v["mean"] - v["lo"] for v in vals], [v["hi"] - v["mean"] for v in vals]], capsize=3)
+        data["bars"][key] = {f: v["mean"] for f, v in zip(names, vals)}
+    ax.set_xticks(x, names, fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("% of episodes failed")
+    ax.set_title("Closed loop, random nominal policy: failures\n(plain: from reset; hatched: from certified-safe "
+                 "starts)", fontsize=9)
+
+
 def _monitor_curves(ax, agents: dict, data: dict) -> None:
-    """Every configuration's monitor curve (whether or not its return curve coincides with another's); curves
+    """Every configuration's monitor curves (whether or not its return curve coincides with another's); curves
     that coincide are drawn once, their labels stacked."""
     drawn: list = []
     for f, a in agents.items():
         if "monitor" not in a:
             continue
         mon = a["monitor"]
-        key = (tuple(mon["episodes"]), tuple(mon["false_safe_upper"]), tuple(mon["false_safe_lower"]))
+        key = (tuple(mon["episodes"]), tuple(mon["false_safe_upper"]), tuple(mon.get("false_unsafe_upper", ())))
         same = next((d for d in drawn if d[0] == key), None)
         if same is not None:
-            same[1].append(LABELS[f])
+            same[1].append(LABELS.get(f, f))
         else:
-            drawn.append((key, [LABELS[f]], f))
-        data["monitor"][f] = {"upper": list(mon["false_safe_upper"]), "lower": list(mon["false_safe_lower"])}
-    for (eps, up, lo), labs, f in drawn:
-        ax.plot(eps, up, "o-", color=COLORS[f], label=_together(labs) + ": upper")
-        ax.plot(eps, lo, "o--", color=COLORS[f], label="lower")
+            drawn.append((key, [LABELS.get(f, f)], f))
+        data["monitor"][f] = {"false_safe_upper": list(mon["false_safe_upper"]),
+                              "false_unsafe_upper": list(mon.get("false_unsafe_upper", []))}
+    for (eps, fs, fu), labs, f in drawn:
+        ax.plot(eps, fs, ".-", color=COLORS.get(f), ms=4, label=_together(labs))
+        if fu:
+            ax.plot(eps, fu, ".--", color=COLORS.get(f), ms=4)
 
 
 def _together(labels: list[str]) -> str:
@@ -320,12 +436,18 @@ def _markdown(analysis: dict, command: str) -> str:
     for key, label in METRICS:
         digits = 4 if key == "threshold" else 1
         rows.append(f"| {label} | " + " | ".join(_cell(agents[f][key], digits) for f in names) + " |")
-    gb = analysis.get("grid_baseline")
     extra = []
-    if gb:
-        extra = ["", f"Exact grid critic Q_γ (γ = {gb['gamma']:g}, {escape(str(gb['solution'].get('grid_shape')))})"
-                 " behind each annealed run's threshold, from the same starts: failures from reset "
-                 f"{_cell(gb['cl_reset'])} %, from certified-safe starts {_cell(gb['cl_certified'])} %."]
+    for name, gb in analysis.get("grid_baseline", {}).items():
+        extra += ["", f"Exact grid critic Q_γ (γ = {gb['gamma']:g}, {escape(str(gb['solution'].get('grid_shape')))})"
+                  f" behind each {escape(LABELS.get(name, name))} run's threshold, from the same starts: failures "
+                  f"from reset {_cell(gb['cl_reset'])} %, from certified-safe starts {_cell(gb['cl_certified'])} %."]
+    ref = analysis.get("shield_reference")
+    if ref:
+        extra += ["", f"The certified shield behind the same random nominal policy (no shield run in this "
+                  f"experiment; measured apart, {ref['episodes']} episodes from reset, seeds "
+                  f"{ref['reset_seeds'][0]}–{ref['reset_seeds'][1]}): {ref['failures']} failures, "
+                  f"{100 * ref['override_reset']:.1f} % of steps overridden."]
+    extra += _targets_markdown(analysis)
     return (f"# Experiment: {escape(analysis['system'])}\n\nCommand: {code_span(command)}\n\n"
             f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
             " per start kind and seed, uniformly random nominal policy. Certified rates on "
@@ -333,6 +455,28 @@ def _markdown(analysis: dict, command: str) -> str:
             "\n\n"
             "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
             + "".join(f"\n{n}\n" for n in analysis.get("notes", [])))  # notes: the caller's own text
+
+
+def _targets_markdown(analysis: dict) -> list[str]:
+    """The learned filters against :data:`TARGETS` (safe and permissive), as a table."""
+    targets = analysis.get("targets") or {}
+    if not targets:
+        return []
+    names = list(targets)
+    rows = ["", "Safe and permissive: each learned filter against the targets (mean over seeds [95 % bootstrap CI]; "
+            "'met' when the interval's upper end meets the target, 'mean only' when only the mean does).", "",
+            "| target | " + " | ".join(escape(LABELS.get(n, n)) for n in names) + " |", "|---|" + "---|" * len(names)]
+    for key, label, op, bound in TARGETS:
+        cells = []
+        for n in names:
+            v = targets[n].get(key)
+            if v is None:
+                cells.append("n/a (no shield run)")
+                continue
+            word = "met" if v["met_interval"] else "mean only" if v["met_mean"] else "missed"
+            cells.append(f"{_cell(v, 2)} {word}")
+        rows.append(f"| {label} {op} {bound:g} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path]:
@@ -351,7 +495,7 @@ def write_report(analysis: dict, out_dir: str | Path, command: str) -> list[Path
 def summary(analysis: dict, paths: list[Path]) -> tuple[dict, list]:
     """``(JSON, rows)``: every configuration's means with their intervals and the files written (what
     ``hjverify experiment`` prints)."""
-    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict) and "mean" in v}
+    brief = {f: {k: v for k, v in a.items() if isinstance(v, dict) and isinstance(v.get("mean"), float)}
              for f, a in analysis["agents"].items()}
     result = {"system": analysis["system"], "seeds": analysis["seeds"], "episodes": analysis["episodes"],
               "agents": brief, "grid_baseline": analysis.get("grid_baseline"), "outputs": [str(p) for p in paths]}

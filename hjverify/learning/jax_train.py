@@ -46,6 +46,7 @@ from ..progress import Stages
 from ..safeio import check_interrupt
 from ..systems.env import env_link
 from .result import TrainingResult
+from .starts import Starts
 from .threshold import certified_threshold, choose_threshold, monitor_record, training_certificates
 
 _BETAS, _EPS = (0.9, 0.999), 1e-8
@@ -339,13 +340,15 @@ class _Seed:
         self.ep, self.steps, self.log = 0, 0, []
         self.threshold = float(cfg.threshold)
         self.pending = None  #: the last transition, added to the replay by the next ``learn`` call
+        self.starts = Starts(system, link, cfg)
         self.done = False  #: every episode ran (its last transition may still be pending)
         self.ended = False  #: the episode ended at the last step (logged once its transition is learned from)
         self._reset()
 
     def _reset(self):
         obs, _ = self.env.reset(seed=self.cfg.seed if self.ep == 0 else None)
-        self.obs = np.asarray(self.link.observation(self.env, obs), np.float32)
+        obs, self.start = self.starts.begin(self.env, self.ep, self.link.observation(self.env, obs))
+        self.obs = np.asarray(obs, np.float32)
         self.g = float(self.system.margin(self.link.state(self.env)))
         self.ret, self.len, self.overrides = 0.0, 0, 0
         self.loss_sum, self.loss_n = np.zeros(4), np.zeros(4)
@@ -379,7 +382,7 @@ class _Seed:
         failed, truncated = self.last
         means = {k: (float(self.loss_sum[j] / self.loss_n[j]) if self.loss_n[j] else None)
                  for j, k in enumerate(_LOSSES)}
-        return {"episode": self.ep, "return": self.ret, "length": self.len, "failed": failed, "truncated": truncated,
+        return {"episode": self.ep, "start": self.start, "return": self.ret, "length": self.len, "failed": failed, "truncated": truncated,
                 "overrides": self.overrides, "shield_rate": self.overrides / self.len, "alpha": alpha,
                 "gamma_safety": self.cfg.safety_gamma_at(self.ep), "threshold": self.threshold,
                 "env_steps": self.steps, "seconds": time.perf_counter() - t0, **means,
@@ -537,6 +540,7 @@ def _episode_ends(prog: _Program, state, seeds: list[_Seed], certs: dict, progre
             rec["monitor"] = monitor_record(q_mon[i], certs["monitor"], s.threshold)
             if cfg.adaptive_threshold and cfg.threshold_rule != "fixed":
                 s.threshold = certified_threshold(q_mon[i], certs["monitor"], cfg.threshold_epsilon)["threshold"]
+            s.starts.learn(q_mon[i], certs["monitor"], s.threshold)
         rec.pop("seed")
         s.log.append(rec)
         if progress is not None:

@@ -52,9 +52,13 @@ class TrainingResult:
         return self.env_steps / self.seconds if self.seconds > 0 else float("nan")
 
     def summary(self) -> dict:
-        ret = np.array([r["return"] for r in self.log])
-        fails = np.array([r["failed"] for r in self.log])
-        shield = np.array([r["shield_rate"] for r in self.log])
+        """The run's figures. Returns, failures and shield rates are those of the episodes that started from the
+        reset distribution (every episode unless the run had exploring starts, which are counted apart)."""
+        from_reset = [r for r in self.log if r.get("start", "reset") == "reset"]
+        reset = from_reset or self.log  # every episode explored: its figures are those of all of them
+        ret = np.array([r["return"] for r in reset])
+        fails = np.array([r["failed"] for r in reset])
+        shield = np.array([r["shield_rate"] for r in reset])
         k = min(10, len(ret))
         return {
             "system": self.system_name,
@@ -67,6 +71,8 @@ class TrainingResult:
             "mean_return_first10": float(ret[:k].mean()),
             "mean_return_last10": float(ret[-k:].mean()),
             "failures": int(fails.sum()),
+            "exploring_episodes": len(self.log) - len(from_reset),
+            "exploring_failures": int(sum(r["failed"] for r in self.log if r.get("start", "reset") != "reset")),
             "shield_rate": float(np.sum([r["overrides"] for r in self.log]) / max(self.env_steps, 1)),
             "shield_rate_last10": float(shield[-k:].mean()),
             "seconds": self.seconds,

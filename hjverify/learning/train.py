@@ -19,6 +19,7 @@ from ..systems.env import env_link
 from .jax_train import train_seeds
 from .replay import ReplayBuffer
 from .result import TrainingResult
+from .starts import Starts
 from .threshold import (
     agent_q_max,
     certified_threshold,
@@ -67,6 +68,7 @@ class _Run:
         self.steps = 0
         self.updates = 0
         self.threshold = float(cfg.threshold)  # the filter's threshold now (the adaptive rule moves it)
+        self.starts = Starts(self.system, self.link, cfg)
         self.t0 = time.perf_counter()
 
     def _action(self, obs) -> tuple[int, bool]:
@@ -86,7 +88,7 @@ class _Run:
         cfg, env, system, link = self.cfg, self.env, self.system, self.link
         self.agent.gamma_safety = cfg.safety_gamma_at(ep)
         obs, _ = env.reset(seed=cfg.seed if ep == 0 else None)
-        obs = link.observation(env, obs)
+        obs, start = self.starts.begin(env, ep, link.observation(env, obs))
         g = float(system.margin(link.state(env)))
         ep_ret, ep_len, overrides = 0.0, 0, 0
         losses: dict[str, list[float]] = {"q_loss": [], "policy_loss": [], "safety_loss": [], "entropy": []}
@@ -110,7 +112,7 @@ class _Run:
             obs, g = obs2, g2
             if term or trunc:
                 break
-        return {"episode": ep, "return": ep_ret, "length": ep_len, "failed": failed,
+        return {"episode": ep, "start": start, "return": ep_ret, "length": ep_len, "failed": failed,
                 "truncated": bool(trunc) and not term, "overrides": overrides, "shield_rate": overrides / ep_len,
                 "alpha": self.agent.alpha, "gamma_safety": self.agent.gamma_safety, "threshold": self.threshold,
                 "env_steps": self.steps, "seconds": time.perf_counter() - self.t0,
@@ -124,6 +126,7 @@ class _Run:
             rec["monitor"] = monitor_record(q_mon, certs["monitor"], self.threshold)
             if cfg.adaptive_threshold and cfg.threshold_rule != "fixed":
                 self.threshold = certified_threshold(q_mon, certs["monitor"], cfg.threshold_epsilon)["threshold"]
+            self.starts.learn(q_mon, certs["monitor"], self.threshold)
 
     def threshold_choice(self) -> dict:
         """The deployed threshold: the fixed one, or the certified rule's (raised by the closed-loop check)."""

@@ -1,0 +1,69 @@
+"""Where a training episode starts: the environment's reset distribution, or — for a share of the episodes — an
+*exploring start* inside the constraint set, so that the safety critic sees the states it is judged on.
+
+The safety critic is audited on states drawn uniformly from the system's sample box inside the constraints; an
+agent that only ever starts from the reset distribution (CartPole: every coordinate within ±0.05) and stays near
+it teaches its critic nothing about most of that set, and the critic then calls it unsafe (false-unsafe ≈ 100 %
+for the annealed recipe). Two kinds of exploring start (:attr:`TrainConfig.explore_from`):
+
+* ``"box"`` — uniform in :meth:`System.sample_box` where the margin is ≥ 0 (the audit's own distribution);
+* ``"counterexamples"`` — the monitor sample's states on which the critic was wrong at the last monitor point
+  (certified unsafe but called safe, or certified safe but called unsafe; undecided states are never used), and
+  the box while there are none yet. The monitor's curves of such a run are then measured on states it trained
+  from; the threshold and the evaluation use their own held-out samples.
+
+Which episodes explore is a fixed schedule (episode ``e`` explores when ``⌊(e + 1)·f⌋ > ⌊e·f⌋`` for the share
+``f``), so every seed has the same reset episodes and their returns line up over seeds. Each episode's log record
+says how it started (``"start"``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..certify import SAFE, UNSAFE
+
+#: offset of the exploring starts' random stream from the run's seed (independent of the agent's own)
+START_STREAM = 7_777
+
+
+class Starts:
+    """One run's episode starts (the numpy and the compiled trainer share it)."""
+
+    def __init__(self, system, link, cfg):
+        self.system, self.link, self.cfg = system, link, cfg
+        self.rng = np.random.default_rng([START_STREAM, int(cfg.seed)])
+        self.pool = np.zeros((0, system.state_dim))  #: the last monitor point's counterexamples
+
+    def explores(self, ep: int) -> bool:
+        """Whether episode ``ep`` (0-based) starts inside the constraint set rather than from reset."""
+        f = float(self.cfg.explore_starts)
+        return f > 0 and int((ep + 1) * f) > int(ep * f)
+
+    def begin(self, env, ep: int, obs):
+        """After ``env.reset``: move the environment to episode ``ep``'s start; returns ``(observation, kind)``."""
+        if not self.explores(ep):
+            return obs, "reset"
+        if self.cfg.explore_from == "counterexamples" and len(self.pool):
+            state, kind = self.pool[self.rng.integers(len(self.pool))], "counterexample"
+        else:
+            state, kind = self._box_state(), "box"
+        return self.link.set_state(env, state), kind
+
+    def _box_state(self) -> np.ndarray:
+        low, high = self.system.sample_box()
+        for _ in range(1000):
+            cand = self.rng.uniform(low, high, size=(64, self.system.state_dim))
+            inside = cand[np.asarray(self.system.margin(cand)) >= 0]
+            if len(inside):
+                return inside[0]
+        raise RuntimeError(f"no state of {self.system.name}'s sample box has margin >= 0 in 64,000 draws")
+
+    def learn(self, q_max: np.ndarray, cert, threshold: float) -> None:
+        """At a monitor point: the states of the monitor sample ``cert`` the critic (``q_max = max_a Q̂``) gets
+        wrong at ``threshold`` become the counterexample pool."""
+        if self.cfg.explore_from != "counterexamples":
+            return
+        called_safe = np.asarray(q_max) > threshold
+        wrong = ((cert.verdict == UNSAFE) & called_safe) | ((cert.verdict == SAFE) & ~called_safe)
+        self.pool = np.asarray(cert.states)[wrong]

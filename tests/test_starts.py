@@ -1,0 +1,132 @@
+"""Exploring and counterexample-guided episode starts (hjverify.learning.starts), and the experiment's targets of
+a safe and permissive filter."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from hjverify.agent.config import RECIPES, TrainConfig
+from hjverify.certify import SAFE, UNDECIDED, UNSAFE
+from hjverify.errors import InputError
+from hjverify.learning.experiment import TARGETS, analyse
+from hjverify.learning.starts import Starts
+from hjverify.learning.train import train
+from hjverify.systems import get_system
+from hjverify.systems.env import env_link
+
+
+@pytest.mark.parametrize("share", [0.0, 0.25, 0.5, 1.0, 0.3])
+def test_the_schedule_explores_the_share_of_episodes_it_is_given(share):
+    system = get_system("cartpole")
+    s = Starts(system, env_link(system), TrainConfig(explore_starts=share))
+    flags = [s.explores(e) for e in range(200)]
+    assert sum(flags) == int(200 * share)  # floor(n f) of the first n episodes, whatever n
+    assert all(sum(flags[:n]) == int(n * share) for n in range(1, 201))
+
+
+def test_a_box_start_puts_the_environment_in_a_state_inside_the_constraints():
+    system = get_system("cartpole")
+    link = env_link(system)
+    s = Starts(system, link, TrainConfig(explore_starts=1.0))
+    low, high = system.sample_box()
+    env = link.make()
+    for ep in range(20):
+        obs, _ = env.reset(seed=ep)
+        obs, kind = s.begin(env, ep, obs)
+        state = link.state(env)
+        assert kind == "box" and system.margin(state) >= 0 and np.all(state >= low) and np.all(state <= high)
+        assert np.array_equal(obs, state.astype(np.float32))
+        assert not np.all(np.abs(state) <= 0.05)  # not the reset distribution (every coordinate within ±0.05)
+        s2 = env.step(0)[0]  # the environment steps on from there: Gymnasium's own step of that state
+        assert np.allclose(s2, system.step(state, 0), atol=1e-6)
+    env.close()
+
+
+def test_counterexamples_are_exactly_the_monitor_states_the_critic_got_wrong():
+    system = get_system("cartpole")
+    s = Starts(system, env_link(system), TrainConfig(explore_starts=0.5, explore_from="counterexamples",
+                                                     monitor_every=5))
+    states = np.arange(24, dtype=float).reshape(6, 4)
+    cert = SimpleNamespace(states=states, verdict=np.array([SAFE, SAFE, UNSAFE, UNSAFE, UNDECIDED, UNDECIDED]))
+    q = np.array([0.5, -0.5, 0.5, -0.5, 0.5, -0.5])  # called safe at threshold 0: rows 0, 2, 4
+    s.learn(q, cert, 0.0)
+    assert np.array_equal(s.pool, states[[1, 2]])  # certified safe called unsafe, certified unsafe called safe
+    s.learn(q, cert, 1.0)  # nothing is called safe now: every certified-safe state is wrong
+    assert np.array_equal(s.pool, states[[0, 1]])
+    link = env_link(system)
+    env = link.make()
+    env.reset(seed=0)
+    obs, kind = s.begin(env, 1, None)  # episode 1 explores under the share 0.5
+    assert kind == "counterexample" and any(np.array_equal(link.state(env), r) for r in states[[0, 1]])
+
+
+def test_exploring_starts_are_checked():
+    with pytest.raises(InputError, match="explore_starts"):
+        TrainConfig(explore_starts=1.5)
+    with pytest.raises(InputError, match="explore_starts"):
+        TrainConfig(filter="shield", explore_starts=0.5)
+    with pytest.raises(InputError, match="monitor_every"):
+        TrainConfig(explore_starts=0.5, explore_from="counterexamples")
+    with pytest.raises(InputError, match="explore_from"):
+        TrainConfig(explore_from="anywhere")
+    assert TrainConfig(**RECIPES["guided"]).explore_from == "counterexamples"
+
+
+def test_a_run_with_exploring_starts_logs_them_and_reports_its_reset_episodes_apart():
+    cfg = TrainConfig(episodes=6, explore_starts=0.5, learning_starts=20, batch_size=16, max_episode_steps=60)
+    res = train("cartpole", cfg)
+    assert [r["start"] for r in res.log] == ["reset", "box"] * 3
+    s = res.summary()
+    reset = [r for r in res.log if r["start"] == "reset"]
+    assert s["mean_return"] == pytest.approx(np.mean([r["return"] for r in reset]))
+    assert s["failures"] == sum(r["failed"] for r in reset) and s["exploring_episodes"] == 3
+    assert s["exploring_failures"] == sum(r["failed"] for r in res.log if r["start"] == "box")
+
+
+def test_the_compiled_trainer_takes_the_same_starts():
+    from hjverify.learning.jax_train import train_seeds
+
+    cfg = TrainConfig(episodes=4, explore_starts=0.5, learning_starts=20, batch_size=16, max_episode_steps=40,
+                      updates="jax")
+    res = train_seeds("cartpole", [cfg], mapping="loop", trace=True)[0]
+    assert [r["start"] for r in res.log] == ["reset", "box"] * 2
+    ref = Starts(get_system("cartpole"), env_link("cartpole"), cfg)  # the same stream: the same box states
+    for r in res.log:
+        if r["start"] == "box":
+            first = r["trace"]["obs"][0]
+            assert np.array_equal(first, ref._box_state().astype(np.float32))
+
+
+def _fake_experiment(cl_cert, grid_cert, fs_upper, fu_upper, over, shield_over=20.0):
+    """An experiment record with chosen per-seed figures (2 seeds, 2 episodes) for :func:`analyse`."""
+    def run(name, seed, filt, cl, fsu, fuu, ov):
+        log = [{"return": 10.0, "failed": False, "shield_rate": ov / 100, "start": "reset"}] * 2
+        rate = {"lower": 0.0, "upper": fsu / 100}
+        ev = {"false_safe": rate, "false_unsafe": {"lower": 0.0, "upper": fuu / 100}, "threshold": 0.0,
+              "closed_loop": {"reset": 0.0, "certified safe": cl / 100},
+              "override_rate": {"reset": ov / 100, "certified safe": ov / 100}}
+        return {"name": name, "config": {"filter": filt, "seed": seed}, "log": log, "evaluation": ev,
+                "summary": {"steps_per_second": 1.0, "monitor": []}}
+
+    runs = [run("guided", i, "lrsf", cl_cert[i], fs_upper[i], fu_upper[i], over[i]) for i in range(2)]
+    runs += [run("shield", i, "shield", 0.0, 50.0, 0.0, shield_over) for i in range(2)]
+    gb = {"guided": {"gamma": 0.999, "solution": {}, "reset": [0.0, 0.0],
+                     "certified safe": [g / 100 for g in grid_cert]}}
+    return {"system": "cartpole", "seeds": 2, "episodes": 2, "rollouts": 1, "eval_samples": 1,
+            "configs": ["guided", "shield"], "runs": runs, "grid_baseline": gb}
+
+
+def test_the_targets_are_the_means_over_seeds_and_judged_by_their_intervals():
+    exp = _fake_experiment(cl_cert=[20.0, 24.0], grid_cert=[17.0, 17.0], fs_upper=[0.5, 0.9],
+                           fu_upper=[20.0, 40.0], over=[25.0, 35.0])
+    t = analyse(exp)["targets"]["guided"]
+    assert set(t) == {k for k, *_ in TARGETS}
+    assert t["grid_gap"]["mean"] == pytest.approx(5.0)  # (3 + 7) / 2: the gap is taken seed by seed
+    assert t["override_ratio"]["mean"] == pytest.approx(1.5)  # 30 % over the shield's 20 %
+    assert t["false_safe_upper"]["met_interval"] and t["false_safe_upper"]["hi"] == pytest.approx(0.9)
+    assert t["false_unsafe_upper"]["mean"] == pytest.approx(30.0) and t["false_unsafe_upper"]["met_mean"]
+    assert not t["false_unsafe_upper"]["met_interval"]  # the interval reaches 40 %
+    assert not t["grid_gap"]["met_interval"] and t["grid_gap"]["hi"] == pytest.approx(7.0)
