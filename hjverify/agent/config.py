@@ -43,9 +43,10 @@ class TrainConfig:
     monitor_samples: int = _option(1000, "certified states of the monitor sample")
     safety_penalty: float = _option(0.0, "the soft-penalty actor's beta (seed paper section 3.3): the policy loss adds "
                                     "beta * E_pi[1{Q_safe(s, a) < threshold}] (0: off)")
-    explore_starts: float = _option(0.0, "share of training episodes that start inside the constraint set rather "
-                                    "than from the reset distribution (exploring starts: the safety critic then "
-                                    "sees the states it is audited on; hjverify.learning.starts)")
+    explore_starts: float = _option(0.0, "exploring episodes per training episode: episodes that start inside the "
+                                    "constraint set, added between the training episodes (which start from reset "
+                                    "and are the ones counted), so the safety critic sees the states it is "
+                                    "audited on (hjverify.learning.starts)")
     explore_from: str = _option("box", "where exploring starts are drawn: box (uniform in the sample box, margin >= 0) "
                                 "or counterexamples (the monitor sample's states the critic got wrong at the last "
                                 "monitor point; needs monitor_every)", choices=("box", "counterexamples"))
@@ -126,8 +127,8 @@ class TrainConfig:
         object.__setattr__(self, "hidden", hidden)
 
     def _check_starts(self, bad) -> None:
-        if not (isinstance(self.explore_starts, (int, float)) and 0.0 <= self.explore_starts <= 1.0):
-            bad("explore_starts", "must be in [0, 1]")
+        if not (isinstance(self.explore_starts, (int, float)) and 0.0 <= self.explore_starts <= 100.0):
+            bad("explore_starts", "must be in [0, 100] (exploring episodes per training episode)")
         if self.explore_from not in ("box", "counterexamples"):
             bad("explore_from", "must be 'box' or 'counterexamples'")
         if self.explore_starts and self.filter == "shield":
@@ -164,11 +165,11 @@ RECIPES: dict[str, dict] = {
     "annealed": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                  "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},
-    # the annealed recipe with exploring starts: half the episodes start at states of the monitor sample the critic
-    # got wrong at the last monitor point (counterexample-guided; hjverify.learning.starts)
+    # the annealed recipe with exploring episodes: after each training episode, one that starts at a state of the
+    # monitor sample the critic got wrong at the last monitor point (counterexample-guided; hjverify.learning.starts)
     "guided": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
-               "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 0.5,
+               "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 1.0,
                "explore_from": "counterexamples"},
     # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
     # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 in docs/learning.md's sweep: about the task

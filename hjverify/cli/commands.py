@@ -125,6 +125,8 @@ def cmd_train(args) -> int:
         failures = [0]
 
         def progress(rec):
+            if rec.get("start", "reset") != "reset":
+                return  # an exploring episode: the bar counts training episodes (from reset)
             failures[0] += bool(rec["failed"])
             bar.set(rec["episode"] + 1, **{"return": f"{rec['return']:.0f}", "failures": failures[0],
                                            "shield": f"{rec['shield_rate']:.2f}"})

@@ -41,6 +41,7 @@ from ..cluster import connect, run_jobs
 from ..evaluate.critics import agent_critic, grid_critic
 from ..evaluate.metrics import certified_rates
 from ..evaluate.report import code_span, escape
+from ..errors import InputError
 from ..evaluate.rollouts import run_filtered, run_shield, start_states
 from ..plotting import new_figure, save_png
 from ..safeio import atomic_path
@@ -54,8 +55,11 @@ from .threshold import training_certificates
 from .train import train
 
 
-def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, seed: int) -> dict:
-    """After training: certified rates at ``threshold`` and the closed loop under a random nominal policy."""
+def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, seed: int,
+             nominal: tuple[str, int] | None = None) -> dict:
+    """After training: certified rates at ``threshold`` and the closed loop under a random nominal policy; with
+    ``nominal = (policy, n)``, also ``n`` episodes from reset behind the same filter with the system's nominal
+    policy ``policy`` (failures, overrides and mean return)."""
     critic = agent_critic(agent, system, threshold)
     rates = certified_rates(critic(cert.states).max(axis=1) > threshold, cert)
     out = {"false_safe": rates["false_safe_rate"], "false_unsafe": rates["false_unsafe_rate"],
@@ -75,12 +79,30 @@ def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, se
                                                   horizon)
         out["closed_loop"][starts_name] = float(np.mean(failed))
         out["override_rate"][starts_name] = over / max(total, 1)
+    if nominal is not None:
+        out["nominal"] = _nominal_rows(system, critic, threshold, kind, nominal, seed)
     return out
+
+
+def _nominal_rows(system, critic, threshold: float, kind: str, nominal: tuple[str, int], seed: int) -> dict:
+    """``n`` episodes from reset (seeds ``seed…``) with the nominal policy ``policy`` behind the run's filter."""
+    policy, n = nominal
+    starts = start_states("reset", system, critic, None, n, np.random.default_rng(seed), seed)
+    returns: list = []
+    if kind == "shield":
+        failed, _, over, total = run_shield(system, starts, policy, critic, seed, system.episode_steps,
+                                            returns=returns)
+    else:
+        thr = -np.inf if CONFIGS.get(kind, {}).get("filter") == "none" else threshold
+        failed, _, over, total = run_filtered(system, critic, thr, starts, policy, critic, seed, system.episode_steps,
+                                              returns=returns)
+    return {"policy": policy, "episodes": int(n), "failures": float(np.mean(failed)),
+            "override_rate": over / max(total, 1), "mean_return": float(np.mean(returns))}
 
 
 def _run_one(args):
     """One training run and its evaluation, in a worker process (its entry point: it sets torch's threads)."""
-    system_name, name, cfg_dict, rollouts, eval_samples = args
+    system_name, name, cfg_dict, rollouts, eval_samples, nominal = args
     cfg_dict = dict(cfg_dict)
     cfg_dict["hidden"] = tuple(cfg_dict["hidden"])
     cfg = TrainConfig(**cfg_dict)
@@ -88,14 +110,14 @@ def _run_one(args):
     system = get_system(system_name)
     res = train(system, cfg, certificates=training_certificates(system, cfg))
     cert = DiskCache().certified_sample(system, eval_samples, 0)
-    ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed)
+    ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed, nominal)
     return {"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(), "evaluation": ev}
 
 
 def _run_config(args):
     """Every seed of one configuration trained together by the compiled trainer, then each evaluated (a worker's
     entry point, like :func:`_run_one`)."""
-    system_name, name, cfg_dicts, rollouts, eval_samples = args
+    system_name, name, cfg_dicts, rollouts, eval_samples, nominal = args
     cfgs = [TrainConfig(**{**d, "hidden": tuple(d["hidden"]), "updates": "jax"}) for d in cfg_dicts]
     torch.set_num_threads(int(cfgs[0].torch_threads))
     system = get_system(system_name)
@@ -103,7 +125,7 @@ def _run_config(args):
     cert = DiskCache().certified_sample(system, eval_samples, 0)
     out = []
     for cfg, res in zip(cfgs, runs):
-        ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed)
+        ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed, nominal)
         out.append({"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(),
                     "evaluation": ev})
     return out
@@ -168,13 +190,22 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     """Train and evaluate every configuration of ``settings`` for its seeds (in ``settings.workers`` processes)."""
     settings, base = (settings or ExperimentSettings()).resolved()
     system = get_system(system_name)
+    nominal = None
+    if settings.nominal is not None:
+        own = list(type(system).nominal_policies)
+        if settings.nominal not in own:  # a one-line error before any training
+            raise InputError(f"nominal {settings.nominal!r}: the experiment always runs the uniformly random policy; "
+                             f"--nominal names one of {system.name}'s own: {', '.join(own) or 'it has none'}",
+                             param="nominal")
+        nominal = (settings.nominal, settings.nominal_rollouts)
     jobs, grouped = [], []
     for name in settings.configs:
         cfgs = [replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes) for s in range(settings.seeds)]
         # workers import the system by its reference: one registered in this process only is found there too
-        jobs += [(system.reference(), name, c.describe(), settings.rollouts, settings.eval_samples) for c in cfgs]
+        jobs += [(system.reference(), name, c.describe(), settings.rollouts, settings.eval_samples, nominal)
+                 for c in cfgs]
         grouped.append((system.reference(), name, [c.describe() for c in cfgs], settings.rollouts,
-                        settings.eval_samples))
+                        settings.eval_samples, nominal))
     # the certified samples, once, before the workers start (they read them from the cache)
     DiskCache().certified_sample(system, settings.eval_samples, 0)
     for name in settings.configs:
@@ -235,6 +266,11 @@ def analyse(exp: dict, seed: int = 0) -> dict:
             "override_certified": np.array([100 * e["override_rate"]["certified safe"] for e in ev]),
             "steps_per_second": np.array([r["summary"]["steps_per_second"] for r in runs]),
         }
+        if all("nominal" in e for e in ev):  # the system's own nominal policy behind the run's filter
+            per_seed["nominal_failures"] = np.array([100 * e["nominal"]["failures"] for e in ev])
+            per_seed["nominal_override"] = np.array([100 * e["nominal"]["override_rate"] for e in ev])
+            per_seed["nominal_return"] = np.array([e["nominal"]["mean_return"] for e in ev])
+            out["nominal"] = {"policy": ev[0]["nominal"]["policy"], "episodes": ev[0]["nominal"]["episodes"]}
         m, lo, hi = bootstrap_ci(ret, rng)
         agent = {"return_mean": m.tolist(), "return_lo": lo.tolist(), "return_hi": hi.tolist()}
         if runs[0]["config"]["filter"] != "none":  # the intervention breakdown: fallback share per episode
@@ -433,7 +469,14 @@ def _markdown(analysis: dict, command: str) -> str:
     names = list(agents)
     rows = ["| metric (mean over seeds, 95% bootstrap CI) | " + " | ".join(LABELS[f] for f in names) + " |",
             "|---|" + "---|" * len(names)]
-    for key, label in METRICS:
+    pol = analysis.get("nominal", {}).get("policy")
+    extra_rows = [] if pol is None else [
+        ("nominal_failures", f"closed loop, nominal {pol}, failures from reset (%)"),
+        ("nominal_override", f"closed loop, nominal {pol}: share of steps overridden (%)"),
+        ("nominal_return", f"closed loop, nominal {pol}: mean return")]
+    for key, label in (*METRICS, *extra_rows):
+        if not all(key in agents[f] for f in names):
+            continue
         digits = 4 if key == "threshold" else 1
         rows.append(f"| {label} | " + " | ".join(_cell(agents[f][key], digits) for f in names) + " |")
     extra = []
@@ -453,7 +496,10 @@ def _markdown(analysis: dict, command: str) -> str:
             " per start kind and seed, uniformly random nominal policy. Certified rates on "
             f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
             "\n\n"
-            "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
+            + (f"Nominal policy {code_span(analysis['nominal']['policy'])}: {analysis['nominal']['episodes']} episodes "
+               "from reset per run behind each configuration's filter (no filter for SAC and the soft-penalty actor)."
+               "\n\n" if analysis.get("nominal") else "")
+            + "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
             + "".join(f"\n{n}\n" for n in analysis.get("notes", [])))  # notes: the caller's own text
 
 

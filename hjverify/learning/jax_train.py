@@ -337,17 +337,19 @@ class _Seed:
         env = link.make(cfg.max_episode_steps)
         self.env = SafetyShield(env, system=system) if cfg.filter == "shield" else env
         self.env.action_space.seed(cfg.seed)
-        self.ep, self.steps, self.log = 0, 0, []
+        self.steps, self.log = 0, []
+        self.starts = Starts(system, link, cfg)
+        self.plan, self.slot = self.starts.plan(), 0  #: (training episode, exploring) of each episode, and where
+        self.ep, self.exploring = self.plan[0]
         self.threshold = float(cfg.threshold)
         self.pending = None  #: the last transition, added to the replay by the next ``learn`` call
-        self.starts = Starts(system, link, cfg)
         self.done = False  #: every episode ran (its last transition may still be pending)
         self.ended = False  #: the episode ended at the last step (logged once its transition is learned from)
         self._reset()
 
     def _reset(self):
-        obs, _ = self.env.reset(seed=self.cfg.seed if self.ep == 0 else None)
-        obs, self.start = self.starts.begin(self.env, self.ep, self.link.observation(self.env, obs))
+        obs, _ = self.env.reset(seed=self.cfg.seed if self.slot == 0 else None)
+        obs, self.start = self.starts.begin(self.env, self.exploring, self.link.observation(self.env, obs))
         self.obs = np.asarray(obs, np.float32)
         self.g = float(self.system.margin(self.link.state(self.env)))
         self.ret, self.len, self.overrides = 0.0, 0, 0
@@ -530,8 +532,8 @@ def _episode_ends(prog: _Program, state, seeds: list[_Seed], certs: dict, progre
     if not ended:
         return
     alpha = np.exp(prog.log_alpha(state))
-    mon = [s for s in ended if "monitor" in certs and ((s.ep + 1) % cfg.monitor_every == 0
-                                                       or s.ep == cfg.episodes - 1)]
+    mon = [s for s in ended if "monitor" in certs and not s.exploring
+           and ((s.ep + 1) % cfg.monitor_every == 0 or s.ep == cfg.episodes - 1)]
     q_mon = prog.q_max(state, certs["monitor"].states) if mon else None
     for s in ended:
         i = seeds.index(s)
@@ -546,10 +548,11 @@ def _episode_ends(prog: _Program, state, seeds: list[_Seed], certs: dict, progre
         if progress is not None:
             progress({**rec, "seed": s.cfg.seed})
         s.ended = False
-        s.ep += 1
-        if s.ep >= cfg.episodes:
+        s.slot += 1
+        if s.slot >= len(s.plan):
             s.done = True
         else:
+            s.ep, s.exploring = s.plan[s.slot]
             s._reset()
 
 

@@ -64,7 +64,7 @@ class TrainingResult:
             "system": self.system_name,
             "filter": self.config.filter,
             "seed": self.config.seed,
-            "episodes": len(self.log),
+            "episodes": len(from_reset) if from_reset else len(self.log),
             "env_steps": self.env_steps,
             "returns": ret.tolist(),
             "mean_return": float(ret.mean()),

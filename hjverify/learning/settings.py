@@ -16,7 +16,7 @@ CONFIGS = {
     "sac": {"filter": "none", **RECIPES["paper"]},
     "paper": {"filter": "lrsf", **RECIPES["paper"]},
     "annealed": {"filter": "lrsf", **RECIPES["annealed"]},
-    "explore": {"filter": "lrsf", **RECIPES["annealed"], "explore_starts": 0.5, "explore_from": "box"},
+    "explore": {"filter": "lrsf", **RECIPES["annealed"], "explore_starts": 1.0, "explore_from": "box"},
     "guided": {"filter": "lrsf", **RECIPES["guided"]},
     "shield": {"filter": "shield", **RECIPES["paper"]},
     "penalty": dict(RECIPES["penalty"]),
@@ -50,6 +50,9 @@ class ExperimentSettings:
     configs: tuple[str, ...] = setting(tuple(CONFIGS), "comma-separated subset of " + ",".join(CONFIGS))
     no_grid_baseline: bool = setting(False, "skip the exact grid critic's closed loop (it needs the V_γ solve at "
                                      "the annealed γ)")
+    nominal: str | None = setting(None, "also run each trained filter (and no filter, and the shield) behind this "
+                                  "nominal policy of the system's own from reset, e.g. 'mpc racing' on the kart")
+    nominal_rollouts: int = setting(10, "closed-loop episodes from reset per run behind --nominal")
     quick: bool = setting(False, "a smoke run of the whole pipeline: 2 seeds x 3 episodes, small samples")
     eval_samples: int = EVAL_SAMPLES  #: certified evaluation states (seed 0, never used in training)
 
@@ -62,8 +65,8 @@ class ExperimentSettings:
             return
         if self.seeds < 2:
             raise InputError(f"seeds {self.seeds}: need at least 2 seeds for an interval", param="seeds")
-        if self.episodes < 1 or self.rollouts < 1:
-            raise InputError("episodes and rollouts must be >= 1", param="episodes")
+        if self.episodes < 1 or self.rollouts < 1 or self.nominal_rollouts < 1:
+            raise InputError("episodes, rollouts and nominal_rollouts must be >= 1", param="episodes")
 
     def resolved(self) -> tuple[ExperimentSettings, TrainConfig]:
         """``(settings, base training configuration)``, with the ``quick`` preset applied (the test suite runs it)."""

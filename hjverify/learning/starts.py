@@ -1,5 +1,6 @@
-"""Where a training episode starts: the environment's reset distribution, or — for a share of the episodes — an
-*exploring start* inside the constraint set, so that the safety critic sees the states it is judged on.
+"""Where a training episode starts: the environment's reset distribution, or — in *exploring episodes* added
+between the training episodes — inside the constraint set, so that the safety critic sees the states it is
+judged on.
 
 The safety critic is audited on states drawn uniformly from the system's sample box inside the constraints; an
 agent that only ever starts from the reset distribution (CartPole: every coordinate within ±0.05) and stays near
@@ -12,9 +13,13 @@ for the annealed recipe). Two kinds of exploring start (:attr:`TrainConfig.explo
   the box while there are none yet. The monitor's curves of such a run are then measured on states it trained
   from; the threshold and the evaluation use their own held-out samples.
 
-Which episodes explore is a fixed schedule (episode ``e`` explores when ``⌊(e + 1)·f⌋ > ⌊e·f⌋`` for the share
-``f``), so every seed has the same reset episodes and their returns line up over seeds. Each episode's log record
-says how it started (``"start"``).
+``TrainConfig.episodes`` counts the training episodes (from reset) only: with ``explore_starts = r``, training
+episode ``e`` is followed by ``⌊(e + 1)·r⌋ − ⌊e·r⌋`` exploring episodes (``r`` of them per training episode on
+average), a fixed schedule (:meth:`Starts.plan`), so every seed has the same training episodes and their returns
+line up over seeds, and a configuration with exploring starts is compared with one without at the same number of
+training episodes. The safety discount's schedule and the monitor count training episodes; exploring episodes
+learn like the others (the replay, every update). Each episode's log record says how it started (``"start"``:
+``"reset"``, ``"box"`` or ``"counterexample"``) and which training episode it belongs to (``"episode"``).
 """
 
 from __future__ import annotations
@@ -35,14 +40,18 @@ class Starts:
         self.rng = np.random.default_rng([START_STREAM, int(cfg.seed)])
         self.pool = np.zeros((0, system.state_dim))  #: the last monitor point's counterexamples
 
-    def explores(self, ep: int) -> bool:
-        """Whether episode ``ep`` (0-based) starts inside the constraint set rather than from reset."""
-        f = float(self.cfg.explore_starts)
-        return f > 0 and int((ep + 1) * f) > int(ep * f)
+    def plan(self) -> list[tuple[int, bool]]:
+        """``(training episode, exploring)`` of every episode of the run, in order."""
+        r, out = float(self.cfg.explore_starts), []
+        for e in range(self.cfg.episodes):
+            out.append((e, False))
+            out += [(e, True)] * (int((e + 1) * r) - int(e * r))
+        return out
 
-    def begin(self, env, ep: int, obs):
-        """After ``env.reset``: move the environment to episode ``ep``'s start; returns ``(observation, kind)``."""
-        if not self.explores(ep):
+    def begin(self, env, exploring: bool, obs):
+        """After ``env.reset``: move the environment to an exploring start if ``exploring``; returns
+        ``(observation, kind)``."""
+        if not exploring:
             return obs, "reset"
         if self.cfg.explore_from == "counterexamples" and len(self.pool):
             state, kind = self.pool[self.rng.integers(len(self.pool))], "counterexample"

@@ -83,12 +83,13 @@ class _Run:
         q = fast.q_safe(obs) if fast is not None else agent.q_safe(obs)
         return least_restrictive(q, a_nom, self.threshold)
 
-    def episode(self, ep: int) -> dict:
-        """One episode with the updates after every step; returns its log record."""
+    def episode(self, ep: int, exploring: bool = False) -> dict:
+        """One episode of training episode ``ep`` (or an exploring one after it) with the updates after every
+        step; returns its log record."""
         cfg, env, system, link = self.cfg, self.env, self.system, self.link
         self.agent.gamma_safety = cfg.safety_gamma_at(ep)
-        obs, _ = env.reset(seed=cfg.seed if ep == 0 else None)
-        obs, start = self.starts.begin(env, ep, link.observation(env, obs))
+        obs, _ = env.reset(seed=cfg.seed if ep == 0 and not exploring else None)
+        obs, start = self.starts.begin(env, exploring, link.observation(env, obs))
         g = float(system.margin(link.state(env)))
         ep_ret, ep_len, overrides = 0.0, 0, 0
         losses: dict[str, list[float]] = {"q_loss": [], "policy_loss": [], "safety_loss": [], "entropy": []}
@@ -139,10 +140,11 @@ def _train(system, cfg, progress, certificates, stages: Stages) -> TrainingResul
     res = TrainingResult(run.system.name, cfg, run.agent)
     with stages(f"training ({cfg.episodes} episodes)"):
         run.t0 = time.perf_counter()
-        for ep in range(cfg.episodes):
+        for ep, exploring in run.starts.plan():
             check_interrupt()
-            rec = run.episode(ep)
-            run.monitor(ep, rec)
+            rec = run.episode(ep, exploring)
+            if not exploring:
+                run.monitor(ep, rec)
             res.log.append(rec)
             if progress is not None:
                 progress(rec)

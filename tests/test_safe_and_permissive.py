@@ -18,13 +18,18 @@ from hjverify.systems import get_system
 from hjverify.systems.env import env_link
 
 
-@pytest.mark.parametrize("share", [0.0, 0.25, 0.5, 1.0, 0.3])
-def test_the_schedule_explores_the_share_of_episodes_it_is_given(share):
+@pytest.mark.parametrize("ratio", [0.0, 0.25, 0.5, 1.0, 0.3, 4.0])
+def test_the_plan_adds_the_exploring_episodes_it_is_given_between_the_training_episodes(ratio):
     system = get_system("cartpole")
-    s = Starts(system, env_link(system), TrainConfig(explore_starts=share))
-    flags = [s.explores(e) for e in range(200)]
-    assert sum(flags) == int(200 * share)  # floor(n f) of the first n episodes, whatever n
-    assert all(sum(flags[:n]) == int(n * share) for n in range(1, 201))
+    cfg = TrainConfig(episodes=200, explore_starts=ratio)
+    plan = Starts(system, env_link(system), cfg).plan()
+    training = [e for e, exploring in plan if not exploring]
+    assert training == list(range(200))  # every training episode, in order, whatever the ratio
+    for n in range(1, 201):  # after n training episodes: floor(n r) exploring ones, each after its episode
+        upto = plan[: plan.index((n - 1, False)) + 1]
+        after = [p for p in plan[plan.index((n - 1, False)) + 1:] if p[0] == n - 1]
+        assert sum(x for _, x in upto + after) == int(n * ratio)
+        assert all(p == (n - 1, True) for p in after)
 
 
 def test_a_box_start_puts_the_environment_in_a_state_inside_the_constraints():
@@ -35,7 +40,7 @@ def test_a_box_start_puts_the_environment_in_a_state_inside_the_constraints():
     env = link.make()
     for ep in range(20):
         obs, _ = env.reset(seed=ep)
-        obs, kind = s.begin(env, ep, obs)
+        obs, kind = s.begin(env, True, obs)
         state = link.state(env)
         assert kind == "box" and system.margin(state) >= 0 and np.all(state >= low) and np.all(state <= high)
         assert np.array_equal(obs, state.astype(np.float32))
@@ -59,13 +64,14 @@ def test_counterexamples_are_exactly_the_monitor_states_the_critic_got_wrong():
     link = env_link(system)
     env = link.make()
     env.reset(seed=0)
-    obs, kind = s.begin(env, 1, None)  # episode 1 explores under the share 0.5
+    assert s.begin(env, False, "obs") == ("obs", "reset")
+    obs, kind = s.begin(env, True, None)
     assert kind == "counterexample" and any(np.array_equal(link.state(env), r) for r in states[[0, 1]])
 
 
 def test_exploring_starts_are_checked():
     with pytest.raises(InputError, match="explore_starts"):
-        TrainConfig(explore_starts=1.5)
+        TrainConfig(explore_starts=-0.5)
     with pytest.raises(InputError, match="explore_starts"):
         TrainConfig(filter="shield", explore_starts=0.5)
     with pytest.raises(InputError, match="monitor_every"):
@@ -76,23 +82,26 @@ def test_exploring_starts_are_checked():
 
 
 def test_a_run_with_exploring_starts_logs_them_and_reports_its_reset_episodes_apart():
-    cfg = TrainConfig(episodes=6, explore_starts=0.5, learning_starts=20, batch_size=16, max_episode_steps=60)
+    cfg = TrainConfig(episodes=3, explore_starts=1.0, learning_starts=20, batch_size=16, max_episode_steps=60)
     res = train("cartpole", cfg)
-    assert [r["start"] for r in res.log] == ["reset", "box"] * 3
+    assert [(r["episode"], r["start"]) for r in res.log] == [(0, "reset"), (0, "box"), (1, "reset"), (1, "box"),
+                                                             (2, "reset"), (2, "box")]
     s = res.summary()
     reset = [r for r in res.log if r["start"] == "reset"]
     assert s["mean_return"] == pytest.approx(np.mean([r["return"] for r in reset]))
-    assert s["failures"] == sum(r["failed"] for r in reset) and s["exploring_episodes"] == 3
+    assert s["episodes"] == 3 and s["exploring_episodes"] == 3
+    assert s["failures"] == sum(r["failed"] for r in reset)
     assert s["exploring_failures"] == sum(r["failed"] for r in res.log if r["start"] == "box")
 
 
 def test_the_compiled_trainer_takes_the_same_starts():
     from hjverify.learning.jax_train import train_seeds
 
-    cfg = TrainConfig(episodes=4, explore_starts=0.5, learning_starts=20, batch_size=16, max_episode_steps=40,
+    cfg = TrainConfig(episodes=2, explore_starts=1.5, learning_starts=20, batch_size=16, max_episode_steps=40,
                       updates="jax")
     res = train_seeds("cartpole", [cfg], mapping="loop", trace=True)[0]
-    assert [r["start"] for r in res.log] == ["reset", "box"] * 2
+    assert [(r["episode"], r["start"]) for r in res.log] == [(0, "reset"), (0, "box"), (1, "reset"), (1, "box"),
+                                                             (1, "box")]
     ref = Starts(get_system("cartpole"), env_link("cartpole"), cfg)  # the same stream: the same box states
     for r in res.log:
         if r["start"] == "box":
@@ -130,3 +139,35 @@ def test_the_targets_are_the_means_over_seeds_and_judged_by_their_intervals():
     assert t["false_unsafe_upper"]["mean"] == pytest.approx(30.0) and t["false_unsafe_upper"]["met_mean"]
     assert not t["false_unsafe_upper"]["met_interval"]  # the interval reaches 40 %
     assert not t["grid_gap"]["met_interval"] and t["grid_gap"]["hi"] == pytest.approx(7.0)
+
+
+def test_counterexample_guided_runs_start_from_the_monitors_counterexamples_once_there_are_some():
+    cfg = TrainConfig(episodes=4, explore_starts=1.0, explore_from="counterexamples", monitor_every=1,
+                      monitor_samples=200, learning_starts=20, batch_size=16, max_episode_steps=40)
+    res = train("cartpole", cfg)
+    starts = [r["start"] for r in res.log]
+    assert starts[:2] == ["reset", "counterexample"]  # the first monitor point (after episode 0) found some
+    assert set(starts[1::2]) == {"counterexample"} and set(starts[0::2]) == {"reset"}
+    assert [r["episode"] for r in res.log if "monitor" in r] == [0, 1, 2, 3]  # training episodes only
+
+
+def test_the_experiment_reports_a_nominal_policy_of_the_systems_own_and_refuses_others():
+    from hjverify.learning.experiment import _markdown
+    from hjverify.learning.experiment import run_experiment
+    from hjverify.learning.settings import ExperimentSettings
+
+    with pytest.raises(InputError, match="cartpole's own: it has none"):
+        run_experiment("cartpole", ExperimentSettings(nominal="mpc racing", configs=("sac",)))
+    with pytest.raises(InputError, match="always runs the uniformly random"):
+        run_experiment("kart", ExperimentSettings(nominal="uniform random", configs=("sac",)))
+    exp = _fake_experiment(cl_cert=[20.0, 24.0], grid_cert=[17.0, 17.0], fs_upper=[0.5, 0.9],
+                           fu_upper=[20.0, 40.0], over=[25.0, 35.0])
+    for i, r in enumerate(exp["runs"]):
+        r["evaluation"]["nominal"] = {"policy": "mpc racing", "episodes": 3, "failures": i / 4,
+                                      "override_rate": 0.1, "mean_return": 300.0 + i}
+    a = analyse(exp)
+    assert a["nominal"] == {"policy": "mpc racing", "episodes": 3}
+    assert a["agents"]["guided"]["nominal_failures"]["per_seed"] == [0.0, 25.0]
+    assert a["agents"]["shield"]["nominal_return"]["mean"] == pytest.approx(302.5)
+    text = _markdown(a, "hjverify experiment kart")
+    assert "closed loop, nominal mpc racing, failures from reset (%) | 12.5" in text
