@@ -152,8 +152,7 @@ def test_counterexample_guided_runs_start_from_the_monitors_counterexamples_once
 
 
 def test_the_experiment_reports_a_nominal_policy_of_the_systems_own_and_refuses_others():
-    from hjverify.learning.experiment import _markdown
-    from hjverify.learning.experiment import run_experiment
+    from hjverify.learning.experiment import _markdown, run_experiment
     from hjverify.learning.settings import ExperimentSettings
 
     with pytest.raises(InputError, match="cartpole's own: it has none"):

@@ -38,10 +38,10 @@ from .._json import dumps
 from ..agent.config import TrainConfig
 from ..cache import DiskCache
 from ..cluster import connect, run_jobs
+from ..errors import InputError
 from ..evaluate.critics import agent_critic, grid_critic
 from ..evaluate.metrics import certified_rates
 from ..evaluate.report import code_span, escape
-from ..errors import InputError
 from ..evaluate.rollouts import run_filtered, run_shield, start_states
 from ..plotting import new_figure, save_png
 from ..safeio import atomic_path
