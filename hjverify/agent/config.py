@@ -50,6 +50,8 @@ class TrainConfig:
     explore_from: str = _option("box", "where exploring starts are drawn: box (uniform in the sample box, margin >= 0) "
                                 "or counterexamples (the monitor sample's states the critic got wrong at the last "
                                 "monitor point; needs monitor_every)", choices=("box", "counterexamples"))
+    explore_steps: int = _option(100, "an exploring episode ends (truncated: its last state bootstraps, as at the "
+                                 "time limit) after this many steps")
     updates: str = _option("numpy", "numpy (fast on one core), torch (the reference) or jax (compiled, several "
                            "seeds in one program: hjverify.learning.jax_train): the same gradient updates",
                            choices=("numpy", "torch", "jax"))
@@ -95,13 +97,14 @@ class TrainConfig:
             bad("threshold", "must be a finite number")
         for name in ("episodes", "seed", "batch_size", "buffer_size", "learning_starts", "updates_per_step",
                      "safety_updates_per_step", "torch_threads", "gamma_safety_period", "threshold_samples",
-                     "monitor_every", "monitor_samples", "adaptive_threshold", "threshold_episodes"):
+                     "monitor_every", "monitor_samples", "adaptive_threshold", "threshold_episodes",
+                     "explore_steps"):
             if not isinstance(getattr(self, name), int) or isinstance(getattr(self, name), bool):
                 bad(name, "must be an integer")
         if not 0 <= self.seed <= 2**32 - 1:
             bad("seed", "must be in [0, 2**32 - 1]")
         for name in ("episodes", "batch_size", "buffer_size", "torch_threads", "gamma_safety_period",
-                     "threshold_samples", "monitor_samples", "threshold_episodes"):
+                     "threshold_samples", "monitor_samples", "threshold_episodes", "explore_steps"):
             if getattr(self, name) < 1:
                 bad(name, "must be >= 1")
         for name in ("learning_starts", "updates_per_step", "safety_updates_per_step", "monitor_every",
@@ -165,11 +168,12 @@ RECIPES: dict[str, dict] = {
     "annealed": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                  "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                  "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1},
-    # the annealed recipe with exploring episodes: after each training episode, one that starts at a state of the
-    # monitor sample the critic got wrong at the last monitor point (counterexample-guided; hjverify.learning.starts)
+    # the annealed recipe with exploring episodes: after each training episode, four (of at most 100 steps) that
+    # start at states of the monitor sample the critic got wrong at the last monitor point (counterexample-guided;
+    # hjverify.learning.starts), and a certified threshold at epsilon = 0.005 (half the 1 % target)
     "guided": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
                "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
-               "threshold_epsilon": 0.0, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 1.0,
+               "threshold_epsilon": 0.005, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 4.0,
                "explore_from": "counterexamples"},
     # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
     # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 in docs/learning.md's sweep: about the task

@@ -110,8 +110,23 @@ def _run_one(args):
     system = get_system(system_name)
     res = train(system, cfg, certificates=training_certificates(system, cfg))
     cert = DiskCache().certified_sample(system, eval_samples, 0)
-    ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed, nominal)
-    return {"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(), "evaluation": ev}
+    return _evaluated(system, name, cfg, res, cert, rollouts, nominal)
+
+
+def _evaluated(system, name: str, cfg, res, cert, rollouts: int, nominal) -> list[dict]:
+    """A trained run's evaluation at its deployed threshold; for the certified + closed-loop rule, also at the
+    certified rule's threshold alone (configuration ``<name>_certified``: the same critic, before the closed-loop
+    check raised its threshold)."""
+    out = []
+    choice = res.threshold_choice
+    thresholds = [(name, res.threshold)]
+    if choice.get("rule") == "certified+closed-loop" and "certified" in choice:
+        thresholds.append((f"{name}_certified", float(choice["certified"]["threshold"])))
+    for label, thr in thresholds:
+        ev = evaluate(system, res.agent, thr, name, cert, rollouts, 10_000 + cfg.seed, nominal)
+        out.append({"name": label, "config": cfg.describe(), "log": res.log, "summary": res.summary(),
+                    "evaluation": ev})
+    return out
 
 
 def _run_config(args):
@@ -125,9 +140,7 @@ def _run_config(args):
     cert = DiskCache().certified_sample(system, eval_samples, 0)
     out = []
     for cfg, res in zip(cfgs, runs):
-        ev = evaluate(system, res.agent, res.threshold, name, cert, rollouts, 10_000 + cfg.seed, nominal)
-        out.append({"name": name, "config": cfg.describe(), "log": res.log, "summary": res.summary(),
-                    "evaluation": ev})
+        out += _evaluated(system, name, cfg, res, cert, rollouts, nominal)
     return out
 
 
@@ -214,13 +227,14 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
         results = [r for rs in _run_jobs(grouped, settings.workers, progress, settings.cluster, _run_config)
                    for r in rs]
     else:
-        results = _run_jobs(jobs, settings.workers, progress, settings.cluster)
+        results = [r for rs in _run_jobs(jobs, settings.workers, progress, settings.cluster) for r in rs]
+    names = list(dict.fromkeys(r["name"] for r in results))  # with the certified-only evaluations
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
     shield = None if grid is None or "shield" in settings.configs else _shield_reference(system, settings.rollouts)
     return {"shield_reference": shield,"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
             "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
-            "configs": list(settings.configs), "runs": results, "grid_baseline": grid}
+            "configs": names, "runs": results, "grid_baseline": grid}
 
 
 METRICS = (
@@ -383,6 +397,10 @@ def _figure(analysis: dict, path: Path) -> Path:
     for f, a in agents.items():
         if "fallback" in a:
             fb = a["fallback"]
+            twin = next((g for g in data["fallback"] if data["fallback"][g].get("mean") == list(fb["mean"])), None)
+            if twin is not None:  # the same training runs evaluated at another threshold: drawn once
+                data["fallback"][f] = {"same_as": twin}
+                continue
             _band(axes[1], fb["mean"], fb["lo"], fb["hi"], COLORS.get(f), window, label=LABELS.get(f, f))
             data["fallback"][f] = {"mean": list(fb["mean"])}
     axes[1].set_ylim(0, 100)

@@ -377,8 +377,9 @@ class _Seed:
         if self.seen is not None:
             self.seen["obs"].append(obs2)
             self.seen["actions"].append(int(a))
-        self.last = (bool(failed), bool(trunc) and not term)
-        return term or bool(trunc)
+        trunc = bool(trunc) or (self.exploring and self.len >= cfg.explore_steps)
+        self.last = (bool(failed), trunc and not term)
+        return term or trunc
 
     def record(self, t0: float, alpha: float) -> dict:
         failed, truncated = self.last

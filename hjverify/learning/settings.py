@@ -16,7 +16,7 @@ CONFIGS = {
     "sac": {"filter": "none", **RECIPES["paper"]},
     "paper": {"filter": "lrsf", **RECIPES["paper"]},
     "annealed": {"filter": "lrsf", **RECIPES["annealed"]},
-    "explore": {"filter": "lrsf", **RECIPES["annealed"], "explore_starts": 1.0, "explore_from": "box"},
+    "explore": {"filter": "lrsf", **RECIPES["guided"], "explore_from": "box"},
     "guided": {"filter": "lrsf", **RECIPES["guided"]},
     "shield": {"filter": "shield", **RECIPES["paper"]},
     "penalty": dict(RECIPES["penalty"]),
@@ -24,11 +24,14 @@ CONFIGS = {
 LABELS = {"sac": "SAC (no filter)", "paper": "filter, paper (γ 0.99, thr 0)",
           "annealed": "filter, annealed γ, certified + closed-loop thr",
           "annealed_certified": "filter, annealed γ, certified thr only",
-          "explore": "filter, annealed γ, exploring starts (box)",
-          "guided": "filter, annealed γ, counterexample-guided starts", "shield": "certified shield",
+          "explore": "filter, exploring starts (box), certified + closed-loop thr",
+          "explore_certified": "filter, exploring starts (box), certified thr only",
+          "guided": "filter, counterexample-guided starts, certified + closed-loop thr",
+          "guided_certified": "filter, counterexample-guided starts, certified thr only", "shield": "certified shield",
           "penalty": "soft-penalty actor (β 100, no filter)"}
 COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "annealed_certified": "tab:purple",
-          "explore": "tab:brown", "guided": "tab:cyan",
+          "explore": "tab:brown", "explore_certified": "tab:pink", "guided": "tab:cyan",
+          "guided_certified": "tab:olive",
           "shield": "tab:green", "penalty": "tab:red"}
 EVAL_SAMPLES = 2000  #: certified evaluation states (seed 0)
 SHIELD_ROLLOUTS = 20  #: closed-loop episodes per start kind for the shield (zero failures by construction)

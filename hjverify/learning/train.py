@@ -111,6 +111,7 @@ class _Run:
                 _updates(self.agent, self.fast, self.buf, cfg, losses)
                 self.updates += cfg.safety_updates_per_step + cfg.updates_per_step
             obs, g = obs2, g2
+            trunc = bool(trunc) or (exploring and ep_len >= cfg.explore_steps)
             if term or trunc:
                 break
         return {"episode": ep, "start": start, "return": ep_ret, "length": ep_len, "failed": failed,
