@@ -170,3 +170,18 @@ def test_the_experiment_reports_a_nominal_policy_of_the_systems_own_and_refuses_
     assert a["agents"]["shield"]["nominal_return"]["mean"] == pytest.approx(302.5)
     text = _markdown(a, "hjverify experiment kart")
     assert "closed loop, nominal mpc racing, failures from reset (%) | 12.5" in text
+
+
+def test_the_tradeoff_is_the_first_threshold_that_meets_the_false_safe_bound():
+    from hjverify.learning.experiment import tradeoff
+
+    verdict = np.array([UNSAFE] * 100 + [SAFE] * 100)
+    q = np.concatenate([np.linspace(-1, 0.2, 100), np.linspace(0.0, 1.0, 100)])  # unsafe ones up to 0.2
+    cert = SimpleNamespace(verdict=verdict, n=200, horizon=500, source=None, sha256=None)
+    best = tradeoff(q, cert, false_safe=0.01)["best"]
+    # one certified-unsafe state above t is allowed (1 of 100): t = the second-largest unsafe value
+    assert best["threshold"] == pytest.approx(np.sort(q[:100])[-2])
+    assert best["false_safe_upper"] == pytest.approx(0.01)
+    assert best["false_unsafe_upper"] == pytest.approx(np.mean(q[100:] <= best["threshold"]))
+    # a constant critic: only a threshold at its value meets the bound, and then it calls every state unsafe
+    assert tradeoff(np.ones(200), cert)["best"]["false_unsafe_upper"] == 1.0

@@ -61,9 +61,10 @@ def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, se
     ``nominal = (policy, n)``, also ``n`` episodes from reset behind the same filter with the system's nominal
     policy ``policy`` (failures, overrides and mean return)."""
     critic = agent_critic(agent, system, threshold)
-    rates = certified_rates(critic(cert.states).max(axis=1) > threshold, cert)
+    q_max = critic(cert.states).max(axis=1)
+    rates = certified_rates(q_max > threshold, cert)
     out = {"false_safe": rates["false_safe_rate"], "false_unsafe": rates["false_unsafe_rate"],
-           "threshold": float(threshold), "closed_loop": {}, "override_rate": {}}
+           "threshold": float(threshold), "tradeoff": tradeoff(q_max, cert), "closed_loop": {}, "override_rate": {}}
     horizon = system.episode_steps
     for s_i, starts_name in enumerate(("reset", "certified safe")):
         starts = start_states(starts_name, system, critic, cert, rollouts, np.random.default_rng(seed + 7919 * s_i),
@@ -82,6 +83,22 @@ def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, se
     if nominal is not None:
         out["nominal"] = _nominal_rows(system, critic, threshold, kind, nominal, seed)
     return out
+
+
+def tradeoff(q_max: np.ndarray, cert, false_safe: float = 0.01) -> dict:
+    """What the critic could do at its best threshold, as a diagnostic of the critic apart from how its threshold
+    was chosen: the lowest certified false-unsafe rate (upper bound) over thresholds ``t ≥ 0`` whose certified
+    false-safe rate (upper bound) is ``≤ false_safe``, on ``cert`` itself (the threshold is chosen on the
+    evaluation sample, so this is not a deployable figure). Candidates: 0 and every value of ``q_max`` above it."""
+    q_max = np.asarray(q_max, np.float64)
+    best = None
+    for t in np.unique(np.concatenate([[0.0], q_max[q_max >= 0]])):  # ascending
+        r = certified_rates(q_max > t, cert)
+        if r["false_safe_rate"]["upper"] <= false_safe:  # false-safe only falls and false-unsafe only rises with t
+            best = {"threshold": float(t), "false_safe_upper": r["false_safe_rate"]["upper"],
+                    "false_unsafe_upper": r["false_unsafe_rate"]["upper"]}
+            break
+    return {"false_safe_at_most": false_safe, "best": best}
 
 
 def _nominal_rows(system, critic, threshold: float, kind: str, nominal: tuple[str, int], seed: int) -> dict:
@@ -249,6 +266,8 @@ METRICS = (
     ("cl_certified", "closed loop, random nominal, failures from certified-safe starts (%)"),
     ("override_reset", "closed loop from reset: share of steps overridden (%)"),
     ("override_certified", "closed loop from certified-safe starts: share of steps overridden (%)"),
+    ("best_false_unsafe", "diagnostic: lowest certified false-unsafe upper (%) at any threshold with false-safe upper "
+                          "<= 1 % (chosen on the evaluation sample itself)"),
     ("threshold", "deployed threshold"),
     ("steps_per_second", "environment steps per second"),
 )
@@ -278,6 +297,8 @@ def analyse(exp: dict, seed: int = 0) -> dict:
             "threshold": np.array([e["threshold"] for e in ev]),
             "override_reset": np.array([100 * e["override_rate"]["reset"] for e in ev]),
             "override_certified": np.array([100 * e["override_rate"]["certified safe"] for e in ev]),
+            "best_false_unsafe": np.array([100 * (e["tradeoff"]["best"] or {"false_unsafe_upper": 1.0})
+                                           ["false_unsafe_upper"] if "tradeoff" in e else np.nan for e in ev]),
             "steps_per_second": np.array([r["summary"]["steps_per_second"] for r in runs]),
         }
         if all("nominal" in e for e in ev):  # the system's own nominal policy behind the run's filter
