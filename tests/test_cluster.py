@@ -86,7 +86,9 @@ def test_the_experiment_on_a_two_worker_cluster_gives_the_single_process_numbers
     there = run_experiment("cartpole", ExperimentSettings(**settings, cluster="local:2"))
     a, b = (json.loads(json.dumps(_untimed(r), default=str)) for r in (here, there))
     assert a == b
-    assert len(a["runs"]) == 4 and all(r["summary"]["env_steps"] > 0 for r in a["runs"])
+    # sac's 2 runs, annealed's 2, and annealed's 2 again at the certified threshold alone
+    assert [r["name"] for r in a["runs"]] == ["sac"] * 2 + ["annealed", "annealed_certified"] * 2
+    assert all(r["summary"]["env_steps"] > 0 for r in a["runs"])
 
 
 def test_jobs_come_back_in_order_and_errors_surface(client):
