@@ -131,10 +131,12 @@ def test_the_experiment_runs_on_the_compiled_trainer():
     exp = run_experiment("cartpole", ExperimentSettings(quick=True, trainer="jax", configs=("sac", "annealed"),
                                                         workers=1))
     runs = exp["runs"]
-    assert [r["name"] for r in runs] == ["sac", "sac", "annealed", "annealed"]
-    assert [r["config"]["seed"] for r in runs] == [0, 1, 0, 1] and all(r["config"]["updates"] == "jax" for r in runs)
+    # annealed's runs are evaluated twice: at the deployed threshold and at the certified one alone
+    assert [r["name"] for r in runs] == ["sac", "sac"] + ["annealed", "annealed_certified"] * 2
+    assert [r["config"]["seed"] for r in runs] == [0, 1, 0, 0, 1, 1]
+    assert all(r["config"]["updates"] == "jax" for r in runs)
     assert all(len(r["log"]) == 3 and "closed_loop" in r["evaluation"] for r in runs)
-    assert set(analyse(exp)["agents"]) == {"sac", "annealed"}
+    assert set(analyse(exp)["agents"]) == {"sac", "annealed", "annealed_certified"}
     with pytest.raises(InputError, match="trainer"):
         ExperimentSettings(trainer="tensorflow")
 

@@ -415,15 +415,7 @@ def _figure(analysis: dict, path: Path) -> Path:
                    fontsize=7)
     axes[0].set(xlabel="training episode (from reset)", ylabel="return")
     axes[0].set_title(f"Return (mean over seeds, 95 % bootstrap band{smooth})", fontsize=9)
-    for f, a in agents.items():
-        if "fallback" in a:
-            fb = a["fallback"]
-            twin = next((g for g in data["fallback"] if data["fallback"][g].get("mean") == list(fb["mean"])), None)
-            if twin is not None:  # the same training runs evaluated at another threshold: drawn once
-                data["fallback"][f] = {"same_as": twin}
-                continue
-            _band(axes[1], fb["mean"], fb["lo"], fb["hi"], COLORS.get(f), window, label=LABELS.get(f, f))
-            data["fallback"][f] = {"mean": list(fb["mean"])}
+    _fallback_curves(axes[1], agents, data, window)
     axes[1].set_ylim(0, 100)
     axes[1].set(xlabel="training episode (from reset)", ylabel="% of the episode's actions")
     axes[1].set_title(f"Intervention: share of actions replaced by the fallback{smooth}\n(the rest: the policy's, "
@@ -447,6 +439,20 @@ def _figure(analysis: dict, path: Path) -> Path:
                  "configuration", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path, data)
+
+
+def _fallback_curves(ax, agents: dict, data: dict, window: int) -> None:
+    """The intervention breakdown of every filtered configuration (the same runs at another threshold: once)."""
+    for f, a in agents.items():
+        if "fallback" not in a:
+            continue
+        fb = a["fallback"]
+        twin = next((g for g in data["fallback"] if data["fallback"][g].get("mean") == list(fb["mean"])), None)
+        if twin is not None:
+            data["fallback"][f] = {"same_as": twin}
+            continue
+        _band(ax, fb["mean"], fb["lo"], fb["hi"], COLORS.get(f), window, label=LABELS.get(f, f))
+        data["fallback"][f] = {"mean": list(fb["mean"])}
 
 
 def _band(ax, mean, lo, hi, color, window: int, label=None) -> None:
