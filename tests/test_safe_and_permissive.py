@@ -3,6 +3,7 @@ a safe and permissive filter."""
 
 from __future__ import annotations
 
+from fractions import Fraction
 from types import SimpleNamespace
 
 import numpy as np
@@ -18,7 +19,7 @@ from hjverify.systems import get_system
 from hjverify.systems.env import env_link
 
 
-@pytest.mark.parametrize("ratio", [0.0, 0.25, 0.5, 1.0, 0.3, 4.0])
+@pytest.mark.parametrize("ratio", [0.0, 0.25, 0.5, 1.0, 0.3, 4.0, 0.29, 0.58, 2.3])
 def test_the_plan_adds_the_exploring_episodes_it_is_given_between_the_training_episodes(ratio):
     system = get_system("cartpole")
     cfg = TrainConfig(episodes=200, explore_starts=ratio)
@@ -28,7 +29,7 @@ def test_the_plan_adds_the_exploring_episodes_it_is_given_between_the_training_e
     for n in range(1, 201):  # after n training episodes: floor(n r) exploring ones, each after its episode
         upto = plan[: plan.index((n - 1, False)) + 1]
         after = [p for p in plan[plan.index((n - 1, False)) + 1:] if p[0] == n - 1]
-        assert sum(x for _, x in upto + after) == int(n * ratio)
+        assert sum(x for _, x in upto + after) == int(n * Fraction(str(ratio)))  # exact: 100 × 0.29 is 29
         assert all(p == (n - 1, True) for p in after)
 
 
@@ -91,6 +92,7 @@ def test_a_run_with_exploring_starts_logs_them_and_reports_its_reset_episodes_ap
     assert s["mean_return"] == pytest.approx(np.mean([r["return"] for r in reset]))
     assert s["episodes"] == 3 and s["exploring_episodes"] == 3
     assert s["failures"] == sum(r["failed"] for r in reset)
+    assert s["shield_rate"] == pytest.approx(sum(r["overrides"] for r in reset) / sum(r["length"] for r in reset))
     assert s["exploring_failures"] == sum(r["failed"] for r in res.log if r["start"] == "box")
 
 
@@ -129,16 +131,19 @@ def _fake_experiment(cl_cert, grid_cert, fs_upper, fu_upper, over, shield_over=2
 
 
 def test_the_targets_are_the_means_over_seeds_and_judged_by_their_intervals():
-    exp = _fake_experiment(cl_cert=[20.0, 24.0], grid_cert=[17.0, 17.0], fs_upper=[0.5, 0.9],
+    exp = _fake_experiment(cl_cert=[20.0, 28.0], grid_cert=[17.0, 21.0], fs_upper=[0.5, 0.9],
                            fu_upper=[20.0, 40.0], over=[25.0, 35.0])
     t = analyse(exp)["targets"]["guided"]
     assert set(t) == {k for k, *_ in TARGETS}
     assert t["grid_gap"]["mean"] == pytest.approx(5.0)  # (3 + 7) / 2: the gap is taken seed by seed
     assert t["override_ratio"]["mean"] == pytest.approx(1.5)  # 30 % over the shield's 20 %
+    assert t["override_ratio"]["met_mean"] and not t["override_ratio"]["met_interval"]  # 35 / 20 at one seed
     assert t["false_safe_upper"]["met_interval"] and t["false_safe_upper"]["hi"] == pytest.approx(0.9)
     assert t["false_unsafe_upper"]["mean"] == pytest.approx(30.0) and t["false_unsafe_upper"]["met_mean"]
     assert not t["false_unsafe_upper"]["met_interval"]  # the interval reaches 40 %
-    assert not t["grid_gap"]["met_interval"] and t["grid_gap"]["hi"] == pytest.approx(7.0)
+    assert not t["grid_gap"]["met_interval"] and t["grid_gap"]["hi"] == pytest.approx(7.0)  # seed by seed: 3, 7
+    del exp["grid_baseline"]  # without the grid's closed loop the other targets are still judged
+    assert set(analyse(exp)["targets"]["guided"]) == {"false_safe_upper", "false_unsafe_upper", "override_ratio"}
 
 
 def test_counterexample_guided_runs_start_from_the_monitors_counterexamples_once_there_are_some():
@@ -185,3 +190,19 @@ def test_the_tradeoff_is_the_first_threshold_that_meets_the_false_safe_bound():
     assert best["false_unsafe_upper"] == pytest.approx(np.mean(q[100:] <= best["threshold"]))
     # a constant critic: only a threshold at its value meets the bound, and then it calls every state unsafe
     assert tradeoff(np.ones(200), cert)["best"]["false_unsafe_upper"] == 1.0
+
+
+@pytest.mark.parametrize("updates", ["numpy", "jax"])
+def test_capped_exploring_episodes_are_truncated_not_terminal_and_monitor_only_training_episodes(updates):
+    from hjverify.learning.jax_train import train_seeds
+
+    cfg = TrainConfig(episodes=3, explore_starts=1.0, explore_from="counterexamples", explore_steps=5,
+                      monitor_every=1, monitor_samples=200, learning_starts=20, batch_size=16,
+                      max_episode_steps=60, updates=updates)
+    res = train("cartpole", cfg) if updates == "numpy" else train_seeds("cartpole", [cfg], mapping="loop")[0]
+    explored = [r for r in res.log if r["start"] != "reset"]
+    assert len(explored) == 3 and all(r["length"] <= 5 for r in explored)
+    assert all(r["truncated"] for r in explored if not r["failed"])  # capped: truncated, so it bootstraps
+    assert [r["episode"] for r in res.log if "monitor" in r] == [0, 1, 2]
+    assert all("monitor" not in r for r in explored)
+    assert [(r["episode"], r["start"]) for r in res.log][::2] == [(0, "reset"), (1, "reset"), (2, "reset")]

@@ -7,9 +7,11 @@ Configurations (each trained with the same SAC, seeds 0…k−1):
 * ``paper`` — the seed paper's least-restrictive filter: γ = 0.99, threshold 0;
 * ``annealed`` — γ annealed 0.9 → 0.999 and the threshold chosen after training from a held-out certified sample
   (:data:`hjverify.agent.config.RECIPES`);
-* ``explore`` / ``guided`` — the annealed recipe with half the episodes started inside the constraint set:
-  uniformly (``explore``), or at the monitor sample's states the critic got wrong (``guided``,
-  counterexample-guided; :mod:`hjverify.learning.starts`);
+* ``guided`` / ``explore`` — the guided recipe: the annealed one with four exploring episodes per training
+  episode started inside the constraint set at the monitor sample's states the critic got wrong (``guided``,
+  counterexample-guided) or uniformly (``explore``), and the certified threshold at ε = 0.005
+  (:mod:`hjverify.learning.starts`); each certified + closed-loop configuration is also evaluated at its
+  certified threshold alone (``<name>_certified``);
 * ``shield`` — SAC behind the certified shield (zero failures by construction: the upper bound);
 * ``penalty`` — the seed's soft-penalty actor (§3.3), no filter.
 
@@ -94,7 +96,8 @@ def tradeoff(q_max: np.ndarray, cert, false_safe: float = 0.01) -> dict:
     best = None
     for t in np.unique(np.concatenate([[0.0], q_max[q_max >= 0]])):  # ascending
         r = certified_rates(q_max > t, cert)
-        if r["false_safe_rate"]["upper"] <= false_safe:  # false-safe only falls and false-unsafe only rises with t
+        if not r["false_safe_rate"]["upper"] > false_safe:  # it only falls, false-unsafe only rises, with t (NaN:
+            # no certified-unsafe or undecided state called safe, nothing to be wrong about)
             best = {"threshold": float(t), "false_safe_upper": r["false_safe_rate"]["upper"],
                     "false_unsafe_upper": r["false_unsafe_rate"]["upper"]}
             break
@@ -248,7 +251,9 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     names = list(dict.fromkeys(r["name"] for r in results))  # with the certified-only evaluations
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
-    shield = None if grid is None or "shield" in settings.configs else _shield_reference(system, settings.rollouts)
+    learned = any(r["config"]["filter"] == "lrsf" for r in results)
+    shield = (_shield_reference(system, settings.rollouts)
+              if learned and "shield" not in settings.configs and not settings.quick else None)
     return {"shield_reference": shield,"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
             "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
             "configs": names, "runs": results, "grid_baseline": grid}
@@ -331,6 +336,8 @@ def analyse(exp: dict, seed: int = 0) -> dict:
             row[key] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_),
                         "per_seed": (100 * np.array(gb[k])).tolist()}
     out["shield_reference"] = exp.get("shield_reference")
+    out["learned_filters"] = [n for n in exp["configs"]
+                              if next(r for r in exp["runs"] if r["name"] == n)["config"]["filter"] == "lrsf"]
     out["targets"] = _targets(out, rng)
     return out
 
@@ -357,11 +364,14 @@ def _targets(analysis: dict, rng) -> dict:
     shield = agents.get("shield", {}).get("override_reset")
     if shield is None and analysis.get("shield_reference"):  # no shield run: its closed loop, measured apart
         shield = {"mean": 100 * analysis["shield_reference"]["override_reset"]}
-    for name, gb in analysis.get("grid_baseline", {}).items():
+    grids = analysis.get("grid_baseline", {})
+    for name in analysis.get("learned_filters", list(grids)):
         a = agents[name]
         vals = {"false_safe_upper": np.array(a["false_safe_upper"]["per_seed"]),
-                "false_unsafe_upper": np.array(a["false_unsafe_upper"]["per_seed"]),
-                "grid_gap": np.array(a["cl_certified"]["per_seed"]) - np.array(gb["cl_certified"]["per_seed"])}
+                "false_unsafe_upper": np.array(a["false_unsafe_upper"]["per_seed"])}
+        if name in grids:  # paired by seed: each run's failures minus the grid critic's behind its threshold
+            vals["grid_gap"] = (np.array(a["cl_certified"]["per_seed"])
+                                - np.array(grids[name]["cl_certified"]["per_seed"]))
         if shield is not None and shield["mean"] > 0:
             vals["override_ratio"] = np.array(a["override_reset"]["per_seed"]) / shield["mean"]
         row = {}
@@ -562,7 +572,7 @@ def _targets_markdown(analysis: dict) -> list[str]:
         for n in names:
             v = targets[n].get(key)
             if v is None:
-                cells.append("n/a (no shield run)")
+                cells.append("n/a (no grid baseline)" if key == "grid_gap" else "n/a (no shield run)")
                 continue
             word = "met" if v["met_interval"] else "mean only" if v["met_mean"] else "missed"
             cells.append(f"{_cell(v, 2)} {word}")

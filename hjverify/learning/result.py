@@ -73,7 +73,7 @@ class TrainingResult:
             "failures": int(fails.sum()),
             "exploring_episodes": len(self.log) - len(from_reset),
             "exploring_failures": int(sum(r["failed"] for r in self.log if r.get("start", "reset") != "reset")),
-            "shield_rate": float(np.sum([r["overrides"] for r in self.log]) / max(self.env_steps, 1)),
+            "shield_rate": float(np.sum([r["overrides"] for r in reset]) / max(sum(r["length"] for r in reset), 1)),
             "shield_rate_last10": float(shield[-k:].mean()),
             "seconds": self.seconds,
             "steps_per_second": self.steps_per_second,

@@ -9,8 +9,10 @@ for the annealed recipe). Two kinds of exploring start (:attr:`TrainConfig.explo
 
 * ``"box"`` — uniform in :meth:`System.sample_box` where the margin is ≥ 0 (the audit's own distribution);
 * ``"counterexamples"`` — the monitor sample's states on which the critic was wrong at the last monitor point
-  (certified unsafe but called safe, or certified safe but called unsafe; undecided states are never used), and
-  the box while there are none yet. The monitor's curves of such a run are then measured on states it trained
+  (certified unsafe but called safe, or certified safe but called unsafe; undecided states are never used), at the
+  threshold in force after that point (with the adaptive threshold, the one just chosen to call at most
+  ``threshold_epsilon`` of the certified-unsafe monitor states safe — so the pool is then mostly certified-safe
+  states the critic calls unsafe), and the box while there are none yet. The monitor's curves of such a run are then measured on states it trained
   from; the threshold and the evaluation use their own held-out samples.
 
 ``TrainConfig.episodes`` counts the training episodes (from reset) only: with ``explore_starts = r``, training
@@ -24,12 +26,19 @@ learn like the others (the replay, every update). Each episode's log record says
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..certify import SAFE, UNSAFE
 
 #: offset of the exploring starts' random stream from the run's seed (independent of the agent's own)
 START_STREAM = 7_777
+
+
+def _floor(x: float) -> int:
+    """``⌊x⌋`` of a product like ``n·r`` that should be an integer but rounded just below it (``100 × 0.29``)."""
+    return math.floor(x + 1e-9)
 
 
 class Starts:
@@ -45,7 +54,7 @@ class Starts:
         r, out = float(self.cfg.explore_starts), []
         for e in range(self.cfg.episodes):
             out.append((e, False))
-            out += [(e, True)] * (int((e + 1) * r) - int(e * r))
+            out += [(e, True)] * (_floor((e + 1) * r) - _floor(e * r))
         return out
 
     def begin(self, env, exploring: bool, obs):
