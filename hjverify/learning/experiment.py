@@ -328,6 +328,14 @@ def analyse(exp: dict, seed: int = 0) -> dict:
                     v = np.array([[m_[kind][end] * 100 for m_ in ms] for ms in mon])
                     agent["monitor"][f"{kind}_{end}"] = bootstrap_ci(v, rng)[0].tolist()
         out["agents"][name] = agent
+    _baselines(out, exp, rng)
+    out["targets"] = _targets(out, rng)
+    return out
+
+
+def _baselines(out: dict, exp: dict, rng) -> None:
+    """The grid critics' closed loops (means and intervals), the shield measured apart and which configurations
+    have a learned filter, into the analysis ``out``."""
     out["grid_baseline"] = {}
     for name, gb in (exp.get("grid_baseline") or {}).items():
         row = out["grid_baseline"][name] = {"gamma": gb["gamma"], "solution": gb["solution"]}
@@ -338,8 +346,6 @@ def analyse(exp: dict, seed: int = 0) -> dict:
     out["shield_reference"] = exp.get("shield_reference")
     out["learned_filters"] = [n for n in exp["configs"]
                               if next(r for r in exp["runs"] if r["name"] == n)["config"]["filter"] == "lrsf"]
-    out["targets"] = _targets(out, rng)
-    return out
 
 
 def _reset_episodes(log: list[dict]) -> list[dict]:
