@@ -67,19 +67,13 @@ def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, se
     rates = certified_rates(q_max > threshold, cert)
     out = {"false_safe": rates["false_safe_rate"], "false_unsafe": rates["false_unsafe_rate"],
            "threshold": float(threshold), "tradeoff": tradeoff(q_max, cert), "closed_loop": {}, "override_rate": {}}
-    horizon = system.episode_steps
     for s_i, starts_name in enumerate(("reset", "certified safe")):
         starts = start_states(starts_name, system, critic, cert, rollouts, np.random.default_rng(seed + 7919 * s_i),
                               seed)
-        run_seed = seed + 1000 * s_i
         if kind == "shield":  # the shield's closed loop does not depend on the run; fewer episodes suffice
             starts = starts[: min(len(starts), SHIELD_ROLLOUTS)]
-            failed, _, over, total = run_shield(system, starts, "uniform random", critic, run_seed, horizon)
-        else:
-            # no filter (SAC, the soft-penalty actor): -inf, the filter never overrides
-            thr = -np.inf if CONFIGS.get(kind, {}).get("filter") == "none" else threshold
-            failed, _, over, total = run_filtered(system, critic, thr, starts, "uniform random", critic, run_seed,
-                                                  horizon)
+        failed, over, total = _closed_loop(system, critic, threshold, kind, starts, "uniform random",
+                                           seed + 1000 * s_i)
         out["closed_loop"][starts_name] = float(np.mean(failed))
         out["override_rate"][starts_name] = over / max(total, 1)
     if nominal is not None:
@@ -104,11 +98,10 @@ def tradeoff(q_max: np.ndarray, cert, false_safe: float = 0.01) -> dict:
     return {"false_safe_at_most": false_safe, "best": best}
 
 
-def _nominal_rows(system, critic, threshold: float, kind: str, nominal: tuple[str, int], seed: int) -> dict:
-    """``n`` episodes from reset (seeds ``seed…``) with the nominal policy ``policy`` behind the run's filter."""
-    policy, n = nominal
-    starts = start_states("reset", system, critic, None, n, np.random.default_rng(seed), seed)
-    returns: list = []
+def _closed_loop(system, critic, threshold: float, kind: str, starts, policy: str, seed: int, returns=None):
+    """Episodes from ``starts`` with ``policy`` behind configuration ``kind``'s filter: the shield, nothing (SAC,
+    the soft-penalty actor: threshold −inf, the filter never overrides) or the critic at ``threshold``. Returns
+    ``(failed, overrides, total steps)``."""
     if kind == "shield":
         failed, _, over, total = run_shield(system, starts, policy, critic, seed, system.episode_steps,
                                             returns=returns)
@@ -116,6 +109,15 @@ def _nominal_rows(system, critic, threshold: float, kind: str, nominal: tuple[st
         thr = -np.inf if CONFIGS.get(kind, {}).get("filter") == "none" else threshold
         failed, _, over, total = run_filtered(system, critic, thr, starts, policy, critic, seed, system.episode_steps,
                                               returns=returns)
+    return failed, over, total
+
+
+def _nominal_rows(system, critic, threshold: float, kind: str, nominal: tuple[str, int], seed: int) -> dict:
+    """``n`` episodes from reset (seeds ``seed…``) with the nominal policy ``policy`` behind the run's filter."""
+    policy, n = nominal
+    starts = start_states("reset", system, critic, None, n, np.random.default_rng(seed), seed)
+    returns: list = []
+    failed, over, total = _closed_loop(system, critic, threshold, kind, starts, policy, seed, returns)
     return {"policy": policy, "episodes": int(n), "failures": float(np.mean(failed)),
             "override_rate": over / max(total, 1), "mean_return": float(np.mean(returns))}
 
