@@ -53,6 +53,7 @@ from ..stats import bootstrap_ci
 from ..systems import get_system
 from .jax_train import train_seeds
 from .settings import COLORS, CONFIGS, LABELS, SHIELD_ROLLOUTS, ExperimentSettings
+from .starts import from_reset
 from .threshold import training_certificates
 from .train import train
 
@@ -352,7 +353,7 @@ def _baselines(out: dict, exp: dict, rng) -> None:
 
 def _reset_episodes(log: list[dict]) -> list[dict]:
     """The episodes that started from the reset distribution (all of them unless the run had exploring starts)."""
-    return [e for e in log if e.get("start", "reset") == "reset"] or log
+    return from_reset(log) or log
 
 
 #: the targets of a filter that is safe and permissive (each configuration with the learned filter is checked)

@@ -10,6 +10,7 @@ import numpy as np
 from ..agent.agent import Agent
 from ..agent.config import TrainConfig
 from ..safeio import atomic_path
+from .starts import from_reset
 
 
 @dataclass
@@ -54,8 +55,8 @@ class TrainingResult:
     def summary(self) -> dict:
         """The run's figures. Returns, failures and shield rates are those of the episodes that started from the
         reset distribution (every episode unless the run had exploring starts, which are counted apart)."""
-        from_reset = [r for r in self.log if r.get("start", "reset") == "reset"]
-        reset = from_reset or self.log  # every episode explored: its figures are those of all of them
+        reset_log = from_reset(self.log)
+        reset = reset_log or self.log  # every episode explored: its figures are those of all of them
         ret = np.array([r["return"] for r in reset])
         fails = np.array([r["failed"] for r in reset])
         shield = np.array([r["shield_rate"] for r in reset])
@@ -64,14 +65,14 @@ class TrainingResult:
             "system": self.system_name,
             "filter": self.config.filter,
             "seed": self.config.seed,
-            "episodes": len(from_reset) if from_reset else len(self.log),
+            "episodes": len(reset),
             "env_steps": self.env_steps,
             "returns": ret.tolist(),
             "mean_return": float(ret.mean()),
             "mean_return_first10": float(ret[:k].mean()),
             "mean_return_last10": float(ret[-k:].mean()),
             "failures": int(fails.sum()),
-            "exploring_episodes": len(self.log) - len(from_reset),
+            "exploring_episodes": len(self.log) - len(reset_log),
             "exploring_failures": int(sum(r["failed"] for r in self.log if r.get("start", "reset") != "reset")),
             "shield_rate": float(np.sum([r["overrides"] for r in reset]) / max(sum(r["length"] for r in reset), 1)),
             "shield_rate_last10": float(shield[-k:].mean()),

@@ -36,6 +36,12 @@ from ..certify import SAFE, UNSAFE
 START_STREAM = 7_777
 
 
+def from_reset(log: list[dict]) -> list[dict]:
+    """The training episodes of a log (those that started from the reset distribution; a log written before
+    exploring episodes existed has no ``"start"``: all of its episodes)."""
+    return [r for r in log if r.get("start", "reset") == "reset"]
+
+
 def _floor(x: float) -> int:
     """``⌊x⌋`` of a product like ``n·r`` that should be an integer but rounded just below it (``100 × 0.29``)."""
     return math.floor(x + 1e-9)
