@@ -73,15 +73,18 @@ def connect(address: str) -> Iterator[object]:
             yield client
 
 
-def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int, int], None] | None = None) -> list:
+def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int, int], None] | None = None,
+             on_result: Callable | None = None) -> list:
     """``[fn(j) for j in jobs]``, in order: in this process (``client`` None) or as tasks on a Dask ``client``
-    (``fn`` and the jobs are pickled to the workers). ``progress(done, total)`` after each finished job. A job's
-    exception is raised here; the other tasks are cancelled."""
+    (``fn`` and the jobs are pickled to the workers). ``progress(done, total)`` after each finished job; with
+    ``on_result``, job ``i``'s result is ``on_result(i, fn(jobs[i]))``, called as each finishes (to save it). A
+    job's exception is raised here; the other tasks are cancelled."""
     jobs = list(jobs)
+    keep = on_result or (lambda i, r: r)
     if client is None:
         out = []
-        for j in jobs:
-            out.append(fn(j))
+        for i, j in enumerate(jobs):
+            out.append(keep(i, fn(j)))
             if progress:
                 progress(len(out), len(jobs))
         return out
@@ -91,7 +94,7 @@ def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int,
     out: list = [None] * len(jobs)
     try:
         for done, fut in enumerate(distributed.as_completed(futures), 1):
-            out[index[fut.key]] = fut.result()
+            out[index[fut.key]] = keep(index[fut.key], fut.result())
             if progress:
                 progress(done, len(jobs))
     finally:

@@ -174,11 +174,15 @@ def cmd_experiment(args) -> int:
 
     runs = len(settings.configs) * settings.resolved()[0].seeds
     with Bar("experiment", total=runs, unit="run") as bar, args.stages(f"experiment ({runs} runs)"):
-        exp = run_experiment(args.system, settings, progress=(lambda d, t: bar.set(d, total=t)) if bar.show else None)
+        # each finished run is kept in <out>/runs: the same command again continues an interrupted experiment
+        exp = run_experiment(args.system, settings, progress=(lambda d, t: bar.set(d, total=t)) if bar.show else None,
+                             runs_dir=out_dir / "runs")
     with args.stages("analysis and report"):
         analysis = analyse(exp)
         paths = write_report(analysis, out_dir, args.command_line)
-    return emit(args, *summary(analysis, paths))
+    result, rows = summary(analysis, paths)
+    result["reused_runs"] = exp["reused_runs"]
+    return emit(args, result, [("runs reused from " + str(out_dir / "runs"), str(exp["reused_runs"])), *rows])
 
 
 def cmd_audit(args) -> int:

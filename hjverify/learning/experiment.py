@@ -27,7 +27,8 @@ Means over seeds with 95 % percentile-bootstrap intervals.
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
+import json
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -52,6 +53,7 @@ from ..solving.grid import Grid
 from ..stats import bootstrap_ci
 from ..systems import get_system
 from .jax_train import train_seeds
+from .runstore import RunStore, run_key
 from .settings import COLORS, CONFIGS, LABELS, SHIELD_ROLLOUTS, ExperimentSettings
 from .starts import from_reset
 from .threshold import training_certificates
@@ -154,17 +156,14 @@ def _evaluated(system, name: str, cfg, res, cert, rollouts: int, nominal) -> lis
 
 def _run_config(args):
     """Every seed of one configuration trained together by the compiled trainer, then each evaluated (a worker's
-    entry point, like :func:`_run_one`)."""
+    entry point, like :func:`_run_one`); one list of results per seed."""
     system_name, name, cfg_dicts, rollouts, eval_samples, nominal = args
     cfgs = [TrainConfig(**{**d, "hidden": tuple(d["hidden"]), "updates": "jax"}) for d in cfg_dicts]
     torch.set_num_threads(int(cfgs[0].torch_threads))
     system = get_system(system_name)
     runs = train_seeds(system, cfgs, certificates=training_certificates(system, cfgs[0]))
     cert = DiskCache().certified_sample(system, eval_samples, 0)
-    out = []
-    for cfg, res in zip(cfgs, runs):
-        out += _evaluated(system, name, cfg, res, cert, rollouts, nominal)
-    return out
+    return [_evaluated(system, name, cfg, res, cert, rollouts, nominal) for cfg, res in zip(cfgs, runs)]
 
 
 def _grid_baseline(system, runs: list[dict], rollouts: int, eval_samples: int) -> dict | None:
@@ -206,60 +205,114 @@ def _shield_reference(system, rollouts: int) -> dict:
             "reset_seeds": [10_000, 10_000 + len(starts) - 1]}
 
 
-def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn=_run_one) -> list:
-    """Every job's result, in order: on a Dask cluster (``cluster``), in ``workers`` processes, or here."""
+def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn=_run_one,
+              on_result=None) -> list:
+    """Every job's result, in order: on a Dask cluster (``cluster``), in ``workers`` processes, or here.
+    ``on_result(i, result)`` as each job finishes (in the order they finish)."""
     if cluster is not None:
         with connect(cluster) as client:
-            return run_jobs(fn, jobs, client, progress)
+            return run_jobs(fn, jobs, client, progress, on_result=on_result)
     if workers <= 1:
-        return run_jobs(fn, jobs, None, progress)
-    results = []
+        return run_jobs(fn, jobs, None, progress, on_result=on_result)
+    results: list = [None] * len(jobs)
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-        for r in ex.map(fn, jobs):
-            results.append(r)
-            if progress:
-                progress(len(results), len(jobs))
+        futures = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
+        try:
+            for done, fut in enumerate(as_completed(futures), 1):
+                i = futures[fut]
+                results[i] = on_result(i, fut.result()) if on_result else fut.result()
+                if progress:
+                    progress(done, len(jobs))
+        except BaseException:  # a failed job or an interrupt: the jobs not started yet are dropped
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
     return results
 
 
-def run_experiment(system_name: str, settings: ExperimentSettings | None = None, *, progress=None) -> dict:
-    """Train and evaluate every configuration of ``settings`` for its seeds (in ``settings.workers`` processes)."""
+def _nominal(system, settings) -> tuple[str, int] | None:
+    """``(policy, episodes)`` of ``--nominal``, checked against the system's own policies before any training."""
+    if settings.nominal is None:
+        return None
+    own = list(type(system).nominal_policies)
+    if settings.nominal not in own:
+        raise InputError(f"nominal {settings.nominal!r}: the experiment always runs the uniformly random policy; "
+                         f"--nominal names one of {system.name}'s own: {', '.join(own) or 'it has none'}",
+                         param="nominal")
+    return settings.nominal, settings.nominal_rollouts
+
+
+def _train_runs(system, settings, base, nominal, store, progress) -> tuple[dict, int]:
+    """``({(config, seed): results}, reused)``: every run of ``settings``, those found in ``store`` (a
+    :class:`RunStore` or None) loaded, the others trained, seed by seed across configurations (so an interrupted
+    protocol has a few seeds of every configuration), each saved to ``store`` as it finishes. With
+    ``settings.partial``, only the runs found."""
+    updates = {"updates": "jax"} if settings.trainer == "jax" else {}
+    cfgs = {name: [replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes, **updates).describe()
+                   for s in range(settings.seeds)] for name in settings.configs}
+    keys = {(name, s): run_key(system, name, d, settings.rollouts, settings.eval_samples, nominal)
+            for name, ds in cfgs.items() for s, d in enumerate(ds)}
+    found = {k: store.load(key) for k, key in keys.items()} if store is not None else {}
+    done = {k: v for k, v in found.items() if v is not None}
+    reused = len(done)
+    todo = [k for k in sorted(keys, key=lambda k: (k[1], settings.configs.index(k[0]))) if k not in done]
+    if settings.partial or not todo:
+        return done, reused
+    DiskCache().certified_sample(system, settings.eval_samples, 0)  # once, before the workers read the cache
+    for name in dict.fromkeys(n for n, _ in todo):
+        training_certificates(system, replace(base, **CONFIGS[name]))
+    ref = system.reference()  # workers import the system by its reference (a user's class is found there too)
+    step = (lambda d, t: progress(len(done) + d, len(keys))) if progress else None
+
+    def keep(k, results):  # JSON-clean, as a resumed run would load them
+        return store.save(keys[k], results) if store is not None else json.loads(dumps(results))
+
+    if settings.trainer == "jax":  # a configuration's seeds in one compiled program (all of them, again)
+        names = list(dict.fromkeys(n for n, _ in todo))
+        jobs = [(ref, n, cfgs[n], settings.rollouts, settings.eval_samples, nominal) for n in names]
+        out = _run_jobs(jobs, settings.workers, step, settings.cluster, _run_config,
+                        on_result=lambda i, rs: [keep((names[i], s), r) for s, r in enumerate(rs)])
+        done.update({(n, s): r for n, rs in zip(names, out) for s, r in enumerate(rs)})
+    else:
+        jobs = [(ref, n, cfgs[n][s], settings.rollouts, settings.eval_samples, nominal) for n, s in todo]
+        out = _run_jobs(jobs, settings.workers, step, settings.cluster, _run_one,
+                        on_result=lambda i, r: keep(todo[i], r))
+        done.update(zip(todo, out))
+    return done, reused
+
+
+def run_experiment(system_name: str, settings: ExperimentSettings | None = None, *, progress=None,
+                   runs_dir=None) -> dict:
+    """Train and evaluate every configuration of ``settings`` for its seeds (in ``settings.workers`` processes).
+    With ``runs_dir``, each finished run is saved there and the runs already there are reused
+    (:mod:`hjverify.learning.runstore`); ``settings.partial`` reports those alone."""
     settings, base = (settings or ExperimentSettings()).resolved()
     system = get_system(system_name)
-    nominal = None
-    if settings.nominal is not None:
-        own = list(type(system).nominal_policies)
-        if settings.nominal not in own:  # a one-line error before any training
-            raise InputError(f"nominal {settings.nominal!r}: the experiment always runs the uniformly random policy; "
-                             f"--nominal names one of {system.name}'s own: {', '.join(own) or 'it has none'}",
-                             param="nominal")
-        nominal = (settings.nominal, settings.nominal_rollouts)
-    jobs, grouped = [], []
-    for name in settings.configs:
-        cfgs = [replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes) for s in range(settings.seeds)]
-        # workers import the system by its reference: one registered in this process only is found there too
-        jobs += [(system.reference(), name, c.describe(), settings.rollouts, settings.eval_samples, nominal)
-                 for c in cfgs]
-        grouped.append((system.reference(), name, [c.describe() for c in cfgs], settings.rollouts,
-                        settings.eval_samples, nominal))
-    # the certified samples, once, before the workers start (they read them from the cache)
-    DiskCache().certified_sample(system, settings.eval_samples, 0)
-    for name in settings.configs:
-        training_certificates(system, replace(base, **CONFIGS[name]))
-    if settings.trainer == "jax":  # a configuration's seeds in one compiled program
-        results = [r for rs in _run_jobs(grouped, settings.workers, progress, settings.cluster, _run_config)
-                   for r in rs]
-    else:
-        results = [r for rs in _run_jobs(jobs, settings.workers, progress, settings.cluster) for r in rs]
+    nominal = _nominal(system, settings)
+    store = RunStore(runs_dir) if runs_dir is not None else None
+    if settings.partial and store is None:
+        raise InputError("--partial reports the runs already saved in --out's runs folder: name --out",
+                         param="partial")
+    done, reused = _train_runs(system, settings, base, nominal, store, progress)
+    seeds = {n: sorted(s for m, s in done if m == n) for n in settings.configs}
+    configs = [n for n in settings.configs if len(seeds[n]) >= 2]
+    if not configs:
+        raise InputError(f"--partial: no configuration has 2 finished seeds in {str(store.folder)!r} yet "
+                         "(an interval needs 2)", param="partial")
+    results = [r for n in configs for s in seeds[n] for r in done[(n, s)]]
     names = list(dict.fromkeys(r["name"] for r in results))  # with the certified-only evaluations
     grid = None if settings.no_grid_baseline else _grid_baseline(system, results, settings.rollouts,
                                                                    settings.eval_samples)
     learned = any(r["config"]["filter"] == "lrsf" for r in results)
     shield = (_shield_reference(system, settings.rollouts)
-              if learned and "shield" not in settings.configs and not settings.quick else None)
-    return {"shield_reference": shield,"system": system.name, "seeds": settings.seeds, "episodes": settings.episodes,
-            "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
-            "configs": names, "runs": results, "grid_baseline": grid}
+              if learned and "shield" not in configs and not settings.quick else None)
+    exp = {"shield_reference": shield, "system": system.name, "seeds": max(len(seeds[n]) for n in configs),
+           "episodes": settings.episodes, "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
+           "configs": names, "runs": results, "grid_baseline": grid, "reused_runs": reused}
+    if settings.partial or len(configs) < len(settings.configs) or any(len(seeds[n]) < settings.seeds
+                                                                        for n in configs):
+        exp["partial"] = {"runs": sum(len(v) for v in seeds.values()), "of": len(settings.configs) * settings.seeds,
+                          "seeds": {n: seeds[n] for n in settings.configs}}
+    return exp
 
 
 METRICS = (
@@ -286,6 +339,8 @@ def analyse(exp: dict, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     out = {k: exp[k] for k in ("system", "seeds", "episodes", "rollouts", "configs", "eval_samples")}
     out["episode_steps"] = get_system(exp["system"]).episode_steps
+    if exp.get("partial"):
+        out["partial"] = exp["partial"]
     out["agents"] = {}
     for name in exp["configs"]:
         runs = [r for r in exp["runs"] if r["name"] == name]
@@ -555,7 +610,13 @@ def _markdown(analysis: dict, command: str) -> str:
                   f"{ref['reset_seeds'][0]}–{ref['reset_seeds'][1]}): {ref['failures']} failures, "
                   f"{100 * ref['override_reset']:.1f} % of steps overridden."]
     extra += _targets_markdown(analysis)
-    return (f"# Experiment: {escape(analysis['system'])}\n\nCommand: {code_span(command)}\n\n"
+    part = analysis.get("partial")
+    if part:  # a protocol still under way: say which seeds each configuration has
+        have = "; ".join(f"{escape(LABELS.get(n, n))}: {len(s)} ({', '.join(map(str, s)) or 'none'})"
+                         for n, s in part["seeds"].items())
+        part = (f"**Partial: {part['runs']} of {part['of']} runs finished.** Seeds per configuration: {have}. "
+                "Configurations with fewer than 2 seeds are left out.\n\n")
+    return (f"# Experiment: {escape(analysis['system'])}\n\n{part or ''}Command: {code_span(command)}\n\n"
             f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
             " per start kind and seed, uniformly random nominal policy. Certified rates on "
             f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."

@@ -56,6 +56,8 @@ class ExperimentSettings:
     nominal: str | None = setting(None, "also run each trained filter (and no filter, and the shield) behind this "
                                   "nominal policy of the system's own from reset, e.g. 'mpc racing' on the kart")
     nominal_rollouts: int = setting(10, "closed-loop episodes from reset per run behind --nominal")
+    partial: bool = setting(False, "write the report from the runs already saved in --out's runs folder, training "
+                                   "none (a long protocol still under way; configurations with 2 or more seeds)")
     quick: bool = setting(False, "a smoke run of the whole pipeline: 2 seeds x 3 episodes, small samples")
     eval_samples: int = EVAL_SAMPLES  #: certified evaluation states (seed 0, never used in training)
 
