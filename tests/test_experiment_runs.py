@@ -71,6 +71,11 @@ def test_a_run_file_of_other_settings_or_unreadable_is_refused_and_kept(tmp_path
                                          r"\(0\.5 in the file, 0\.99 now\)\).*remove the file"):
         run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
     assert calls == [] and f.read_bytes() == before  # nothing trained, nothing overwritten
+    data["key"]["config"]["gamma_safety"] = 0.99
+    data["key"]["code"] = "sha256:0000000000000000"  # made by other training or evaluation code
+    f.write_bytes(gzip.compress(json.dumps(data).encode()))
+    with pytest.raises(InputError, match=r"other settings \(code \(sha256:0000000000000000 in the file, sha256:"):
+        run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
     good = gzip.compress(json.dumps(data).encode())
     for bad in (gzip.compress(b"{not json"), b"not gzip at all", good[:-9], good[:12] + b"\xff" * 40 + good[52:], gzip.compress(b'{"key": {}}'),
                 gzip.compress(json.dumps({**data, "results": "x"}).encode())):

@@ -4,7 +4,8 @@ every configuration is many hours on a small machine) survives an interruption a
 ``hjverify experiment … --out F`` saves each training run, as soon as it and its evaluation finish, to
 ``F/runs/<config>-seed<k>.json.gz`` (gzip-compressed JSON, an atomic write: an interrupted run leaves no file). The same command again
 trains only the runs whose file is missing; a file is reused only when its *key* — the run-file format, the
-hjverify version, the system's description (code fingerprint and parameters), the configuration's full
+hjverify version, the fingerprint of the code that makes a run (:func:`hjverify.learning.runs.code_fingerprint`:
+the trainer's and the evaluation's modules), the system's description (code fingerprint and parameters), the configuration's full
 :class:`~hjverify.agent.config.TrainConfig`, the evaluation's rollouts, sample size and nominal policy — equals the
 new run's, field for field. A file made with other settings is an error that names the first field that differs
 (nothing is overwritten). ``--partial`` writes the report from the runs already there, training none.
@@ -29,7 +30,10 @@ MAX_BYTES = 1 << 30  #: most bytes a run file may decompress to (1,000 episodes 
 
 def run_key(system, name: str, cfg: dict, rollouts: int, eval_samples: int, nominal) -> dict:
     """What identifies one run and its evaluation (JSON-ready; compared field for field)."""
-    return json.loads(dumps({"format": RUNS_FORMAT, "hjverify": __version__, "system": system.describe(),
+    from .runs import code_fingerprint
+
+    return json.loads(dumps({"format": RUNS_FORMAT, "hjverify": __version__, "code": code_fingerprint(),
+                             "system": system.describe(),
                              "config_name": name, "config": cfg, "rollouts": int(rollouts),
                              "eval_samples": int(eval_samples), "nominal": list(nominal) if nominal else None}))
 
