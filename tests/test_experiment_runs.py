@@ -9,7 +9,9 @@ import pytest
 from hjverify.cli import main
 from hjverify.errors import InputError
 from hjverify.learning import experiment
-from hjverify.learning.experiment import analyse, run_experiment
+from hjverify import __version__
+from hjverify.learning.experiment import _markdown, analyse, run_experiment
+from hjverify.learning.runs import code_fingerprint
 from hjverify.learning.settings import ExperimentSettings
 
 QUICK = dict(quick=True, workers=1, configs=("sac", "paper"))
@@ -74,8 +76,22 @@ def test_a_run_file_of_other_settings_or_unreadable_is_refused_and_kept(tmp_path
     data["key"]["config"]["gamma_safety"] = 0.99
     data["key"]["code"] = "sha256:0000000000000000"  # made by other training or evaluation code
     f.write_bytes(gzip.compress(json.dumps(data).encode()))
-    with pytest.raises(InputError, match=r"other settings \(code \(sha256:0000000000000000 in the file, sha256:"):
+    with pytest.raises(InputError, match=r"other settings \(code \(sha256:0000000000000000 in the file, sha256:.*"
+                                         r"\(reporting them with this code: --partial\)"):
         run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
+    # a report of saved runs accepts runs of other code when every setting matches, and names that code
+    exp = run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",), "partial": True}),
+                         runs_dir=runs)
+    here = code_fingerprint()
+    assert exp["made_by"] == sorted([{"hjverify": __version__, "code": "sha256:0000000000000000"},
+                                     {"hjverify": __version__, "code": here}], key=lambda m: m["code"])
+    text = _markdown(analyse(exp), "hjverify experiment cartpole --partial")
+    assert f"code `sha256:0000000000000000` (not this code, `{here}`)" in text and "**Partial" not in text
+    data["key"]["code"], data["key"]["rollouts"] = here, 99  # other settings stay refused there too
+    f.write_bytes(gzip.compress(json.dumps(data).encode()))
+    with pytest.raises(InputError, match=r"other settings \(rollouts \(99 in the file, 4 now\)\); choose"):
+        run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",), "partial": True}),
+                       runs_dir=runs)
     good = gzip.compress(json.dumps(data).encode())
     for bad in (gzip.compress(b"{not json"), b"not gzip at all", good[:-9], good[:12] + b"\xff" * 40 + good[52:], gzip.compress(b'{"key": {}}'),
                 gzip.compress(json.dumps({**data, "results": "x"}).encode())):

@@ -36,6 +36,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from .. import __version__
 from .._json import dumps
 from ..cache import DiskCache
 from ..cluster import connect, run_jobs
@@ -49,7 +50,7 @@ from ..solving import SolverSettings
 from ..solving.grid import Grid
 from ..stats import bootstrap_ci
 from ..systems import get_system
-from .runs import _run_config, _run_one, evaluate, tradeoff
+from .runs import _run_config, _run_one, code_fingerprint, evaluate, tradeoff
 from .runstore import RunStore, run_key
 from .settings import COLORS, CONFIGS, LABELS, ExperimentSettings
 from .starts import from_reset
@@ -141,7 +142,8 @@ def _train_runs(system, settings, base, nominal, store, progress) -> tuple[dict,
                    for s in range(settings.seeds)] for name in settings.configs}
     keys = {(name, s): run_key(system, name, d, settings.rollouts, settings.eval_samples, nominal)
             for name, ds in cfgs.items() for s, d in enumerate(ds)}
-    found = {k: store.load(key) for k, key in keys.items()} if store is not None else {}
+    found = ({k: store.load(key, any_code=settings.partial) for k, key in keys.items()}
+             if store is not None else {})
     done = {k: v for k, v in found.items() if v is not None}
     reused = len(done)
     todo = [k for k in sorted(keys, key=lambda k: (k[1], settings.configs.index(k[0]))) if k not in done]
@@ -197,9 +199,10 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
               if learned and "shield" not in configs and not settings.quick else None)
     exp = {"shield_reference": shield, "system": system.name, "seeds": max(len(seeds[n]) for n in configs),
            "episodes": settings.episodes, "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
-           "configs": names, "runs": results, "grid_baseline": grid, "reused_runs": reused}
-    if settings.partial or len(configs) < len(settings.configs) or any(len(seeds[n]) < settings.seeds
-                                                                        for n in configs):
+           "configs": names, "runs": results, "grid_baseline": grid, "reused_runs": reused,
+           "made_by": ([dict(t) for t in sorted({tuple(m.items()) for m in store.made_by.values()})] if store
+                       else [{"hjverify": __version__, "code": code_fingerprint()}])}
+    if len(configs) < len(settings.configs) or any(len(seeds[n]) < settings.seeds for n in configs):
         exp["partial"] = {"runs": sum(len(v) for v in seeds.values()), "of": len(settings.configs) * settings.seeds,
                           "seeds": {n: seeds[n] for n in settings.configs}}
     return exp
@@ -229,8 +232,9 @@ def analyse(exp: dict, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     out = {k: exp[k] for k in ("system", "seeds", "episodes", "rollouts", "configs", "eval_samples")}
     out["episode_steps"] = get_system(exp["system"]).episode_steps
-    if exp.get("partial"):
-        out["partial"] = exp["partial"]
+    for k in ("partial", "made_by"):
+        if exp.get(k):
+            out[k] = exp[k]
     out["agents"] = {}
     for name in exp["configs"]:
         runs = [r for r in exp["runs"] if r["name"] == name]
@@ -506,7 +510,13 @@ def _markdown(analysis: dict, command: str) -> str:
                          for n, s in part["seeds"].items())
         part = (f"**Partial: {part['runs']} of {part['of']} runs finished.** Seeds per configuration: {have}. "
                 "Configurations with fewer than 2 seeds are left out.\n\n")
+    here = code_fingerprint()
+    made = "; ".join(f"hjverify {escape(str(m['hjverify']))}, code {code_span(str(m['code']))}"
+                     + ("" if m["code"] == here else f" (not this code, {code_span(here)})")
+                     for m in analysis.get("made_by", []))
     return (f"# Experiment: {escape(analysis['system'])}\n\n{part or ''}Command: {code_span(command)}\n\n"
+            + (f"Runs made by {made}.\n\n" if made else "")
+            +
             f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
             " per start kind and seed, uniformly random nominal policy. Certified rates on "
             f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."

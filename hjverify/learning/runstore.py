@@ -8,7 +8,9 @@ hjverify version, the fingerprint of the code that makes a run (:func:`hjverify.
 the trainer's and the evaluation's modules), the system's description (code fingerprint and parameters), the configuration's full
 :class:`~hjverify.agent.config.TrainConfig`, the evaluation's rollouts, sample size and nominal policy — equals the
 new run's, field for field. A file made with other settings is an error that names the first field that differs
-(nothing is overwritten). ``--partial`` writes the report from the runs already there, training none.
+(nothing is overwritten). ``--partial`` writes the report from the runs already there, training none; it
+accepts runs made by other code (another hjverify version or commit) when every setting matches, and the report
+names the code that made them.
 """
 
 from __future__ import annotations
@@ -53,18 +55,27 @@ def _first_difference(old, new, where: str = "") -> str | None:
     return None
 
 
+#: key fields a report of saved runs (``--partial``) does not require to match: the code that made them, which
+#: the report names instead (every other field, the settings, must match)
+MADE_BY = ("hjverify", "code")
+
+
 class RunStore:
-    """The run files of one experiment folder (``<out>/runs``)."""
+    """The run files of one experiment folder (``<out>/runs``). ``made_by[path]``: ``{"hjverify", "code"}`` of
+    every run loaded or saved."""
 
     def __init__(self, folder):
         self.folder = Path(folder)
+        self.made_by: dict[str, dict] = {}
 
     def path(self, key: dict) -> Path:
         return self.folder / f"{key['config_name']}-seed{int(key['config']['seed'])}.json.gz"
 
-    def load(self, key: dict) -> list[dict] | None:
+    def load(self, key: dict, any_code: bool = False) -> list[dict] | None:
         """The saved results of the run ``key`` describes; None when it has no file yet. A file that cannot be
-        read, or was made with other settings, raises a one-line :class:`InputError`."""
+        read, or was made with other settings, raises a one-line :class:`InputError`; with ``any_code`` (a
+        report of saved runs, nothing trained) a file made by other code (:data:`MADE_BY`) is accepted and its
+        code recorded in :attr:`made_by`."""
         p = self.path(key)
         if not p.is_file():
             return None
@@ -80,10 +91,17 @@ class RunStore:
         except (OSError, EOFError, zlib.error, ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{str(p)!r} is not a run file this version can read ({exc}); remove it to train "
                              "that run again", param="out") from None
-        diff = _first_difference(old, key)
+        if not isinstance(old, dict):
+            raise InputError(f"{str(p)!r} is not a run file this version can read (its key is not an object); "
+                             "remove it to train that run again", param="out")
+        ignore = MADE_BY if any_code else ()
+        diff = _first_difference({k: v for k, v in old.items() if k not in ignore},
+                                 {k: v for k, v in key.items() if k not in ignore})
         if diff:
-            raise InputError(f"{str(p)!r} was made with other settings ({diff}); choose another --out, or remove "
-                             "the file to train that run again", param="out")
+            hint = (" (reporting them with this code: --partial)" if diff.split(" ")[0] in MADE_BY else "")
+            raise InputError(f"{str(p)!r} was made with other settings ({diff}){hint}; choose another --out, or "
+                             "remove the file to train that run again", param="out")
+        self.made_by[str(p)] = {k: old.get(k) for k in MADE_BY}
         return results
 
     def save(self, key: dict, results: list[dict]) -> list[dict]:
@@ -93,10 +111,11 @@ class RunStore:
                       "results": results}, separators=(",", ":"))
         with atomic_path(self.path(key)) as tmp:
             tmp.write_bytes(gzip.compress(text.encode(), mtime=0))
+        self.made_by[str(self.path(key))] = {k: key[k] for k in MADE_BY}
         return json.loads(text)["results"]
 
     def finished(self) -> list[Path]:
         return sorted(self.folder.glob("*-seed*.json.gz")) if self.folder.is_dir() else []
 
 
-__all__ = ["RUNS_FORMAT", "RunStore", "run_key"]
+__all__ = ["MADE_BY", "RUNS_FORMAT", "RunStore", "run_key"]
