@@ -229,9 +229,11 @@ def _umask() -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path):
+def atomic_path(path, interruptible: bool = True):
     """Yield a temporary path next to ``path``; on success give it the umask's permissions and rename it to
-    ``path``, on any error or interrupt remove it (``path`` is then left as it was)."""
+    ``path``, on any error or interrupt remove it (``path`` is then left as it was). ``interruptible=False``:
+    a SIGINT/SIGTERM that arrived meanwhile does not stop the rename (a result worth keeping, such as a
+    finished run); the caller's next :func:`check_interrupt` raises it."""
     path = Path(path)
     check_output(path)
     folder = path.parent if str(path.parent) else Path(".")
@@ -246,7 +248,8 @@ def atomic_path(path):
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
-        check_interrupt()  # an interrupt during the write: keep the old output
+        if interruptible:
+            check_interrupt()  # an interrupt during the write: keep the old output
         os.replace(tmp, path)
     except OSError as exc:
         with contextlib.suppress(FileNotFoundError):

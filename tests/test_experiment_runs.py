@@ -3,16 +3,21 @@ reuses only runs of the same settings, and reports what it has with --partial.""
 
 import gzip
 import json
+import os
+import signal
+import threading
+import time
 
 import pytest
 
+from hjverify import __version__
 from hjverify.cli import main
 from hjverify.errors import InputError
-from hjverify.learning import experiment
-from hjverify import __version__
+from hjverify.learning import experiment, runstore
 from hjverify.learning.experiment import _markdown, analyse, run_experiment
 from hjverify.learning.runs import code_fingerprint
 from hjverify.learning.settings import ExperimentSettings
+from hjverify.safeio import Terminated, interrupts_at_safe_points
 
 QUICK = dict(quick=True, workers=1, configs=("sac", "paper"))
 
@@ -60,44 +65,132 @@ def test_an_interrupted_experiment_continues_and_gives_the_uninterrupted_numbers
     assert strip[0] == strip[1] == strip[2]
 
 
-def test_a_run_file_of_other_settings_or_unreadable_is_refused_and_kept(tmp_path, monkeypatch):
+def _read(f):
+    key, _, results = gzip.decompress(f.read_bytes()).partition(b"\n")
+    return json.loads(key), json.loads(results)
+
+
+def _write(f, key, results):
+    f.write_bytes(gzip.compress((json.dumps(key) + "\n" + json.dumps(results)).encode()))
+
+
+SAC = {**QUICK, "configs": ("sac",)}
+
+
+def test_a_run_file_of_other_settings_is_refused_and_kept_and_partial_names_other_code(tmp_path, monkeypatch):
     runs = tmp_path / "runs"
-    run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
+    run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
     f = runs / "sac-seed1.json.gz"
-    data = json.loads(gzip.decompress(f.read_bytes()))
-    data["key"]["config"]["gamma_safety"] = 0.5
-    f.write_bytes(gzip.compress(json.dumps(data).encode()))
+    key, results = _read(f)
+    assert key["format"] == 2 and key["code"] == code_fingerprint() and key["trainer"] == {"name": "numpy"}
+    assert key["libraries"]["hjverify"] == __version__ and "torch" in key["libraries"]
+    _write(f, {**key, "config": {**key["config"], "gamma_safety": 0.5}}, results)
     before = f.read_bytes()
     calls = _counting(monkeypatch)
     with pytest.raises(InputError, match=r"sac-seed1\.json\.gz' was made with other settings \(config\.gamma_safety "
-                                         r"\(0\.5 in the file, 0\.99 now\)\).*remove the file"):
-        run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
+                                         r"\(0\.5 in the file, 0\.99 now\)\); choose another --out, or remove"):
+        run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
     assert calls == [] and f.read_bytes() == before  # nothing trained, nothing overwritten
-    data["key"]["config"]["gamma_safety"] = 0.99
-    data["key"]["code"] = "sha256:0000000000000000"  # made by other training or evaluation code
-    f.write_bytes(gzip.compress(json.dumps(data).encode()))
+    other = {**key, "code": "sha256:0000000000000000"}  # made by other code
+    _write(f, other, results)
     with pytest.raises(InputError, match=r"other settings \(code \(sha256:0000000000000000 in the file, sha256:.*"
-                                         r"\(reporting them with this code: --partial\)"):
-        run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
+                                         r"\(to report it as it is: --partial\)"):
+        run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
+    _write(f, {**key, "libraries": {**key["libraries"], "torch": "0.0"}}, results)
+    with pytest.raises(InputError, match=r"other settings \(libraries\.torch \(0\.0 in the file"):
+        run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
     # a report of saved runs accepts runs of other code when every setting matches, and names that code
-    exp = run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",), "partial": True}),
-                         runs_dir=runs)
+    _write(f, other, results)
+    exp = run_experiment("cartpole", ExperimentSettings(**{**SAC, "partial": True}), runs_dir=runs)
     here = code_fingerprint()
-    assert exp["made_by"] == sorted([{"hjverify": __version__, "code": "sha256:0000000000000000"},
-                                     {"hjverify": __version__, "code": here}], key=lambda m: m["code"])
+    assert [m["code"] for m in exp["made_by"]["sac"]] == sorted(["sha256:0000000000000000", here])
     text = _markdown(analyse(exp), "hjverify experiment cartpole --partial")
     assert f"code `sha256:0000000000000000` (not this code, `{here}`)" in text and "**Partial" not in text
-    data["key"]["code"], data["key"]["rollouts"] = here, 99  # other settings stay refused there too
-    f.write_bytes(gzip.compress(json.dumps(data).encode()))
+    assert f"code `{here}` (this code) with gymnasium" in text
+    _write(f, {**key, "rollouts": 99}, results)  # other settings stay refused there too
     with pytest.raises(InputError, match=r"other settings \(rollouts \(99 in the file, 4 now\)\); choose"):
-        run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",), "partial": True}),
-                       runs_dir=runs)
-    good = gzip.compress(json.dumps(data).encode())
-    for bad in (gzip.compress(b"{not json"), b"not gzip at all", good[:-9], good[:12] + b"\xff" * 40 + good[52:], gzip.compress(b'{"key": {}}'),
-                gzip.compress(json.dumps({**data, "results": "x"}).encode())):
-        f.write_bytes(bad)
-        with pytest.raises(InputError, match="not a run file this version can read"):
-            run_experiment("cartpole", ExperimentSettings(**{**QUICK, "configs": ("sac",)}), runs_dir=runs)
+        run_experiment("cartpole", ExperimentSettings(**{**SAC, "partial": True}), runs_dir=runs)
+
+
+def test_damaged_or_hostile_run_files_are_one_line_errors(tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
+    f = runs / "sac-seed1.json.gz"
+    key, results = _read(f)
+    good = f.read_bytes()
+    r0 = results[0]
+    other_seed = _read(runs / "sac-seed0.json.gz")[1]
+    bad_results = {
+        "no results": [], "an empty result": [{}], "a result of another name": [{**r0, "name": "bogus"}],
+        "the same result three times": results * 3, "another seed's results": other_seed,
+        "a log that is a string": [{**r0, "log": "x"}], "an empty log": [{**r0, "log": []}],
+        "a return that is a string": [{**r0, "log": [{**r0["log"][0], "return": "18"}] + r0["log"][1:]}],
+        "one episode fewer": [{**r0, "log": r0["log"][1:]}],
+        "no closed loop": [{**r0, "evaluation": {k: v for k, v in r0["evaluation"].items() if k != "closed_loop"}}],
+        "a rate that is not a number": [{**r0, "evaluation": {**r0["evaluation"],
+                                                              "false_safe": {"lower": 0, "upper": True}}}],
+    }
+    for res in bad_results.values():
+        _write(f, key, res)
+        with pytest.raises(InputError, match=r"sac-seed1\.json\.gz' is not a run file this version can read \("):
+            run_experiment("cartpole", ExperimentSettings(**{**SAC, "partial": True}), runs_dir=runs)
+    for raw in (gzip.compress(b"{not json"), b"not gzip at all", good[:-9], good[:12] + b"\xff" * 40 + good[52:],
+                gzip.compress(b'{"key": {}}'), gzip.compress(b"[1, 2]\n[]")):
+        f.write_bytes(raw)
+        with pytest.raises(InputError, match="not a run file this version can read|made with other settings"):
+            run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
+    with monkeypatch.context() as m:  # a small file that decompresses to more than the limit
+        m.setattr(runstore, "MAX_BYTES", 1000)
+        _write(f, key, results)
+        with pytest.raises(InputError, match="more than 1000 bytes uncompressed"):
+            run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
+    f.unlink()
+    f.mkdir()
+    with pytest.raises(InputError, match=r"sac-seed1\.json\.gz' is not a file; remove it"):
+        run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
+
+
+def test_the_compiled_trainer_resumes_a_configuration_whole_and_writes_only_missing_runs(tmp_path):
+    runs = tmp_path / "runs"
+    settings = ExperimentSettings(quick=True, workers=1, trainer="jax", configs=("sac",))
+    run_experiment("cartpole", settings, runs_dir=runs)
+    key = _read(runs / "sac-seed0.json.gz")[0]
+    assert key["trainer"]["name"] == "jax" and key["trainer"]["program_seeds"] == [0, 1]
+    assert key["trainer"]["mapping"] == "loop" and key["config"]["updates"] == "jax"
+    kept = (runs / "sac-seed0.json.gz").read_bytes()
+    first = _read(runs / "sac-seed1.json.gz")[1]
+    (runs / "sac-seed1.json.gz").unlink()
+    exp = run_experiment("cartpole", settings, runs_dir=runs)
+    assert exp["reused_runs"] == 1 and (runs / "sac-seed0.json.gz").read_bytes() == kept
+    again = _read(runs / "sac-seed1.json.gz")[1]  # the same program again: the same run
+    for r in (first, again):
+        r[0]["summary"].pop("steps_per_second"), r[0]["summary"].pop("seconds"), r[0]["summary"].pop("timing")
+        for e in r[0]["log"]:
+            e.pop("seconds")
+    assert again == first
+
+
+def _job(args):
+    """A stand-in job for the worker pool: sleep, then fail or return."""
+    kind, seconds = args
+    time.sleep(seconds)
+    if kind == "fail":
+        raise RuntimeError("job failed")
+    return seconds
+
+
+def test_a_failed_job_or_sigterm_stops_the_workers_at_once_and_keeps_finished_results():
+    kept = []
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="job failed"):
+        experiment._run_jobs([("fail", 0.5), ("ok", 60)], 2, None, fn=_job)
+    assert time.monotonic() - t0 < 30  # not the 60 s of the job still running
+    t0 = time.monotonic()
+    threading.Timer(8.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    with interrupts_at_safe_points(), pytest.raises(Terminated):
+        experiment._run_jobs([("ok", 0.5), ("ok", 60)], 2, None, fn=_job,
+                             on_result=lambda i, r: kept.append((i, r)) or r)
+    assert kept == [(0, 0.5)] and time.monotonic() - t0 < 30
 
 
 def test_partial_reports_the_finished_runs_and_says_so(tmp_path, monkeypatch, capsys):

@@ -189,12 +189,13 @@ def main(argv: list[str] | None = None) -> int:
         message = " ".join(str(exc).split())  # one line, whatever the message held
         print(f"hjverify {args.command}: error: {message}{where}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"hjverify {args.command}: interrupted; no partial output was written", file=sys.stderr)
-        return 130
-    except Terminated:
-        print(f"hjverify {args.command}: terminated; no partial output was written", file=sys.stderr)
-        return 143
+    except (KeyboardInterrupt, Terminated) as exc:
+        word, rc = ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+        kept = ("no partial output was written" if args.command != "experiment" else
+                "no report was written; the finished runs are kept in the output folder's runs/ and the same "
+                "command continues from them")
+        print(f"hjverify {args.command}: {word}; {kept}", file=sys.stderr)
+        return rc
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ Means over seeds with 95 % percentile-bootstrap intervals.
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import signal
 from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -36,7 +36,6 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .. import __version__
 from .._json import dumps
 from ..cache import DiskCache
 from ..cluster import connect, run_jobs
@@ -44,8 +43,9 @@ from ..errors import InputError
 from ..evaluate.critics import grid_critic
 from ..evaluate.report import code_span, escape
 from ..evaluate.rollouts import run_filtered, run_shield, start_states
+from ..io.artifact import library_versions
 from ..plotting import new_figure, save_png
-from ..safeio import atomic_path
+from ..safeio import atomic_path, check_interrupt
 from ..solving import SolverSettings
 from ..solving.grid import Grid
 from ..stats import bootstrap_ci
@@ -96,27 +96,41 @@ def _shield_reference(system, rollouts: int) -> dict:
             "reset_seeds": [10_000, 10_000 + len(starts) - 1]}
 
 
+def _ignore_sigint() -> None:  # a worker's initializer: Ctrl-C is the main process's to handle
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn=_run_one,
               on_result=None) -> list:
     """Every job's result, in order: on a Dask cluster (``cluster``), in ``workers`` processes, or here.
-    ``on_result(i, result)`` as each job finishes (in the order they finish)."""
+    ``on_result(i, result)`` as each job finishes (in the order they finish; its return value is kept). In
+    worker processes a failed job, Ctrl-C or SIGTERM (noticed within half a second) stops the other workers at
+    once; the results already handed to ``on_result`` are what survives."""
     if cluster is not None:
         with connect(cluster) as client:
             return run_jobs(fn, jobs, client, progress, on_result=on_result)
     if workers <= 1:
         return run_jobs(fn, jobs, None, progress, on_result=on_result)
     results: list = [None] * len(jobs)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-        futures = {ex.submit(fn, j): i for i, j in enumerate(jobs)}
-        try:
-            for done, fut in enumerate(as_completed(futures), 1):
-                i = futures[fut]
-                results[i] = on_result(i, fut.result()) if on_result else fut.result()
+    pool = get_context("spawn").Pool(min(workers, len(jobs)), initializer=_ignore_sigint)
+    try:
+        pending = {i: pool.apply_async(fn, (j,)) for i, j in enumerate(jobs)}
+        while pending:
+            ready = [i for i, r in pending.items() if r.ready()]
+            for i in ready:
+                r = pending.pop(i).get()  # a job's exception is raised here
+                results[i] = on_result(i, r) if on_result else r
                 if progress:
-                    progress(done, len(jobs))
-        except BaseException:  # a failed job or an interrupt: the jobs not started yet are dropped
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
+                    progress(len(jobs) - len(pending), len(jobs))
+            check_interrupt()  # after the finished ones are kept
+            if pending and not ready:
+                next(iter(pending.values())).wait(0.5)
+        pool.close()
+    except BaseException:
+        pool.terminate()  # the running jobs are stopped, not waited for
+        raise
+    finally:
+        pool.join()
     return results
 
 
@@ -132,16 +146,30 @@ def _nominal(system, settings) -> tuple[str, int] | None:
     return settings.nominal, settings.nominal_rollouts
 
 
+def _keys(system, settings, base, nominal) -> dict:
+    """``{(config, seed): key}`` of every run of ``settings`` (:func:`~hjverify.learning.runstore.run_key`)."""
+    updates, trainer = {}, {"name": "numpy"}
+    if settings.trainer == "jax":
+        import jax
+
+        from .jax_train import default_mapping
+
+        updates = {"updates": "jax"}
+        trainer = {"name": "jax", "mapping": default_mapping(), "backend": jax.default_backend(),
+                   "program_seeds": list(range(settings.seeds))}
+    return {(name, s): run_key(system, name, replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes,
+                                                     **updates).describe(),
+                               settings.rollouts, settings.eval_samples, nominal, trainer)
+            for name in settings.configs for s in range(settings.seeds)}
+
+
 def _train_runs(system, settings, base, nominal, store, progress) -> tuple[dict, int]:
     """``({(config, seed): results}, reused)``: every run of ``settings``, those found in ``store`` (a
-    :class:`RunStore` or None) loaded, the others trained, seed by seed across configurations (so an interrupted
-    protocol has a few seeds of every configuration), each saved to ``store`` as it finishes. With
-    ``settings.partial``, only the runs found."""
-    updates = {"updates": "jax"} if settings.trainer == "jax" else {}
-    cfgs = {name: [replace(base, **CONFIGS[name], seed=s, episodes=settings.episodes, **updates).describe()
-                   for s in range(settings.seeds)] for name in settings.configs}
-    keys = {(name, s): run_key(system, name, d, settings.rollouts, settings.eval_samples, nominal)
-            for name, ds in cfgs.items() for s, d in enumerate(ds)}
+    :class:`RunStore` or None) loaded, the others trained and each saved to ``store`` as it finishes. The numpy
+    trainer runs them seed by seed across configurations (an interrupted protocol has a few seeds of every
+    configuration); the compiled one trains a configuration's seeds in one program, again whole when any of its
+    seeds lacks a file (only those files are written). With ``settings.partial``, only the runs found."""
+    keys = _keys(system, settings, base, nominal)
     found = ({k: store.load(key, any_code=settings.partial) for k, key in keys.items()}
              if store is not None else {})
     done = {k: v for k, v in found.items() if v is not None}
@@ -153,23 +181,36 @@ def _train_runs(system, settings, base, nominal, store, progress) -> tuple[dict,
     for name in dict.fromkeys(n for n, _ in todo):
         training_certificates(system, replace(base, **CONFIGS[name]))
     ref = system.reference()  # workers import the system by its reference (a user's class is found there too)
-    step = (lambda d, t: progress(len(done) + d, len(keys))) if progress else None
 
-    def keep(k, results):  # JSON-clean, as a resumed run would load them
-        return store.save(keys[k], results) if store is not None else json.loads(dumps(results))
+    def keep(k, results):  # saved (JSON-clean, as a resumed run would load them); a run already saved is kept
+        if k not in done:
+            done[k] = store.save(keys[k], results) if store is not None else json.loads(dumps(results))
+            if progress:
+                progress(len(done), len(keys))
+        return done[k]
 
-    if settings.trainer == "jax":  # a configuration's seeds in one compiled program (all of them, again)
+    if settings.trainer == "jax":
         names = list(dict.fromkeys(n for n, _ in todo))
-        jobs = [(ref, n, cfgs[n], settings.rollouts, settings.eval_samples, nominal) for n in names]
-        out = _run_jobs(jobs, settings.workers, step, settings.cluster, _run_config,
-                        on_result=lambda i, rs: [keep((names[i], s), r) for s, r in enumerate(rs)])
-        done.update({(n, s): r for n, rs in zip(names, out) for s, r in enumerate(rs)})
+        jobs = [(ref, n, [keys[(n, s)]["config"] for s in range(settings.seeds)], settings.rollouts,
+                 settings.eval_samples, nominal) for n in names]
+        _run_jobs(jobs, settings.workers, None, settings.cluster, _run_config,
+                  on_result=lambda i, rs: [keep((names[i], s), r) for s, r in enumerate(rs)])
     else:
-        jobs = [(ref, n, cfgs[n][s], settings.rollouts, settings.eval_samples, nominal) for n, s in todo]
-        out = _run_jobs(jobs, settings.workers, step, settings.cluster, _run_one,
-                        on_result=lambda i, r: keep(todo[i], r))
-        done.update(zip(todo, out))
+        jobs = [(ref, n, keys[(n, s)]["config"], settings.rollouts, settings.eval_samples, nominal)
+                for n, s in todo]
+        _run_jobs(jobs, settings.workers, None, settings.cluster, _run_one, on_result=lambda i, r: keep(todo[i], r))
     return done, reused
+
+
+def _made_by(store, configs: list, seeds: dict) -> dict:
+    """``{config: [{"code", "libraries"}, …]}``: what made each reported configuration's runs (distinct)."""
+    here = {"code": code_fingerprint(), "libraries": library_versions()}
+    out = {}
+    for n in configs:
+        made = [store.made_by.get(str(store.path({"config_name": n, "config": {"seed": s}})), here)
+                if store is not None else here for s in seeds[n]]
+        out[n] = [json.loads(t) for t in sorted({json.dumps(m, sort_keys=True) for m in made})]
+    return out
 
 
 def run_experiment(system_name: str, settings: ExperimentSettings | None = None, *, progress=None,
@@ -200,8 +241,7 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
     exp = {"shield_reference": shield, "system": system.name, "seeds": max(len(seeds[n]) for n in configs),
            "episodes": settings.episodes, "rollouts": settings.rollouts, "eval_samples": settings.eval_samples,
            "configs": names, "runs": results, "grid_baseline": grid, "reused_runs": reused,
-           "made_by": ([dict(t) for t in sorted({tuple(m.items()) for m in store.made_by.values()})] if store
-                       else [{"hjverify": __version__, "code": code_fingerprint()}])}
+           "made_by": _made_by(store, configs, seeds)}
     if len(configs) < len(settings.configs) or any(len(seeds[n]) < settings.seeds for n in configs):
         exp["partial"] = {"runs": sum(len(v) for v in seeds.values()), "of": len(settings.configs) * settings.seeds,
                           "seeds": {n: seeds[n] for n in settings.configs}}
@@ -403,8 +443,10 @@ def _figure(analysis: dict, path: Path) -> Path:
     if data["monitor"]:
         axes[2].legend(fontsize=7)
     _closed_loop_bars(axes[3], agents, names, data)
-    fig.suptitle(f"{analysis['system']}: {analysis['seeds']} seeds x {analysis['episodes']} episodes per "
-                 "configuration", fontsize=10)
+    part = analysis.get("partial")
+    seeds = (f"partial, {part['runs']} of {part['of']} runs: 2-{analysis['seeds']} seeds" if part
+             else f"{analysis['seeds']} seeds")
+    fig.suptitle(f"{analysis['system']}: {seeds} x {analysis['episodes']} episodes per configuration", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path, data)
 
@@ -510,13 +552,8 @@ def _markdown(analysis: dict, command: str) -> str:
                          for n, s in part["seeds"].items())
         part = (f"**Partial: {part['runs']} of {part['of']} runs finished.** Seeds per configuration: {have}. "
                 "Configurations with fewer than 2 seeds are left out.\n\n")
-    here = code_fingerprint()
-    made = "; ".join(f"hjverify {escape(str(m['hjverify']))}, code {code_span(str(m['code']))}"
-                     + ("" if m["code"] == here else f" (not this code, {code_span(here)})")
-                     for m in analysis.get("made_by", []))
     return (f"# Experiment: {escape(analysis['system'])}\n\n{part or ''}Command: {code_span(command)}\n\n"
-            + (f"Runs made by {made}.\n\n" if made else "")
-            +
+            + _made_by_markdown(analysis.get("made_by") or {}) +
             f"Closed-loop rows: {analysis['rollouts']} episodes of {analysis.get('episode_steps', '?')} steps"
             " per start kind and seed, uniformly random nominal policy. Certified rates on "
             f"{analysis['eval_samples']} certified states inside the constraints (seed 0, never used in training)."
@@ -526,6 +563,23 @@ def _markdown(analysis: dict, command: str) -> str:
                "\n\n" if analysis.get("nominal") else "")
             + "![experiment](experiment.png)\n\n" + "\n".join(rows) + "\n" + "\n".join(extra) + "\n"
             + "".join(f"\n{n}\n" for n in analysis.get("notes", [])))  # notes: the caller's own text
+
+
+def _made_by_markdown(made: dict) -> str:
+    """What made the runs: once when every configuration's runs were made alike, else per configuration."""
+    here = code_fingerprint()
+
+    def words(m):
+        libs = ", ".join(f"{k} {v}" for k, v in m["libraries"].items())
+        mine = "this code" if m["code"] == here else f"not this code, {code_span(here)}"
+        return f"code {code_span(m['code'])} ({mine}) with {escape(libs)}"
+
+    if not made:
+        return ""
+    if len({json.dumps(ms, sort_keys=True) for ms in made.values()}) == 1:
+        return "Runs made by " + "; ".join(words(m) for m in next(iter(made.values()))) + ".\n\n"
+    return "Runs made by, per configuration: " + "; ".join(
+        f"{escape(LABELS.get(n, n))}: " + " and ".join(words(m) for m in ms) for n, ms in made.items()) + ".\n\n"
 
 
 def _targets_markdown(analysis: dict) -> list[str]:

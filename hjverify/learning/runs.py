@@ -1,11 +1,15 @@
 """One run of the experiment: a training run and its evaluation (certified rates, the closed loops, the nominal
-policy), the code whose output :mod:`hjverify.learning.runstore` keeps on disk. Its source, with the trainer's
-and the evaluation's, is fingerprinted into each run file's key (:func:`code_fingerprint`), so a run made by
-other code is never reused."""
+policy), the code whose output :mod:`hjverify.learning.runstore` keeps on disk. This module's source and that of
+every hjverify module it imports is fingerprinted into each run file's key (:func:`code_fingerprint`), so a run
+made by other code is not resumed."""
 
 from __future__ import annotations
 
+import ast
+import functools
 import hashlib
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -16,29 +20,65 @@ from ..evaluate.critics import agent_critic
 from ..evaluate.metrics import certified_rates
 from ..evaluate.rollouts import run_filtered, run_shield, start_states
 from ..systems import get_system
-from ..systems.base import _module_fingerprint
 from .jax_train import train_seeds
 from .settings import CONFIGS, SHIELD_ROLLOUTS
 from .threshold import training_certificates
 from .train import train
 
-#: the modules whose code decides a run's numbers (the system's own code is fingerprinted with the system)
-RUN_MODULES = ("hjverify.agent.agent", "hjverify.agent.config", "hjverify.agent.fast_updates",
-               "hjverify.agent.networks", "hjverify.learning.train", "hjverify.learning.jax_train",
-               "hjverify.learning.replay", "hjverify.learning.starts", "hjverify.learning.threshold",
-               "hjverify.learning.settings", "hjverify.learning.runs", "hjverify.evaluate.critics",
-               "hjverify.evaluate.metrics", "hjverify.evaluate.rollouts", "hjverify.evaluate.shield")
+
+def _imports(name: str, tree: ast.AST, is_package: bool) -> set[str]:
+    """The ``hjverify`` modules that module ``name``'s code imports anywhere (functions' own imports too)."""
+    package = name if is_package else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[: len(parts) - node.level + 1] + ([base] if base else []))
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)  # submodules; other names drop out below
+    return {m for m in out if m == "hjverify" or m.startswith("hjverify.")}
 
 
+@functools.lru_cache(maxsize=1)
 def code_fingerprint() -> str:
-    """``sha256:…`` of the syntax trees (docstrings left out) of :data:`RUN_MODULES`."""
-    import importlib
+    """``sha256:…`` of the code that makes a run: the syntax trees (docstrings left out) of this module and of
+    every ``hjverify`` module it and the built-in systems' modules import, directly or through others, found by
+    reading their sources (so the answer does not depend on what else the process has imported); the packages
+    above each module included."""
+    import pkgutil
 
-    parts = []
-    for name in RUN_MODULES:
-        importlib.import_module(name)
-        parts.append(f"{name}={_module_fingerprint(name)}")
-    return "sha256:" + hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+    from .. import systems
+
+    # with every built-in system's module (a nominal policy such as the kart's MPC is found by name at run time)
+    seen, parts = set(), []
+    todo = [__name__, *(f"{systems.__name__}.{m.name}" for m in pkgutil.iter_modules(systems.__path__))]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        try:
+            spec = importlib.util.find_spec(name)
+        except ImportError:  # a name imported from a module, not a module
+            continue
+        if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+            continue  # a name imported from a package, not a module
+        tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+        for node in ast.walk(tree):  # docstrings do not change a run
+            body = getattr(node, "body", None)
+            if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                    and isinstance(getattr(body[0], "value", None), ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                body[0] = ast.Pass()
+        parts.append(f"{name}={hashlib.sha256(ast.dump(tree).encode()).hexdigest()}")
+        parents = [name.rsplit(".", k)[0] for k in range(1, name.count(".") + 1)]
+        todo += [m for m in (*_imports(name, tree, spec.submodule_search_locations is not None), *parents)
+                 if m not in seen]
+    return "sha256:" + hashlib.sha256("\n".join(sorted(parts)).encode()).hexdigest()[:16]
 
 
 def evaluate(system, agent, threshold: float, kind: str, cert, rollouts: int, seed: int,
@@ -147,4 +187,4 @@ def _run_config(args):
     return [_evaluated(system, name, cfg, res, cert, rollouts, nominal) for cfg, res in zip(cfgs, runs)]
 
 
-__all__ = ["RUN_MODULES", "code_fingerprint", "evaluate", "tradeoff"]
+__all__ = ["code_fingerprint", "evaluate", "tradeoff"]

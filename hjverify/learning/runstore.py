@@ -2,42 +2,56 @@
 every configuration is many hours on a small machine) survives an interruption and continues where it stopped.
 
 ``hjverify experiment … --out F`` saves each training run, as soon as it and its evaluation finish, to
-``F/runs/<config>-seed<k>.json.gz`` (gzip-compressed JSON, an atomic write: an interrupted run leaves no file). The same command again
-trains only the runs whose file is missing; a file is reused only when its *key* — the run-file format, the
-hjverify version, the fingerprint of the code that makes a run (:func:`hjverify.learning.runs.code_fingerprint`:
-the trainer's and the evaluation's modules), the system's description (code fingerprint and parameters), the configuration's full
-:class:`~hjverify.agent.config.TrainConfig`, the evaluation's rollouts, sample size and nominal policy — equals the
-new run's, field for field. A file made with other settings is an error that names the first field that differs
-(nothing is overwritten). ``--partial`` writes the report from the runs already there, training none; it
-accepts runs made by other code (another hjverify version or commit) when every setting matches, and the report
-names the code that made them.
+``F/runs/<config>-seed<k>.json.gz`` (gzip-compressed: one line of JSON with the run's key, one with its results;
+an atomic write, which a Ctrl-C or SIGTERM arriving meanwhile does not stop, so a finished run is never lost and
+an interrupted one leaves no file). The same command again trains only the runs whose file is missing; a file is
+reused only when its *key* equals the new run's, field for field: the run-file format, the fingerprint of the code
+that makes a run (:func:`hjverify.learning.runs.code_fingerprint`), the library versions, the system's
+description (code fingerprint and parameters), the configuration's full
+:class:`~hjverify.agent.config.TrainConfig`, the trainer (and for the compiled one its mapping, backend and the
+seeds trained in one program), and the evaluation's rollouts, sample size and nominal policy. A file made with
+other settings is an error that names the first field that differs (nothing is overwritten). ``--partial``
+writes the report from the runs already there, training none; it accepts runs made by other code or library
+versions (:data:`MADE_BY`) when every setting matches, and the report names what made each configuration's runs.
+
+A key guards against accidents, not against forgery: anyone can write a file with a matching key, and a run's
+numbers are not re-derived when it is loaded (that would be training it again). A runs folder from someone else
+is their claim, not evidence; the files are checked for the structure the report reads, so a damaged or hostile
+one is a one-line error, not a traceback or a number in the wrong place.
 """
 
 from __future__ import annotations
 
 import gzip
 import json
-import time
+import math
 import zlib
+from numbers import Real
 from pathlib import Path
 
-from .. import __version__
 from .._json import dumps, loads_untrusted
 from ..errors import InputError
+from ..io.artifact import library_versions
 from ..safeio import atomic_path
 
-RUNS_FORMAT = 1  #: version of the run files' layout
-MAX_BYTES = 1 << 30  #: most bytes a run file may decompress to (1,000 episodes of CartPole: about 0.5 MB)
+RUNS_FORMAT = 2  #: version of the run files' layout (2: key line, results line; code and libraries in the key)
+MAX_BYTES = 16 << 20  #: most bytes a run file may decompress to (1,000 CartPole episodes with 4 exploring
+#: episodes each: about 2 MB)
+
+#: key fields that say what made a run rather than what was asked of it: a report of saved runs (``--partial``)
+#: accepts other values and names them; every other field must match
+MADE_BY = ("code", "libraries")
 
 
-def run_key(system, name: str, cfg: dict, rollouts: int, eval_samples: int, nominal) -> dict:
-    """What identifies one run and its evaluation (JSON-ready; compared field for field)."""
+def run_key(system, name: str, cfg: dict, rollouts: int, eval_samples: int, nominal, trainer: dict) -> dict:
+    """What identifies one run and its evaluation (JSON-ready; compared field for field). ``trainer``:
+    ``{"name": "numpy"}`` or the compiled trainer's ``{"name": "jax", "mapping", "backend", "program_seeds"}``."""
     from .runs import code_fingerprint
 
-    return json.loads(dumps({"format": RUNS_FORMAT, "hjverify": __version__, "code": code_fingerprint(),
-                             "system": system.describe(),
-                             "config_name": name, "config": cfg, "rollouts": int(rollouts),
-                             "eval_samples": int(eval_samples), "nominal": list(nominal) if nominal else None}))
+    return json.loads(dumps({"format": RUNS_FORMAT, "code": code_fingerprint(), "libraries": library_versions(),
+                             "system": system.describe(), "config_name": name, "config": cfg,
+                             "trainer": trainer, "rollouts": int(rollouts), "eval_samples": int(eval_samples),
+                             "nominal": list(nominal) if nominal else None}))
 
 
 def _first_difference(old, new, where: str = "") -> str | None:
@@ -55,14 +69,87 @@ def _first_difference(old, new, where: str = "") -> str | None:
     return None
 
 
-#: key fields a report of saved runs (``--partial``) does not require to match: the code that made them, which
-#: the report names instead (every other field, the settings, must match)
-MADE_BY = ("hjverify", "code")
+def _number(x, what: str) -> None:
+    if isinstance(x, bool) or not isinstance(x, Real) or not math.isfinite(x):
+        raise ValueError(f"{what} is not a number")
+
+
+def _fields(obj, fields: dict, what: str) -> None:
+    """``obj`` is a dict holding each of ``fields`` (name: ``"number"``, ``"bool"``, ``"str"``, ``"list"``,
+    ``"dict"``, a nested dict of fields, or a tuple of those meaning "or")."""
+    if not isinstance(obj, dict):
+        raise ValueError(f"{what} is not an object")
+    for k, kind in fields.items():
+        if k not in obj:
+            raise ValueError(f"{what} has no {k!r}")
+        v, where = obj[k], f"{what}.{k}"
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        errors = []
+        for kd in kinds:
+            try:
+                if isinstance(kd, dict):
+                    _fields(v, kd, where)
+                elif kd == "number":
+                    _number(v, where)
+                elif kd == "none":
+                    if v is not None:
+                        raise ValueError(f"{where} is not null")
+                elif not isinstance(v, {"bool": bool, "str": str, "list": list, "dict": dict}[kd]):
+                    raise ValueError(f"{where} is not a {kd}")
+                break
+            except ValueError as exc:
+                errors.append(exc)
+        else:
+            raise errors[0]
+
+
+_RATE = {"lower": "number", "upper": "number"}
+_EPISODE = {"return": "number", "failed": "bool", "shield_rate": "number"}
+_EVALUATION = {"false_safe": _RATE, "false_unsafe": _RATE, "threshold": "number",
+               "closed_loop": {"reset": "number", "certified safe": "number"},
+               "override_rate": {"reset": "number", "certified safe": "number"}}
+_SUMMARY = {"steps_per_second": "number", "gamma_safety_final": "number", "monitor": "list"}
+_MONITOR = {"episode": "number", "false_safe": _RATE, "false_unsafe": _RATE}
+
+
+def check_results(results, key: dict) -> None:
+    """Raise ValueError unless ``results`` is what :func:`hjverify.learning.runs._evaluated` returns for the run
+    ``key`` describes: one or two evaluations (the deployed threshold, and for the certified + closed-loop rule
+    the certified one) of that run's configuration and seed, each with every field the report reads."""
+    name = key["config_name"]
+    if not isinstance(results, list) or not 1 <= len(results) <= 2:
+        raise ValueError("results is not a list of one or two evaluations")
+    names = [r.get("name") if isinstance(r, dict) else None for r in results]
+    if names not in ([name], [name, f"{name}_certified"]):
+        raise ValueError(f"results are named {names}, not {name!r} (and {name + '_certified'!r})")
+    for i, r in enumerate(results):
+        where = f"results[{i}]"
+        _fields(r, {"config": "dict", "log": "list", "summary": _SUMMARY, "evaluation": _EVALUATION}, where)
+        if r["config"] != key["config"]:
+            raise ValueError(f"{where}.config is not the configuration of the key")
+        if not r["log"]:
+            raise ValueError(f"{where}.log is empty")
+        for j, e in enumerate(r["log"]):
+            _fields(e, _EPISODE, f"{where}.log[{j}]")
+            if "start" in e and not isinstance(e["start"], str):
+                raise ValueError(f"{where}.log[{j}].start is not a string")
+        for j, m in enumerate(r["summary"]["monitor"]):
+            _fields(m, _MONITOR, f"{where}.summary.monitor[{j}]")
+        ev = r["evaluation"]
+        if "tradeoff" in ev:
+            _fields(ev["tradeoff"], {"best": ("none", {"false_unsafe_upper": "number"})}, f"{where}.tradeoff")
+        if "nominal" in ev:
+            _fields(ev["nominal"], {"policy": "str", "episodes": "number", "failures": "number",
+                                    "override_rate": "number", "mean_return": "number"}, f"{where}.nominal")
+    reset = [e for e in results[0]["log"] if e.get("start", "reset") == "reset"]
+    if len(reset) != key["config"].get("episodes"):
+        raise ValueError(f"the log has {len(reset)} training episodes, not the configuration's "
+                         f"{key['config'].get('episodes')}")
 
 
 class RunStore:
-    """The run files of one experiment folder (``<out>/runs``). ``made_by[path]``: ``{"hjverify", "code"}`` of
-    every run loaded or saved."""
+    """The run files of one experiment folder (``<out>/runs``). ``made_by[path]``: the :data:`MADE_BY` fields
+    of every run loaded or saved."""
 
     def __init__(self, folder):
         self.folder = Path(folder)
@@ -71,51 +158,60 @@ class RunStore:
     def path(self, key: dict) -> Path:
         return self.folder / f"{key['config_name']}-seed{int(key['config']['seed'])}.json.gz"
 
+    def _read(self, p: Path) -> tuple[dict, bytes]:
+        with gzip.open(p, "rb") as f:
+            raw = f.read(MAX_BYTES + 1)
+        if len(raw) > MAX_BYTES:
+            raise ValueError(f"more than {MAX_BYTES} bytes uncompressed")
+        head, _, rest = raw.partition(b"\n")
+        old = loads_untrusted(head)
+        if not isinstance(old, dict):
+            raise ValueError("its key is not an object")
+        return old, rest
+
     def load(self, key: dict, any_code: bool = False) -> list[dict] | None:
         """The saved results of the run ``key`` describes; None when it has no file yet. A file that cannot be
-        read, or was made with other settings, raises a one-line :class:`InputError`; with ``any_code`` (a
-        report of saved runs, nothing trained) a file made by other code (:data:`MADE_BY`) is accepted and its
-        code recorded in :attr:`made_by`."""
+        read, was made with other settings or lacks what the report reads raises a one-line
+        :class:`InputError`; with ``any_code`` (a report of saved runs, nothing trained) a file made by other
+        code or libraries (:data:`MADE_BY`) is accepted and what made it recorded in :attr:`made_by`."""
         p = self.path(key)
-        if not p.is_file():
+        if not p.exists():
             return None
+        if not p.is_file():
+            raise InputError(f"{str(p)!r} is not a file; remove it to train that run again", param="out")
         try:
-            with gzip.open(p, "rb") as f:
-                raw = f.read(MAX_BYTES + 1)
-            if len(raw) > MAX_BYTES:
-                raise ValueError(f"more than {MAX_BYTES} bytes uncompressed")
-            data = loads_untrusted(raw)
-            old, results = data["key"], data["results"]
-            if not isinstance(results, list) or not all(isinstance(r, dict) for r in results):
-                raise ValueError("results is not a list of runs")
-        except (OSError, EOFError, zlib.error, ValueError, KeyError, TypeError) as exc:
+            old, rest = self._read(p)
+        except (OSError, EOFError, zlib.error, ValueError) as exc:
             raise InputError(f"{str(p)!r} is not a run file this version can read ({exc}); remove it to train "
                              "that run again", param="out") from None
-        if not isinstance(old, dict):
-            raise InputError(f"{str(p)!r} is not a run file this version can read (its key is not an object); "
-                             "remove it to train that run again", param="out")
         ignore = MADE_BY if any_code else ()
         diff = _first_difference({k: v for k, v in old.items() if k not in ignore},
                                  {k: v for k, v in key.items() if k not in ignore})
         if diff:
-            hint = (" (reporting them with this code: --partial)" if diff.split(" ")[0] in MADE_BY else "")
+            hint = (" (to report it as it is: --partial)" if diff.split(" ")[0].split(".")[0] in MADE_BY
+                    else "")
             raise InputError(f"{str(p)!r} was made with other settings ({diff}){hint}; choose another --out, or "
                              "remove the file to train that run again", param="out")
-        self.made_by[str(p)] = {k: old.get(k) for k in MADE_BY}
+        try:
+            results = loads_untrusted(rest)
+            check_results(results, key)
+        except ValueError as exc:
+            raise InputError(f"{str(p)!r} is not a run file this version can read ({exc}); remove it to train "
+                             "that run again", param="out") from None
+        self.made_by[str(p)] = {k: old[k] for k in MADE_BY}
         return results
 
     def save(self, key: dict, results: list[dict]) -> list[dict]:
-        """Write one run's results atomically; returns them as read back (plain JSON), what a later resume
-        would load."""
-        text = dumps({"key": key, "saved": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                      "results": results}, separators=(",", ":"))
-        with atomic_path(self.path(key)) as tmp:
+        """Write one run's results atomically (a signal arriving meanwhile waits for the rename); returns them as
+        read back (plain JSON), what a later resume loads."""
+        text = (dumps(key, separators=(",", ":")) + "\n"
+                + dumps(results, separators=(",", ":")))
+        out = json.loads(text.partition("\n")[2])
+        check_results(out, key)  # what a resume would refuse is not written
+        with atomic_path(self.path(key), interruptible=False) as tmp:
             tmp.write_bytes(gzip.compress(text.encode(), mtime=0))
         self.made_by[str(self.path(key))] = {k: key[k] for k in MADE_BY}
-        return json.loads(text)["results"]
-
-    def finished(self) -> list[Path]:
-        return sorted(self.folder.glob("*-seed*.json.gz")) if self.folder.is_dir() else []
+        return out
 
 
-__all__ = ["MADE_BY", "RUNS_FORMAT", "RunStore", "run_key"]
+__all__ = ["MADE_BY", "RUNS_FORMAT", "RunStore", "check_results", "run_key"]
