@@ -206,3 +206,17 @@ def test_capped_exploring_episodes_are_truncated_not_terminal_and_monitor_only_t
     assert [r["episode"] for r in res.log if "monitor" in r] == [0, 1, 2]
     assert all("monitor" not in r for r in explored)
     assert [(r["episode"], r["start"]) for r in res.log][::2] == [(0, "reset"), (1, "reset"), (2, "reset")]
+
+
+def test_reliance_on_the_filter_is_measured_over_the_first_and_last_tenth_of_training():
+    exp = _fake_experiment(cl_cert=[20.0, 28.0], grid_cert=[17.0, 21.0], fs_upper=[0.5, 0.9],
+                           fu_upper=[20.0, 40.0], over=[25.0, 35.0])
+    for r in exp["runs"]:  # 20 episodes: the filter replaces 60 % of the actions, falling by 3 points each
+        r["log"] = [{"return": float(e), "failed": e < 3, "shield_rate": (60 - 3 * e) / 100, "start": "reset"}
+                    for e in range(20)]
+    exp["episodes"] = 20
+    a = analyse(exp)["agents"]["guided"]
+    assert a["fallback_first_tenth"]["per_seed"] == pytest.approx([58.5, 58.5])  # episodes 0, 1: 60, 57
+    assert a["fallback_last_tenth"]["per_seed"] == pytest.approx([4.5, 4.5])  # episodes 18, 19: 6, 3
+    assert a["return_last_tenth"]["mean"] == pytest.approx(18.5)
+    assert a["failures_per_100"]["mean"] == pytest.approx(15.0)  # 3 of 20

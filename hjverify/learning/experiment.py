@@ -251,6 +251,9 @@ def run_experiment(system_name: str, settings: ExperimentSettings | None = None,
 METRICS = (
     ("return_all", "mean return over training"),
     ("return_last10", "mean return, last 10 episodes"),
+    ("return_last_tenth", "mean return, last tenth of the episodes"),
+    ("fallback_first_tenth", "share of actions the filter replaced, first tenth of the episodes (%)"),
+    ("fallback_last_tenth", "share of actions the filter replaced, last tenth of the episodes (%)"),
     ("failures_per_100", "failures during training per 100 episodes"),
     ("false_safe_lower", "certified false-safe rate, lower (%)"),
     ("false_safe_upper", "certified false-safe rate, upper (%)"),
@@ -280,10 +283,12 @@ def analyse(exp: dict, seed: int = 0) -> dict:
         runs = [r for r in exp["runs"] if r["name"] == name]
         logs = [_reset_episodes(r["log"]) for r in runs]  # exploring starts are not the task's episodes
         ret = np.array([[e["return"] for e in log] for log in logs])
+        tenth = max(1, ret.shape[1] // 10)
         ev = [r["evaluation"] for r in runs]
         per_seed = {
             "return_all": ret.mean(1),
             "return_last10": ret[:, -10:].mean(1),
+            "return_last_tenth": ret[:, -tenth:].mean(1),
             "failures_per_100": np.array([100 * np.mean([e["failed"] for e in log]) for log in logs]),
             "false_safe_lower": np.array([100 * e["false_safe"]["lower"] for e in ev]),
             "false_safe_upper": np.array([100 * e["false_safe"]["upper"] for e in ev]),
@@ -306,22 +311,30 @@ def analyse(exp: dict, seed: int = 0) -> dict:
         m, lo, hi = bootstrap_ci(ret, rng)
         agent = {"return_mean": m.tolist(), "return_lo": lo.tolist(), "return_hi": hi.tolist()}
         if runs[0]["config"]["filter"] != "none":  # the intervention breakdown: fallback share per episode
-            m, lo, hi = bootstrap_ci(np.array([[100 * e["shield_rate"] for e in log] for log in logs]), rng)
+            fb = np.array([[100 * e["shield_rate"] for e in log] for log in logs])
+            m, lo, hi = bootstrap_ci(fb, rng)
             agent["fallback"] = {"mean": m.tolist(), "lo": lo.tolist(), "hi": hi.tolist()}
+            per_seed["fallback_first_tenth"] = fb[:, :tenth].mean(1)
+            per_seed["fallback_last_tenth"] = fb[:, -tenth:].mean(1)
         for k, arr in per_seed.items():
             mm, lo_, hi_ = bootstrap_ci(arr, rng)
             agent[k] = {"mean": float(mm), "lo": float(lo_), "hi": float(hi_), "per_seed": arr.tolist()}
         mon = [r["summary"]["monitor"] for r in runs if r["summary"]["monitor"]]
         if mon:
-            eps = [m_["episode"] + 1 for m_ in mon[0]]
-            agent["monitor"] = {"episodes": eps}
-            for kind in ("false_safe", "false_unsafe"):
-                for end in ("upper", "lower"):
-                    v = np.array([[m_[kind][end] * 100 for m_ in ms] for ms in mon])
-                    agent["monitor"][f"{kind}_{end}"] = bootstrap_ci(v, rng)[0].tolist()
+            agent["monitor"] = _monitor(mon, rng)
         out["agents"][name] = agent
     _baselines(out, exp, rng)
     out["targets"] = _targets(out, rng)
+    return out
+
+
+def _monitor(mon: list[list[dict]], rng) -> dict:
+    """The monitor's certified false-safe / false-unsafe rates (%) over training, mean over seeds."""
+    out = {"episodes": [m_["episode"] + 1 for m_ in mon[0]]}
+    for kind in ("false_safe", "false_unsafe"):
+        for end in ("upper", "lower"):
+            v = np.array([[m_[kind][end] * 100 for m_ in ms] for ms in mon])
+            out[f"{kind}_{end}"] = bootstrap_ci(v, rng)[0].tolist()
     return out
 
 
