@@ -1,4 +1,4 @@
-"""γ schedules, the fast numpy updates against torch, the certified threshold, the audit inside training, ONNX
+"""γ schedules, the compiled updates against torch, the certified threshold, the audit inside training, ONNX
 export, the SafetyFilter wrapper and the experiment's smoke run."""
 
 import copy
@@ -61,6 +61,33 @@ def test_numpy_updates_equal_the_torch_updates_step_for_step(penalty):
         for p, q in zip(getattr(a1, name).parameters(), getattr(a2, name).parameters()):
             torch.testing.assert_close(p.detach(), q.detach(), atol=1e-6, rtol=1e-5)
     assert float(a1.log_alpha.detach()) == pytest.approx(float(a2.log_alpha.detach()), abs=1e-7)
+
+
+def test_compiled_adam_is_torchs_and_flushes_subnormal_moments_but_keeps_nan():
+    """The compiled Adam equals ``torch.optim.Adam`` step for step; a gradient that stays 0 decays its first moment
+    by 0.9 a step, and where torch's passes through the subnormals (~1e-41 after 800 steps) ours is exactly 0,
+    with the same parameters; a NaN gradient still makes a NaN parameter."""
+    from hjverify.agent.fast_updates import _Adam
+
+    tiny = np.finfo(np.float32).tiny
+    p = np.array([0.5, -0.25, 0.1], np.float32)
+    opt = _Adam([p], lr=1e-3)
+    tp = torch.tensor(p.copy(), requires_grad=True)
+    topt = torch.optim.Adam([tp], lr=1e-3)
+    for g in [[1e-4, -2e-4, 3e-2]] + [[0.0, 0.0, 3e-2]] * 800:
+        opt.grads[0][:] = g
+        opt.step()
+        tp.grad = torch.tensor(g, dtype=torch.float32)
+        topt.step()
+    m_torch = topt.state[tp]["exp_avg"].numpy()
+    assert 0 < abs(m_torch[0]) < tiny and 0 < abs(m_torch[1]) < tiny  # torch's moments are subnormal here
+    m = opt._m[0]
+    assert m[0] == 0 and m[1] == 0 and m[2] == pytest.approx(m_torch[2], rel=1e-5)
+    assert np.all((opt._v[0] == 0) | (opt._v[0] >= tiny))
+    np.testing.assert_allclose(p, tp.detach().numpy(), rtol=1e-5, atol=1e-7)
+    opt.grads[0][:] = [np.nan, 0.0, 3e-2]
+    opt.step()
+    assert np.isnan(p[0]) and np.isfinite(p[1:]).all()
 
 
 def test_numpy_acting_equals_torch_acting():

@@ -52,8 +52,9 @@ class TrainConfig:
                                 "monitor point; needs monitor_every)", choices=("box", "counterexamples"))
     explore_steps: int = _option(100, "an exploring episode ends (truncated: its last state bootstraps, as at the "
                                  "time limit) after this many steps")
-    updates: str = _option("numpy", "numpy (fast on one core), torch (the reference) or jax (compiled, several "
-                           "seeds in one program: hjverify.learning.jax_train): the same gradient updates",
+    updates: str = _option("numpy", "numpy (the host updates as compiled loops: fast on one core), torch (the "
+                           "reference) or jax (compiled, several seeds in one program: hjverify.learning.jax_train): "
+                           "the same gradient updates",
                            choices=("numpy", "torch", "jax"))
     hidden: tuple[int, ...] = _option((64, 64), "hidden layer widths of every network")
     lr: float = _option(3e-4, "Adam learning rate (policy, critics, temperature)")
