@@ -90,6 +90,42 @@ def test_compiled_adam_is_torchs_and_flushes_subnormal_moments_but_keeps_nan():
     assert np.isnan(p[0]) and np.isfinite(p[1:]).all()
 
 
+@pytest.mark.parametrize("bad", ["g2", "obs2"])
+def test_compiled_updates_keep_a_nan_target_as_torch_does(bad):
+    """One failed row with a NaN successor margin, or one row with a NaN successor state: torch's safety loss is
+    NaN and so must the compiled one be (a silently finite target would hide the corruption)."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    agent = Agent(4, 2, TrainConfig(), np.array([2.4, 4, 0.21, 4]), 0.05)
+    twin = copy.deepcopy(agent)
+    buf = ReplayBuffer(4, 100, rng)
+    for _ in range(64):
+        buf.add(rng.normal(size=4), rng.integers(2), 1.0, rng.normal(size=4), False, False, 0.01, 0.01)
+    b = buf.sample_numpy(64)
+    b["failed"][0] = bad == "g2"
+    b[bad][0] = np.nan
+    bt = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()}
+    assert np.isnan(twin.update_safety(bt))
+    assert np.isnan(agent.numpy_updates().safety_step(b, agent.gamma_safety))
+
+
+def test_an_agent_with_compiled_updates_copies_and_pickles():
+    import pickle
+
+    agent = Agent(4, 2, TrainConfig(), np.array([2.4, 4, 0.21, 4]), 0.05)
+    fast = agent.numpy_updates()
+    other = copy.deepcopy(agent)
+    assert pickle.loads(pickle.dumps(agent)).numpy_updates() is not fast
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(4, 100, rng)
+    for _ in range(64):
+        buf.add(rng.normal(size=4), rng.integers(2), 1.0, rng.normal(size=4), False, False, 0.01, 0.01)
+    before = [p.detach().clone() for p in agent.safety.parameters()]
+    other.numpy_updates().safety_step(buf.sample_numpy(64), 0.99)  # the copy's memory, not the original's
+    assert all(torch.equal(p, q) for p, q in zip(before, agent.safety.parameters()))
+    assert not all(torch.equal(p, q) for p, q in zip(before, other.safety.parameters()))
+
+
 def test_numpy_acting_equals_torch_acting():
     agent = Agent(4, 2, TrainConfig(), np.array([2.4, 4, 0.21, 4]), 0.05)
     fast = agent.numpy_updates()

@@ -72,6 +72,10 @@ class Agent(torch.nn.Module):
     def q_safe(self, obs: np.ndarray) -> np.ndarray:
         return self.safety(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
 
+    def __getstate__(self):
+        """Copies and pickles leave the compiled updates behind (a copy builds its own, on its own memory)."""
+        return {**self.__dict__, "_fast": None}
+
     def numpy_updates(self):
         """The same updates in numpy on this agent's memory (:mod:`hjverify.learning.fast_updates`): several
         times faster on small networks. Built once; the torch optimizers' state is not shared with it."""

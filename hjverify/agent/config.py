@@ -177,8 +177,8 @@ RECIPES: dict[str, dict] = {
                "threshold_epsilon": 0.005, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 4.0,
                "explore_from": "counterexamples"},
     # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
-    # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 in docs/learning.md's sweep: about the task
-    # critic's whole value, O(1/(1 − γ)) = O(100))
+    # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 on CartPole and of 0, 10, 100, 1000 on the
+    # kart in docs/learning.md's sweeps: about the task critic's whole value, O(1/(1 − γ)) = O(100))
     "penalty": {"filter": "none", "safety_penalty": 100.0, "gamma_safety": 0.99, "gamma_safety_end": None,
                 "threshold": 0.0, "threshold_rule": "fixed"},
 }

@@ -126,11 +126,12 @@ def _bias_relu(z, b, relu):
 
 @njit(cache=True, error_model="numpy")
 def _relu_mask(d, a):
-    """``d * (a > 0)`` in place (as the numpy product: −0 and NaN kept)."""
+    """``d`` where ``a > 0``, else exactly 0 (as torch's ReLU backward), in place."""
     for r in range(d.shape[0]):
         dr, ar = d[r], a[r]
         for j in range(dr.shape[0]):
-            dr[j] = dr[j] * np.float32(1.0) if ar[j] > np.float32(0.0) else dr[j] * np.float32(0.0)
+            if not ar[j] > np.float32(0.0):
+                dr[j] = np.float32(0.0)
 
 
 @njit(cache=True, error_model="numpy")
@@ -240,10 +241,11 @@ def _safety_loss(x, x2, act, failed, g, g2, gamma, omg, out_scale, ws, bs, tws, 
             vn = g2[r]
         else:
             vn = q2[r].max() * out_scale
+        low = np.minimum(g[r], vn)  # NaN kept (the builtin min drops a NaN second argument)
         if gamma == np.float32(1.0):
-            y[r] = min(g[r], vn) / out_scale
+            y[r] = low / out_scale
         else:
-            y[r] = (omg * g[r] + gamma * min(g[r], vn)) / out_scale
+            y[r] = (omg * g[r] + gamma * low) / out_scale
     return _twin_regression(x, act, y, ws, bs, gws, gbs)
 
 
