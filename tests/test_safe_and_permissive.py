@@ -220,3 +220,14 @@ def test_reliance_on_the_filter_is_measured_over_the_first_and_last_tenth_of_tra
     assert a["fallback_last_tenth"]["per_seed"] == pytest.approx([4.5, 4.5])  # episodes 18, 19: 6, 3
     assert a["return_last_tenth"]["mean"] == pytest.approx(18.5)
     assert a["failures_per_100"]["mean"] == pytest.approx(15.0)  # 3 of 20
+    # beside a configuration without a filter (SAC: no fallback figure) the rows are still in the report
+    from hjverify.learning.experiment import _markdown
+
+    sac = [{**r, "name": "sac", "config": {**r["config"], "filter": "none"}} for r in exp["runs"][:2]]
+    exp["runs"] += sac
+    exp["configs"] = ["sac", *exp["configs"]]
+    analysis = analyse(exp)
+    assert "fallback_first_tenth" not in analysis["agents"]["sac"]
+    row = next(r for r in _markdown(analysis, "hjverify experiment").splitlines()
+               if r.startswith("| share of actions the filter replaced, first tenth"))
+    assert row.split(" | ")[1:3] == ["—", "58.5 [58.5, 58.5]"]

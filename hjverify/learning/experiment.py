@@ -543,10 +543,11 @@ def _markdown(analysis: dict, command: str) -> str:
         ("nominal_override", f"closed loop, nominal {pol}: share of steps overridden (%)"),
         ("nominal_return", f"closed loop, nominal {pol}: mean return")]
     for key, label in (*METRICS, *extra_rows):
-        if not all(key in agents[f] for f in names):
+        if not any(key in agents[f] for f in names):
             continue
-        digits = 4 if key == "threshold" else 1
-        rows.append(f"| {label} | " + " | ".join(_cell(agents[f][key], digits) for f in names) + " |")
+        digits = 4 if key == "threshold" else 1  # "—": the configuration has no such figure (no filter: no fallback)
+        rows.append(f"| {label} | " + " | ".join(_cell(agents[f][key], digits) if key in agents[f] else "—"
+                                                 for f in names) + " |")
     extra = []
     for name, gb in analysis.get("grid_baseline", {}).items():
         extra += ["", f"Exact grid critic Q_γ (γ = {gb['gamma']:g}, {escape(str(gb['solution'].get('grid_shape')))})"
