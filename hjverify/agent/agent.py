@@ -77,8 +77,8 @@ class Agent(torch.nn.Module):
         return {**self.__dict__, "_fast": None}
 
     def numpy_updates(self):
-        """The same updates in numpy on this agent's memory (:mod:`hjverify.learning.fast_updates`): several
-        times faster on small networks. Built once; the torch optimizers' state is not shared with it."""
+        """The same updates as compiled loops on this agent's memory (:mod:`hjverify.agent.fast_updates`):
+        several times faster on small networks. Built once; the torch optimizers' state is not shared with it."""
         if self._fast is None:
             self._fast = NumpyUpdates(self)
         return self._fast
