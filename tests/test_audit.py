@@ -306,3 +306,30 @@ def test_onnx_critic_audits_end_to_end_from_the_cli(tmp_path, capsys, truths):
     out = json.loads(captured.out)
     assert out["critic"]["kind"] == "onnx" and out["certified"]["n"] == 200
     assert (tmp_path / "rep" / "report.md").exists()
+
+
+def test_a_saved_grid_solution_audits_as_a_reference_critic(tmp_path, capsys, truths):
+    """``hjverify audit solution.npz``: the grid's own interpolated Q_γ as the critic, behind any threshold — equal
+    to :func:`grid_critic` of the same solution; a γ = 1 solution, another system or other physics are refused."""
+    discounted = truths[0]
+    sg = save_solution(discounted, tmp_path / "g.npz")
+    si = tmp_path / "i.npz"
+    assert main(["solve", "cartpole", "--grid", "7,7,9,9", "--gamma", "1", "--horizon", "500", "--out", str(si)]) == 0
+    capsys.readouterr()
+    crit = load_critic(sg)
+    assert crit.kind == "grid-solution" and crit.system_name == "cartpole" and crit.gamma == 0.9
+    x = np.random.default_rng(3).uniform(discounted.grid.low, discounted.grid.high, (50, 4)).astype(np.float32)
+    np.testing.assert_allclose(crit(x), grid_critic(discounted)(x), rtol=0, atol=0)
+    assert load_critic(sg, "cartpole", 0.9).gamma == 0.9
+    for args, word in (((si,), "gamma = 1"), ((sg, "kart"), "not 'kart'"), ((sg, None, 0.99), "not 0.99")):
+        with pytest.raises(CriticError, match=word):
+            load_critic(*args)
+    with pytest.raises(CriticError, match="other parameters"):
+        load_critic(sg, params={"masspole": 0.2})
+    rc = main(["audit", str(sg), "--solution", str(sg), "--solution-inf", str(si), "--threshold", "0.01",
+               "--rollouts", "2", "--samples", "120", "--slice-points", "0", "--report", str(tmp_path / "rep"),
+               "--format", "json", "--allow-unconverged"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["critic"]["kind"] == "grid-solution" and out["threshold"] == 0.01
+    # the grid critic is its own truth: no Bellman residual beyond the solve's float64 tolerance
+    assert out["contraction"]["bellman_residual"] < 1e-6 and out["contraction"]["measured_error"] < 1e-6

@@ -87,8 +87,8 @@ def _add_certify(command) -> None:
 
 def _add_audit(command) -> None:
     s = command("audit", cmd_audit, "measure a learned safety critic against certified truth and the grid values")
-    s.add_argument("model", help="hjverify checkpoint (.safetensors, .pt) or ONNX critic (.onnx); TorchScript and "
-                                 ".pt2 only with --trust-model")
+    s.add_argument("model", help="hjverify checkpoint (.safetensors, .pt), ONNX critic (.onnx) or grid solution "
+                                 "(.npz: the grid's own Q_gamma); TorchScript and .pt2 only with --trust-model")
     s.add_argument("--system", help="system of a foreign critic (checkpoints know theirs)")
     s.add_argument("--gamma", type=finite_float, help="discount of a foreign critic")
     s.add_argument("--system-params", type=json_object, help="the system's parameters as JSON, when not its defaults")

@@ -10,6 +10,8 @@ to safety Q-values ``[N, n_actions]``; a state is judged safe iff ``max_a Q(s, a
   domains, no functions), one float32 input ``[N, state_dim]`` and one output, bounded sizes. A standard-operator
   graph is data: onnxruntime evaluates it without running code from the file. Metadata properties
   ``hjverify.system``, ``hjverify.gamma`` and ``hjverify.threshold`` (written by ``hjverify export``) describe it.
+* **Grid solutions** (``.npz`` from ``hjverify solve``): the grid's own interpolated ``Q_γ`` as a reference critic
+  (γ < 1), read as the solution format is (checked and hashed, ``allow_pickle=False``).
 * **TorchScript and torch.export programs** (``.pt``, ``.pt2``) carry code: loading them can run it (TorchScript
   can open files; a ``.pt2`` can unpickle objects). They are refused unless the caller says ``trust_model=True``
   (``--trust-model``), and then a warning says that the file's code will run.
@@ -27,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from ..agent.checkpoint import load_checkpoint
-from ..errors import CheckpointError, CriticError
+from ..errors import ArtifactError, CheckpointError, CriticError, InputError
 from ..io.artifact import file_hash
+from ..io.solution import load_solution
 from ..safeio import check_interrupt, regular_file
 from ..solving.interpolation import interpolate
 from ..systems import get_system
@@ -124,6 +127,8 @@ def _kind(path: Path) -> str:
                 names = z.namelist()
         except (zipfile.BadZipFile, OSError):
             return "broken-zip"
+        if "metadata.npy" in names and "values.npy" in names:
+            return "grid-solution"  # an hjverify solution (.npz): the grid's own critic
         if any("/code/" in n for n in names):
             return "torchscript"
         if any(n.endswith("/archive_format") or "/models/" in n for n in names):
@@ -183,6 +188,8 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
         return _checkpoint_critic(path, digest, system_name, gamma, params)
     if kind == "onnx":
         return _with_params(_onnx_critic(path, digest, system_name, gamma), params)
+    if kind == "grid-solution":
+        return _solution_critic(path, system_name, gamma, params)
     if kind in ("torchscript", "torch-export"):
         if not trust_model:
             raise CriticError(f"{path}: a {kind} file carries code that runs when it is loaded; refused. Export the "
@@ -194,7 +201,8 @@ def load_critic(path, system_name: str | None = None, gamma: float | None = None
                           "checkpoint or an ONNX file", param="model")
     if kind == "broken-zip":
         raise CriticError(f"{path}: a damaged or truncated archive", param="model")
-    raise CriticError(f"{path}: not an hjverify checkpoint (.safetensors, .pt) or an ONNX file (.onnx)",
+    raise CriticError(f"{path}: not an hjverify checkpoint (.safetensors, .pt), an ONNX file (.onnx) or a grid "
+                      "solution (.npz)",
                       param="model")
 
 
@@ -245,6 +253,33 @@ def _checkpoint_critic(path, digest, system_name, gamma, params=None) -> Critic:
         if why:
             raise CriticError(why, param="params")
         crit.params_given = True
+    return crit
+
+
+def _solution_critic(path, system_name, gamma, params=None) -> Critic:
+    """A saved grid solution (``hjverify solve``'s ``.npz``) as a critic: its interpolated ``Q_γ`` — what the grid
+    itself would do as the learned critic's stand-in, behind any threshold (a reference, not a trained model)."""
+    try:
+        sol = load_solution(path)
+    except (ArtifactError, InputError) as exc:
+        raise CriticError(str(exc), param="model") from None
+    name, g = sol.system.name, float(sol.gamma)
+    if system_name is not None and system_name != name:
+        raise CriticError(f"{path}: the solution is for {name!r}, not {system_name!r}; leave --system out",
+                          param="system")
+    if gamma is not None and not (isinstance(gamma, (int, float)) and abs(gamma - g) <= 1e-12):
+        raise CriticError(f"{path}: the solution has gamma {g}, not {gamma}; leave gamma out", param="gamma")
+    if not g < 1.0:
+        raise CriticError(f"{path}: an undiscounted (gamma = 1) solution is the audit's truth, not a critic of the "
+                          "discounted equation; give a solution with gamma < 1", param="model")
+    if params:
+        want = get_system(name, params).describe()
+        if want != sol.system.describe():
+            raise CriticError(f"{path}: the solution was computed with other parameters of {name} than those given; "
+                              "leave --system-params out (the file records its own)", param="params")
+    crit = grid_critic(sol, str(path))
+    crit.kind, crit.params_given = "grid-solution", True  # the file records its physics: no other_physics check
+    crit.metadata = {"system": sol.system.describe(), "solution": sol.provenance()}
     return crit
 
 
