@@ -67,6 +67,28 @@ def test_filter_on_exact_q_holds_for_the_horizon(seed, n, n_actions, gamma, hori
             assert run(q, g, nxt, s, t, horizon, nominal) == horizon
 
 
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 30), n_actions=st.integers(2, 4),
+       gamma=st.floats(0.3, 0.99), horizon=st.integers(1, 20), rel_error=st.floats(1e-4, 0.005),
+       adversarial=st.booleans())
+def test_filter_on_an_inexact_critic_holds_for_the_horizon_with_its_error(seed, n, n_actions, gamma, horizon,
+                                                                          rel_error, adversarial):
+    """A critic within e of Q_γ holds for H steps at the bound with error e: Q_γ plus noise of at most e, or plus
+    the worst errors (every action but the best raised by e, the best lowered by e)."""
+    rng = np.random.default_rng(seed)
+    g, nxt = random_mdp(rng, n, n_actions)
+    q = exact_q(g, nxt, gamma)
+    e = rel_error * g.max()
+    if adversarial:
+        q_hat = q + e * (1.0 - 2.0 * (np.arange(n_actions) == q.argmax(axis=1)[:, None]))
+    else:
+        q_hat = q + rng.uniform(-e, e, q.shape)
+    tau = horizon_threshold(gamma, horizon, g.max(), e) + 1e-9
+    for s in np.flatnonzero(q.max(axis=1) >= tau):
+        for nominal in nominals(rng, tau):
+            assert run(q_hat, g, nxt, s, tau, horizon, nominal) == horizon
+
+
 def test_below_the_bound_the_filter_can_fail():
     """The property above is not vacuous: on the same random MDPs (two actions), half the bound and the seed's
     threshold 0 let the boundary-riding nominal fail within the horizon from states whose value is above the
@@ -100,5 +122,7 @@ def test_horizon_threshold_values():
     assert horizon_threshold(1.0, 500, 0.04) == 0.0
     assert horizon_threshold(0.999, 500, 0.041887902047863905) == pytest.approx(0.016488, abs=1e-6)
     assert horizon_threshold(0.9, 0, 1.0) == 0.0
+    assert horizon_threshold(1.0, 10, 1.0, 0.01) == pytest.approx(0.2)  # 2eH
+    assert horizon_threshold(0.5, 2, 1.0, 0.1) == pytest.approx(0.75 + 0.2 * 1.5)
     with pytest.raises(ValueError):
         horizon_threshold(0.0, 5, 1.0)

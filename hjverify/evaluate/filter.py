@@ -32,20 +32,24 @@ def least_restrictive(q_safe: np.ndarray, nominal: np.ndarray, threshold: float 
     return executed, overridden
 
 
-def horizon_threshold(gamma: float, horizon: int, margin_max: float) -> float:
-    """``L·(1 − γ^H)``: a threshold at which the least-restrictive filter on the *exact* ``Q_γ`` holds for ``H`` steps.
+def horizon_threshold(gamma: float, horizon: int, margin_max: float, error: float = 0.0) -> float:
+    """``L·(1 − γ^H) + 2e·(1 − γ^H)/(1 − γ)``: a threshold at which the least-restrictive filter on a critic within
+    ``e`` (``error``) of the exact ``Q_γ`` holds for ``H`` steps (``2eH`` for ``γ = 1``).
 
-    Proposition (docs/method.md, "The filter's horizon"): let ``L ≥ g(s)`` for every state. If ``t`` and ``V_γ(s₀)``
-    are both at least ``L·(1 − γ^H)``, then under :func:`least_restrictive` on ``Q_γ`` with threshold ``t`` — any
-    nominal actions — none of the states ``s₁ … s_H`` fails. Proof: the executed action has
-    ``Q_γ(s_k, a_k) ≥ m_k = min(t, V_γ(s_k))`` (kept: above ``t``; overridden: the maximum), and the backup gives
-    ``L − m_{k+1} ≤ (L − m_k)/γ``; a failed state has ``V_γ = g < 0``, i.e. ``L − m > L``. The superlevel sets of a
-    discounted value are not invariant: a filter that rides their boundary loses up to ``(1 − γ)(g − t)/γ`` of
-    value a step, so ``t = 0`` (the seed's) promises nothing beyond the first step, and as ``γ → 1`` the threshold
-    needed goes to 0. A learned or grid critic ``Q̂`` is not ``Q_γ``: its error adds to the loss at every step.
+    Proposition (docs/method.md, "The filter's horizon"): let ``L ≥ g(s)`` for every state and
+    ``|Q̂ − Q_γ| ≤ e``. If ``t`` and ``V_γ(s₀)`` are both at least this threshold, then under
+    :func:`least_restrictive` on ``Q̂`` with threshold ``t`` — any nominal actions — none of the states
+    ``s₁ … s_H`` fails. Proof: the executed action has ``Q_γ(s_k, a_k) ≥ m_k − 2e`` with
+    ``m_k = min(t, V_γ(s_k))`` (kept: ``Q̂ > t``; overridden: ``Q̂``'s maximum), and the backup gives
+    ``L − m_{k+1} ≤ (L − m_k + 2e)/γ``; a failed state has ``V_γ = g < 0``, i.e. ``L − m > L``. The superlevel sets
+    of a discounted value are not invariant: a filter that rides their boundary loses up to ``(1 − γ)(g − t)/γ``
+    of value a step, so ``t = 0`` (the seed's) promises nothing beyond the first step; as ``γ → 1`` the exact
+    critic's threshold goes to 0, and a critic's error counts about ``2H`` times.
     """
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma {gamma} is outside (0, 1]")
-    if horizon < 0 or margin_max < 0:
-        raise ValueError("horizon and margin_max must be >= 0")
-    return float(margin_max) * (1.0 - float(gamma) ** int(horizon))
+    if horizon < 0 or margin_max < 0 or error < 0:
+        raise ValueError("horizon, margin_max and error must be >= 0")
+    decay = float(gamma) ** int(horizon)
+    steps = int(horizon) if gamma == 1.0 else (1.0 - decay) / (1.0 - float(gamma))  # sum of gamma^j, j < H
+    return float(margin_max) * (1.0 - decay) + 2.0 * float(error) * steps
