@@ -331,5 +331,10 @@ def test_a_saved_grid_solution_audits_as_a_reference_critic(tmp_path, capsys, tr
                "--format", "json", "--allow-unconverged"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["critic"]["kind"] == "grid-solution" and out["threshold"] == 0.01
+    # the filter's horizon for the critic's gamma and the certificate's 500 steps, L the largest margin on the nodes
+    fh = out["info"]["filter_horizon"]
+    assert fh["margin_max_on_nodes"] == pytest.approx(np.radians(12) / 5, rel=1e-12)
+    assert fh["value"] == pytest.approx(fh["margin_max_on_nodes"] * (1 - 0.9**500), rel=1e-12)
+    assert fh["threshold_at_or_above"] is False and "filter's horizon" in (tmp_path / "rep" / "report.md").read_text()
     # the grid critic is its own truth: no Bellman residual beyond the solve's float64 tolerance
     assert out["contraction"]["bellman_residual"] < 1e-6 and out["contraction"]["measured_error"] < 1e-6

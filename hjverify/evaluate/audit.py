@@ -37,6 +37,7 @@ from ..solving import SolverSettings
 from ..solving.grid import Grid
 from ..systems import difference
 from .critics import other_physics
+from .filter import horizon_threshold
 from .metrics import bellman_check, boundary_mask, certified_rates, set_metrics
 from .rollouts import closed_loop
 
@@ -192,8 +193,26 @@ class AuditReport:
                          f"{' of the certified starts' if 'uncertified_starts_failed' in row else ''}, "
                          f"{row.get('certified_starts', '?')} starts certified, "
                          + (f"shield rate {100 * row['shield_rate']:.1f} %" if row["episodes"] else "shield rate n/a")))
+        fh = self.info.get("filter_horizon")
+        if fh:
+            rows.append(("filter's horizon threshold L(1-gamma^H)",
+                         f"{fh['value']:.4g} (L = {fh['margin_max_on_nodes']:.4g}, H = {fh['horizon']}): the "
+                         f"threshold is {'at or above' if fh['threshold_at_or_above'] else 'below'} it"))
         return rows + [("Bellman residual", self.contraction["bellman_residual"]),
                        ("error bound r/(1-gamma)", self.contraction["error_bound"])]
+
+
+def filter_horizon(solution, gamma: float, horizon, threshold: float) -> dict | None:
+    """The threshold at which the least-restrictive filter on the exact ``Q_γ`` is proven to hold for ``horizon``
+    steps (:func:`.filter.horizon_threshold`, error 0), with ``L`` the largest margin on ``solution``'s nodes (the
+    largest margin of the built-in systems; of a user's system where its maximum lies on a node). None for an
+    unbounded horizon."""
+    if not isinstance(horizon, int) or isinstance(horizon, bool):
+        return None
+    top = max(float(np.max(solution.margin)), 0.0)
+    value = horizon_threshold(gamma, horizon, top)
+    return {"value": value, "margin_max_on_nodes": top, "horizon": horizon, "threshold": float(threshold),
+            "threshold_at_or_above": bool(threshold >= value)}
 
 
 def grid_agreement(v_hat_nodes, q_hat_nodes, sol, cert, threshold: float) -> dict:
@@ -270,7 +289,8 @@ def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100,
         critic=critic.provenance(), truths={k: s.provenance() for k, s in truths.items()},
         allow_unconverged=allow_unconverged,
         info={"nodes": len(nodes), "nodes_inside_constraints": int(np.sum(discounted.margin >= 0)),
-              "truth_warnings": warnings, "timing": stages.timing()},
+              "truth_warnings": warnings, "timing": stages.timing(),
+              "filter_horizon": filter_horizon(discounted, critic.gamma, certificate.horizon, thr)},
         critic_values=v_hat.reshape(grid.shape), solutions=truths, certificate=certificate,
         verdict_slice=picture,
     )

@@ -107,7 +107,7 @@ def _certified(c: dict) -> list[str]:
     ]
 
 
-def _closed_loop(cl) -> list[str]:
+def _closed_loop(cl, fh: dict | None = None) -> list[str]:
     if not cl:
         return []
     lines = [
@@ -119,6 +119,11 @@ def _closed_loop(cl) -> list[str]:
         "episode; the certified shield vouches only for those, so its failures are counted over them (its "
         "pass-through episodes from the other starts are in the last column).",
         "",
+        *([f"The filter's horizon: on the exact Q_γ the filter is proven to hold for {fh['horizon']} steps at "
+           f"thresholds of at least L(1 − γ^H) = {fh['value']:.4g}, from starts of at least that value (L = "
+           f"{fh['margin_max_on_nodes']:.4g}, the largest margin on the grid nodes); a critic's error adds about "
+           f"2H times itself (docs/method.md). This critic's threshold is "
+           f"{'at or above' if fh['threshold_at_or_above'] else 'below'} it.", ""] if fh else []),
         "| starts | nominal | filter | certified | failures | rate [95 % CI] | shield rate | mean length | mean return |"
         " bound if 0 | uncertified starts failed |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -274,7 +279,7 @@ def write_audit_report(rep, out_dir, command: str) -> Path:
         lines.append(f"- note: {escape(w)}")
     if rep.info.get("horizon_note"):
         lines.append(f"- note: {escape(rep.info['horizon_note'])}")
-    lines += ["", *_certified(rep.certified), *_closed_loop(rep.closed_loop)]
+    lines += ["", *_certified(rep.certified), *_closed_loop(rep.closed_loop, rep.info.get("filter_horizon"))]
     if picture:
         lines += [f"![critic against certified verdicts]({picture.name})", ""]
     lines += ["## Grid comparisons", "",
