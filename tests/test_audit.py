@@ -338,3 +338,41 @@ def test_a_saved_grid_solution_audits_as_a_reference_critic(tmp_path, capsys, tr
     assert fh["threshold_at_or_above"] is False and "filter's horizon" in (tmp_path / "rep" / "report.md").read_text()
     # the grid critic is its own truth: no Bellman residual beyond the solve's float64 tolerance
     assert out["contraction"]["bellman_residual"] < 1e-6 and out["contraction"]["measured_error"] < 1e-6
+
+
+def test_failure_steps_attribute_each_failure_to_a_trusted_or_a_fallback_step(cert, truths):
+    """A critic that trusts every action fails on trusted steps only, one that overrides every step (its best
+    action: always push left) on fallback steps only; each attributed step is a certified safe → unsafe step of
+    the episode (checked by certifying every state of one episode)."""
+    from hjverify.certify import certify_states
+    from hjverify.evaluate.rollouts import failure_steps, run_filtered
+
+    cp = get_system("cartpole")
+    starts = cert.states[cert.verdict == SAFE][:4]
+    trust = Critic(lambda x: np.full((len(x), 2), 10.0), "test", "cartpole", 0.9, "", "", 2, torch_input=False)
+    left = Critic(lambda x: np.tile([0.5, -0.5], (len(x), 1)), "test", "cartpole", 0.9, "", "", 2,
+                  torch_input=False)
+    for crit, thr, kind in ((trust, 0.0, "trusted"), (left, 1.0, "fallback")):
+        rec: list = []
+        failed = run_filtered(cp, crit, thr, starts, "uniform random", crit, 5, 500, record=rec)[0]
+        assert failed.all() and len(rec) == 4 and all(len(r["overridden"]) + 1 == len(r["states"]) for r in rec)
+        out = failure_steps(cp, rec, 500)
+        assert out["examined"] == 4 and out[kind] >= 1 and out[kind] + out["unattributed"] == 4, out
+        other = {"trusted": "fallback", "fallback": "trusted"}[kind]
+        assert out[other] == 0
+    # with a filter that both keeps and overrides (the coarse grid critic), the bisection's step is one of the
+    # episode's certified safe -> unsafe steps: its kind is among theirs
+    grid = grid_critic(truths[0])
+    rec = []
+    failed = run_filtered(cp, grid, 0.002, starts, "uniform random", grid, 7, 500, record=rec)[0]
+    checked = 0
+    for ep in (r for r in rec if r["failed"]):
+        v = certify_states(cp, ep["states"][:-1], 500).verdict
+        v = np.append(v, UNSAFE)  # the failed end
+        kinds = {"fallback" if ep["overridden"][k] else "trusted" for k in range(len(v) - 1)
+                 if v[k] == SAFE and v[k + 1] == UNSAFE}
+        out = failure_steps(cp, [ep], 500)
+        got = [k for k in ("trusted", "fallback") if out[k]]
+        assert (got and got[0] in kinds) or (not got and not kinds), (out, kinds)
+        checked += bool(got)
+    assert checked >= 1 and any(r["overridden"].any() and not r["overridden"].all() for r in rec)

@@ -192,7 +192,8 @@ class AuditReport:
                          f"{row['failures']}/{row['episodes']} failed"
                          f"{' of the certified starts' if 'uncertified_starts_failed' in row else ''}, "
                          f"{row.get('certified_starts', '?')} starts certified, "
-                         + (f"shield rate {100 * row['shield_rate']:.1f} %" if row["episodes"] else "shield rate n/a")))
+                         + (f"shield rate {100 * row['shield_rate']:.1f} %" if row["episodes"] else "shield rate n/a")
+                         + _failure_steps_text(row.get("failure_steps"))))
         fh = self.info.get("filter_horizon")
         if fh:
             rows.append(("filter's horizon threshold L(1-gamma^H)",
@@ -200,6 +201,13 @@ class AuditReport:
                          f"threshold is {'at or above' if fh['threshold_at_or_above'] else 'below'} it"))
         return rows + [("Bellman residual", self.contraction["bellman_residual"]),
                        ("error bound r/(1-gamma)", self.contraction["error_bound"])]
+
+
+def _failure_steps_text(fs: dict | None) -> str:
+    if not fs or not fs["examined"]:
+        return ""
+    return (f"; of {fs['examined']} failures, the certified-safe set left on a trusted step {fs['trusted']}, on a "
+            f"fallback step {fs['fallback']}, unattributed {fs['unattributed']}")
 
 
 def filter_horizon(solution, gamma: float, horizon, threshold: float) -> dict | None:

@@ -107,6 +107,12 @@ def _certified(c: dict) -> list[str]:
     ]
 
 
+def _left_on(fs: dict | None) -> str:
+    if not fs or not fs["examined"]:
+        return ""
+    return f"{fs['trusted']} / {fs['fallback']} / {fs['unattributed']}"
+
+
 def _closed_loop(cl, fh: dict | None = None) -> list[str]:
     if not cl:
         return []
@@ -124,9 +130,14 @@ def _closed_loop(cl, fh: dict | None = None) -> list[str]:
            f"{fh['margin_max_on_nodes']:.4g}, the largest margin on the grid nodes); a critic's error adds about "
            f"2H times itself (docs/method.md). This critic's threshold is "
            f"{'at or above' if fh['threshold_at_or_above'] else 'below'} it.", ""] if fh else []),
+        "*Left on*: for up to 30 failed episodes of a filtered row, the step on which the episode went from a state "
+        "certified safe for the episode to one certified unsafe (bisection along the episode) — a trusted step "
+        "(the nominal action kept) / a fallback step (overridden, the critic's own best action) / unattributed "
+        "(the start not certified safe, or the step's state undecided).",
+        "",
         "| starts | nominal | filter | certified | failures | rate [95 % CI] | shield rate | mean length | mean return |"
-        " bound if 0 | uncertified starts failed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        " bound if 0 | uncertified starts failed | left on: trusted / fallback / ? |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in cl["rows"]:
         ci = r["failure_rate_ci95"]
@@ -139,7 +150,7 @@ def _closed_loop(cl, fh: dict | None = None) -> list[str]:
                      + (f"{_pct(r['failure_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {_pct(r['shield_rate'])} | "
                         f"{r['mean_length']:.1f} | {r.get('mean_return', float('nan')):.1f} | " if r["episodes"]
                         else "n/a | n/a | n/a | n/a | ")
-                     + f"{bound} | {r.get('uncertified_starts_failed', '')} |")
+                     + f"{bound} | {r.get('uncertified_starts_failed', '')} | {_left_on(r.get('failure_steps'))} |")
     return lines + [""]
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..certify import SAFE, certify_states, strategy_for
+from ..certify import SAFE, UNDECIDED, UNSAFE, certify_states, strategy_for
 from ..entrypoints import load
 from ..errors import InputError
 from ..safeio import check_interrupt
@@ -76,11 +76,12 @@ def nominal_policy(system, kind: str):
 
 
 def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, seed: int, horizon: int,
-                 returns: list | None = None):
+                 returns: list | None = None, record: list | None = None):
     """Episodes from ``starts`` under the least-restrictive filter on ``q_fn`` (``[N, d] -> [N, A]``) with the
     nominal policy ``nominal`` (of ``critic``); returns ``(failed, steps, overrides, total steps)``. ``returns``,
-    if given, receives each episode's return (e.g. the kart's progress in metres); ``threshold = -inf`` is no
-    filter."""
+    if given, receives each episode's return (e.g. the kart's progress in metres); ``record``, if given, each
+    episode's states ``[T + 1, d]`` (the environment's, float64) and which of its steps were overridden
+    (:func:`failure_steps` reads them); ``threshold = -inf`` is no filter."""
     n = len(starts)
     link = env_link(system)
     envs, obs = [], []
@@ -93,6 +94,7 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
     obs = np.array(obs, np.float32).reshape(n, -1)
     alive, failed, steps, ret = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int), np.zeros(n)
     overrides = total = 0
+    paths = [([link.state(e)], []) for e in envs] if record is not None else None
     for _ in range(horizon):
         check_interrupt()
         idx = np.flatnonzero(alive)
@@ -105,16 +107,61 @@ def run_filtered(system, q_fn, threshold: float, starts, nominal: str, critic, s
             act, over = least_restrictive(q_fn(obs[idx]), nom, threshold)
         overrides += int(over.sum())
         total += len(idx)
-        for j, a in zip(idx, act):
+        for j, a, o in zip(idx, act, over):
             obs[j], r, failed[j], done = link.step(envs[j], int(a))
             ret[j] += r
             steps[j] += 1
             alive[j] = not done
+            if paths is not None:
+                paths[j][0].append(link.state(envs[j]))
+                paths[j][1].append(bool(o))
     for e in envs:
         e.close()
     if returns is not None:
         returns.extend(ret.tolist())
+    if record is not None:
+        record.extend({"states": np.array(p[0], np.float64), "overridden": np.array(p[1], bool),
+                       "failed": bool(f)} for p, f in zip(paths, failed))
     return failed, steps, overrides, total
+
+
+def failure_steps(system, record: list, horizon: int, cache=None, limit: int = 30, strategy=None) -> dict:
+    """Where the failed episodes of ``record`` (:func:`run_filtered`'s) went wrong: for up to ``limit`` of them, a
+    step from a state certified safe for ``horizon`` steps to one certified unsafe (found by bisection between
+    the certified-safe start and the failed end, a certification per episode and round) — taken on a *trusted*
+    step (the nominal action kept) or a *fallback* step (overridden: the critic's own best action). A failure
+    whose start is not certified safe, or whose bisection ends at an undecided state, is *unattributed*.
+    ``strategy``: the system's certification strategy, built once (default: on ``cache``)."""
+    failed = [r for r in record if r["failed"]][:limit]
+    out = {"examined": len(failed), "trusted": 0, "fallback": 0, "unattributed": 0}
+    if not failed:
+        return out
+
+    low, high, _ = system.default_domain()
+
+    def safe(states):  # verdicts; a state outside the certifier's domain is undecided
+        x = np.array(states, np.float64)
+        inside = np.all((x >= np.array(low)) & (x <= np.array(high)) | np.array(system.periodic), axis=1)
+        v = np.full(len(x), UNDECIDED)
+        if inside.any():
+            v[inside] = certify_states(system, x[inside], horizon, resources=cache, strategy=strategy).verdict
+        return v
+
+    ok = safe([r["states"][0] for r in failed]) == SAFE
+    lo = np.zeros(len(failed), int)  # certified safe
+    hi = np.array([len(r["states"]) - 1 for r in failed])  # not certified safe: the failed end, at first
+    hi_verdict = np.full(len(failed), UNSAFE)
+    live = np.flatnonzero(ok)
+    while len(wide := live[hi[live] - lo[live] > 1]):
+        mid = (lo[wide] + hi[wide]) // 2
+        v = safe([failed[i]["states"][m] for i, m in zip(wide, mid)])
+        up = v == SAFE
+        lo[wide[up]] = mid[up]
+        hi[wide[~up]], hi_verdict[wide[~up]] = mid[~up], v[~up]
+    out["unattributed"] = int(np.sum(~ok) + np.sum(ok & (hi_verdict != UNSAFE)))
+    for i in live[hi_verdict[live] == UNSAFE]:
+        out["fallback" if failed[i]["overridden"][lo[i]] else "trusted"] += 1
+    return out
 
 
 def run_shield(system, starts, nominal: str, critic, seed: int, horizon: int, cache=None, witnesses=None,
@@ -236,9 +283,13 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
                 q_fn, thr = {"none": (critic, -np.inf), "critic": (critic, critic.threshold),
                              "grid Q_gamma": (grid_q, critic.threshold)}[name]
                 ret: list = []
+                rec = [] if name != "none" else None
                 rows.append(_row(name, starts_name, nominal,
-                                 *run_filtered(system, q_fn, thr, st, nominal, critic, run_seed, horizon, ret),
+                                 *run_filtered(system, q_fn, thr, st, nominal, critic, run_seed, horizon, ret, rec),
                                  beta, cf, returns=ret))
+                if rec is not None:
+                    strategy = strategy if strategy is not None else strategy_for(system, cache)
+                    rows[-1]["failure_steps"] = failure_steps(system, rec, horizon, cache, strategy=strategy)
             if "certified shield" in filters:
                 ret = []
                 rows.append(_row("certified shield", starts_name, nominal,
@@ -248,4 +299,5 @@ def closed_loop(critic, discounted, cert, episodes: int, seed: int = 0, beta: fl
             "start_counts": counts, "rows": rows}
 
 
-__all__ = ["closed_loop", "nominal_actions", "nominal_policy", "run_filtered", "run_shield", "start_states"]
+__all__ = ["closed_loop", "failure_steps", "nominal_actions", "nominal_policy", "run_filtered", "run_shield",
+           "start_states"]
