@@ -21,6 +21,7 @@ import os
 import signal
 import stat
 import tempfile
+import tokenize
 import zipfile
 from pathlib import Path
 
@@ -94,8 +95,8 @@ def check_zip(path, what: str, param: str | None = None, max_total: int = MAX_EX
     try:
         with zipfile.ZipFile(path) as z:
             infos = z.infolist()
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
-        raise error(f"{path}: not a readable archive ({exc})", param=param) from None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as exc:
+        raise error(f"{path}: not a readable archive ({_why(exc)})", param=param) from None
     if len(infos) > max_members:
         raise error(f"{path}: {len(infos)} members in the archive, more than {max_members}", param=param)
     total = 0
@@ -129,9 +130,14 @@ def check_npz(path, what: str, param: str | None = None, error=ArtifactError) ->
                                 param=param)
                 with z.open(info) as f:
                     check_npy_header(f, info.file_size, f"{path}: member {info.filename!r}", param, error)
-    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
-        raise error(f"{path}: not a readable archive ({exc})", param=param) from None
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError, ValueError) as exc:
+        raise error(f"{path}: not a readable archive ({_why(exc)})", param=param) from None
     return names
+
+
+def _why(exc: BaseException) -> str:
+    """An exception's first line, short (its type where it has no message)."""
+    return next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)[:120]
 
 
 def check_npy_header(f, available: int, what: str, param: str | None = None, error=ArtifactError) -> None:
@@ -150,8 +156,8 @@ def check_npy_header(f, available: int, what: str, param: str | None = None, err
             shape, _, dtype = npy.read_array_header_2_0(f, max_header_size=10_000)
         else:
             raise ValueError(f"npy version {version}")
-    except (ValueError, OSError, EOFError, SyntaxError) as exc:
-        raise error(f"{what}: not a readable .npy array ({str(exc).splitlines()[0][:120]})", param=param) from None
+    except (ValueError, OSError, EOFError, SyntaxError, tokenize.TokenError, zipfile.BadZipFile) as exc:
+        raise error(f"{what}: not a readable .npy array ({_why(exc)})", param=param) from None
     if dtype.hasobject:
         raise error(f"{what}: holds Python objects (a pickle); refused unread", param=param)
     need = int(np.prod(shape, dtype=object)) * dtype.itemsize

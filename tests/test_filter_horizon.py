@@ -55,7 +55,7 @@ def nominals(rng, t):
 
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 40), n_actions=st.integers(1, 4),
-       gamma=st.floats(0.3, 0.995), horizon=st.integers(1, 60), extra=st.floats(0.0, 0.2))
+       gamma=st.floats(0.3, 0.995) | st.just(1.0), horizon=st.integers(0, 60), extra=st.floats(0.0, 0.2))
 def test_filter_on_exact_q_holds_for_the_horizon(seed, n, n_actions, gamma, horizon, extra):
     rng = np.random.default_rng(seed)
     g, nxt = random_mdp(rng, n, n_actions)
@@ -69,7 +69,7 @@ def test_filter_on_exact_q_holds_for_the_horizon(seed, n, n_actions, gamma, hori
 
 @settings(max_examples=80, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 30), n_actions=st.integers(2, 4),
-       gamma=st.floats(0.3, 0.99), horizon=st.integers(1, 20), rel_error=st.floats(1e-4, 0.005),
+       gamma=st.floats(0.3, 0.99) | st.just(1.0), horizon=st.integers(0, 20), rel_error=st.floats(1e-4, 0.005),
        adversarial=st.booleans())
 def test_filter_on_an_inexact_critic_holds_for_the_horizon_with_its_error(seed, n, n_actions, gamma, horizon,
                                                                           rel_error, adversarial):
@@ -87,6 +87,24 @@ def test_filter_on_an_inexact_critic_holds_for_the_horizon_with_its_error(seed, 
     for s in np.flatnonzero(q.max(axis=1) >= tau):
         for nominal in nominals(rng, tau):
             assert run(q_hat, g, nxt, s, tau, horizon, nominal) == horizon
+
+
+def test_the_critic_error_counts_twice_a_step():
+    """Why 2e and not e: γ = 1, H = 1, e = 0.1; from s0 action 0 reaches a safe state (g = 0.15), action 1 a failed
+    one. Q = [0.15, −0.04], and a critic within 0.1 of it, Q̂ = [0.05, 0.06], overrides both nominal actions at
+    t = eH = 0.1 and picks action 1: with e counted once the bound is met and the filter fails; with 2e (0.2) the
+    start's value 0.15 is below the bound, which promises nothing."""
+    g = np.array([1.0, 0.15, -0.04])
+    nxt = np.array([[1, 2], [1, 1], [2, 2]])
+    q = exact_q(g, nxt, 1.0)
+    np.testing.assert_allclose(q[0], [0.15, -0.04])
+    q_hat = q.copy()
+    q_hat[0] = [0.05, 0.06]
+    assert np.max(np.abs(q_hat - q)) <= 0.1 + 1e-12
+    once = 1.0 * (1 - 1.0) + 0.1 * 1  # L(1 − γ^H) + e·H: the bound with the error counted once
+    assert q[0].max() >= once
+    assert min(run(q_hat, g, nxt, 0, once, 1, lambda s, qs, a=a: a) for a in (0, 1)) == 0  # fails at step 1
+    assert q[0].max() < horizon_threshold(1.0, 1, 1.0, 0.1)
 
 
 def test_below_the_bound_the_filter_can_fail():

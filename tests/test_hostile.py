@@ -280,6 +280,8 @@ def test_zip_bomb_traversal_and_huge_headers_are_refused_before_reading(tmp_path
     lambda m: {**m, "settings": {**m["settings"], "gamma": 7.0}},
     lambda m: {**m, "settings": None},
     lambda m: {**m, "iterations": "many"},
+    lambda m: {**m, "grid": {**m["grid"], "shape": [float(n) + 0.5 for n in m["grid"]["shape"]]}},
+    lambda m: {**m, "grid": {**m["grid"], "periodic": [True] * 4}},
 ])
 def test_solution_metadata_with_a_valid_hash_is_still_validated(sol, tmp_path, capsys, edit):
     from hjverify.io.artifact import write_artifact
@@ -715,3 +717,67 @@ def test_report_and_log_targets_are_checked_before_the_work(tmp_path, capsys):
     one_line_error(capsys, main(["train", "cartpole", "--recipe", "paper", "--episodes", "1", "--out",
                                  str(tmp_path / "tr" / "ck.safetensors")]), "directory")
     assert not (tmp_path / "tr" / "ck.safetensors").exists()
+
+
+def _solution_bytes(sol, tmp_path, **arrays):
+    from hjverify.io.artifact import write_artifact
+    from hjverify.io.solution import solution_metadata
+
+    base = {"values": np.asarray(sol.values), "residuals": np.asarray(sol.residuals)}
+    path, _ = write_artifact(tmp_path / "s.npz", solution_metadata(sol), {**base, **arrays})
+    return path
+
+
+def test_damaged_archives_and_odd_arrays_get_one_line_errors(sol, tmp_path, capsys):
+    """Archives that make zipfile or numpy raise something other than BadZipFile (a version field from the
+    future, a local header running off the end, an unterminated .npy header), values in another byte order or
+    precision (hash recomputed), and extra axis arrays: refused with one line, as a solution and as a critic."""
+    import struct
+
+    ok = save_solution(sol, tmp_path / "ok.npz").read_bytes()
+    bad = {}
+    b = bytearray(ok)
+    struct.pack_into("<H", b, b.find(b"PK\x01\x02") + 6, 100)
+    bad["version.npz"] = bytes(b)
+    b = bytearray(ok)
+    b[29] = 0xFF
+    bad["eof.npz"] = bytes(b)
+    hdr = b"{'descr': '<f8', 'fortran_order': False, 'shape': (2,), 'x': (".ljust(117) + b"\n"
+    member = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hdr)) + hdr + b"\0" * 16
+    with zipfile.ZipFile(tmp_path / "ok.npz") as src, zipfile.ZipFile(tmp_path / "token.npz", "w") as z:
+        for n in src.namelist():
+            z.writestr(n, member if n == "residuals.npy" else src.read(n))
+    for name, data in bad.items():
+        (tmp_path / name).write_bytes(data)
+    paths = [tmp_path / n for n in (*bad, "token.npz")]
+    for dtype in (">f8", np.float16):
+        p = _solution_bytes(sol, tmp_path, values=np.asarray(sol.values).astype(dtype))
+        paths.append(p.rename(tmp_path / f"dtype{len(paths)}.npz"))
+    p = _solution_bytes(sol, tmp_path, axis_7=np.zeros(3))
+    paths.append(p.rename(tmp_path / "axes.npz"))
+    for path in paths:
+        with pytest.raises(InputError):
+            load_solution(path)
+        with pytest.raises(InputError):
+            load_critic(path)
+        one_line_error(capsys, main(["audit", str(path), "--samples", "10", "--rollouts", "0"]), path.name)
+
+
+def test_a_solution_of_other_physics_is_a_critic_only_with_those_parameters(tmp_path):
+    """A grid solution records its physics: refused as a critic for the defaults, read with the same parameters."""
+    heavy = get_system("cartpole", {"gravity": 19.6})
+    path = save_solution(solve(heavy, Grid.for_system(heavy, (5, 5, 7, 7)), gamma=0.9, tol=1e-6), tmp_path / "h.npz")
+    with pytest.raises(CriticError, match="other parameters of cartpole than the defaults"):
+        load_critic(path)
+    assert load_critic(path, params={"gravity": 19.6}).system.params.gravity == 19.6
+
+
+@pytest.mark.slow
+def test_certifying_a_cartpole_the_ellipsoid_does_not_fit_is_an_input_error():
+    """The shipped invariant ellipsoid's proof fails for doubled gravity (a minute or more): a one-line
+    InputError, not a traceback."""
+    from hjverify.certify import certify_states
+
+    with pytest.raises(InputError, match="cannot be certified") as exc:
+        certify_states(get_system("cartpole", {"gravity": 19.6}), np.zeros((2, 4)), 20)
+    assert "\n" not in str(exc.value)

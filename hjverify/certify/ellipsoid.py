@@ -39,6 +39,7 @@ from fractions import Fraction
 import numpy as np
 from numba import njit
 
+from ..errors import InputError
 from ..safeio import check_interrupt
 from .intervals import Interval, box_image, ix
 
@@ -446,12 +447,15 @@ def certified_ellipsoid(system, resources) -> EllipsoidInvariant:
     """The shipped ellipsoid for ``system``, with its proof from ``resources`` (a
     :class:`~hjverify.certify.resources.Resources`: proved now, about 10 s, or remembered or read from a cache).
 
-    Raises ``ValueError`` if the proof does not go through (e.g. for other CartPole parameters)."""
+    Raises :class:`~hjverify.errors.InputError` (a ``ValueError``) if the proof does not go through (e.g. for
+    other CartPole parameters)."""
     params = dict(CARTPOLE_ELLIPSOID, proof_version=PROOF_VERSION)
     proof = resources.invariant_proof(system, "cartpole-ellipsoid", params,
                                       lambda: prove(system, CARTPOLE_ELLIPSOID["T"], CARTPOLE_ELLIPSOID["c"],
                                                     CARTPOLE_ELLIPSOID["delta"]))
     if not proof.get("ok"):
-        raise ValueError(f"the shipped invariant ellipsoid is not invariant for {system!r}")
+        raise InputError(f"the shipped invariant ellipsoid is not proven invariant for {system!r}, so this CartPole "
+                         "cannot be certified; certify it with the default parameters or a strategy of your own "
+                         "(docs/architecture.md)", param="params")
     return EllipsoidInvariant(system, CARTPOLE_ELLIPSOID["T"], CARTPOLE_ELLIPSOID["c"], CARTPOLE_ELLIPSOID["delta"],
                               proof)

@@ -212,9 +212,9 @@ def _failure_steps_text(fs: dict | None) -> str:
 
 def filter_horizon(solution, gamma: float, horizon, threshold: float) -> dict | None:
     """The threshold at which the least-restrictive filter on the exact ``Q_γ`` is proven to hold for ``horizon``
-    steps (:func:`.filter.horizon_threshold`, error 0), with ``L`` the largest margin on ``solution``'s nodes (the
-    largest margin of the built-in systems; of a user's system where its maximum lies on a node). None for an
-    unbounded horizon."""
+    steps (:func:`.filter.horizon_threshold`, error 0), with ``L`` the largest margin on ``solution``'s nodes: the
+    largest margin where a node sits at the maximum (the built-in systems' default grids, whose odd node counts
+    put a node at the centre), else an underestimate, and the threshold with it. None for an unbounded horizon."""
     if not isinstance(horizon, int) or isinstance(horizon, bool):
         return None
     top = max(float(np.max(solution.margin)), 0.0)

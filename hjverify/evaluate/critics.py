@@ -125,10 +125,10 @@ def _kind(path: Path) -> str:
         try:
             with zipfile.ZipFile(path) as z:
                 names = z.namelist()
-        except (zipfile.BadZipFile, OSError):
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError):
             return "broken-zip"
-        if "metadata.npy" in names and "values.npy" in names:
-            return "grid-solution"  # an hjverify solution (.npz): the grid's own critic
+        if "metadata.npy" in names:
+            return "grid-solution"  # an hjverify artifact (.npz): read as a solution, the grid's own critic
         if any("/code/" in n for n in names):
             return "torchscript"
         if any(n.endswith("/archive_format") or "/models/" in n for n in names):
@@ -272,11 +272,17 @@ def _solution_critic(path, system_name, gamma, params=None) -> Critic:
     if not g < 1.0:
         raise CriticError(f"{path}: an undiscounted (gamma = 1) solution is the audit's truth, not a critic of the "
                           "discounted equation; give a solution with gamma < 1", param="model")
-    if params:
+    if not sol.success:
+        raise CriticError(f"{path}: the solution did not converge ({sol.status}); a reference critic is a converged "
+                          "solve", param="model")
+    try:
         want = get_system(name, params).describe()
-        if want != sol.system.describe():
-            raise CriticError(f"{path}: the solution was computed with other parameters of {name} than those given; "
-                              "leave --system-params out (the file records its own)", param="params")
+    except ValueError as exc:
+        raise CriticError(str(exc), param="params") from None
+    if want != sol.system.describe():
+        given = "those given" if params else "the defaults (pass them with --system-params)"
+        raise CriticError(f"{path}: the solution was computed with other parameters of {name} than {given}",
+                          param="params")
     crit = grid_critic(sol, str(path))
     crit.kind, crit.params_given = "grid-solution", True  # the file records its physics: no other_physics check
     crit.metadata = {"system": sol.system.describe(), "solution": sol.provenance()}

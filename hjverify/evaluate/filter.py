@@ -6,6 +6,8 @@ of steps on which it did.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -43,13 +45,15 @@ def horizon_threshold(gamma: float, horizon: int, margin_max: float, error: floa
     ``m_k = min(t, V_γ(s_k))`` (kept: ``Q̂ > t``; overridden: ``Q̂``'s maximum), and the backup gives
     ``L − m_{k+1} ≤ (L − m_k + 2e)/γ``; a failed state has ``V_γ = g < 0``, i.e. ``L − m > L``. The superlevel sets
     of a discounted value are not invariant: a filter that rides their boundary loses up to ``(1 − γ)(g − t)/γ``
-    of value a step, so ``t = 0`` (the seed's) promises nothing beyond the first step; as ``γ → 1`` the exact
-    critic's threshold goes to 0, and a critic's error counts about ``2H`` times.
+    of value a step, so ``t = 0`` (the seed's) promises nothing, not even one step (``H = 1`` needs ``L(1 − γ)``);
+    as ``γ → 1`` the exact critic's threshold goes to 0, and a critic's error counts about ``2H`` times.
     """
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma {gamma} is outside (0, 1]")
-    if horizon < 0 or margin_max < 0 or error < 0:
-        raise ValueError("horizon, margin_max and error must be >= 0")
+    if isinstance(horizon, bool) or not (isinstance(horizon, (int, np.integer)) and horizon >= 0):
+        raise ValueError(f"horizon {horizon!r} is not a whole number of steps >= 0")
+    if not (math.isfinite(margin_max) and margin_max >= 0 and math.isfinite(error) and error >= 0):
+        raise ValueError("margin_max and error must be finite and >= 0")
     decay = float(gamma) ** int(horizon)
     steps = int(horizon) if gamma == 1.0 else (1.0 - decay) / (1.0 - float(gamma))  # sum of gamma^j, j < H
     return float(margin_max) * (1.0 - decay) + 2.0 * float(error) * steps

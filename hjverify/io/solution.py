@@ -66,7 +66,10 @@ def load_system(d):
 
 
 def _load_grid(d):
-    return Grid(tuple(d["low"]), tuple(d["high"]), tuple(d["shape"]), tuple(d.get("periodic", ())))
+    shape = tuple(d["shape"])
+    if not all(isinstance(n, int) and not isinstance(n, bool) for n in shape):
+        raise TypeError(f"grid shape {list(shape)} is not a list of integers")
+    return Grid(tuple(d["low"]), tuple(d["high"]), shape, tuple(d.get("periodic", ())))
 
 
 def _load_settings(d):
@@ -133,17 +136,25 @@ def load_solution(path: str | os.PathLike):
                               members=lambda n: n in ARRAYS or
                               (n.startswith("axis_") and n[5:].isdigit() and len(n) <= 8))
     path = Path(path)
-    if not np.issubdtype(raw.get("values", np.zeros(0)).dtype, np.floating):
-        raise ArtifactError(f"{path}: values are not floating point numbers", param="solution")
     if "values" not in raw:
         raise ArtifactError(f"{path}: no 'values' array", param="solution")
+    if raw["values"].dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise ArtifactError(f"{path}: values are {raw['values'].dtype.str}, not float32 or float64 in this machine's "
+                            "byte order", param="solution")
     arrays = {"values": raw["values"], "residuals": raw.get("residuals", np.zeros(0))}
     axes = [raw[f"axis_{k}"] for k in range(len(raw)) if f"axis_{k}" in raw]
     version = meta["format_version"]
     fields = _read_v1(path, meta, arrays) if version == 1 else _read_v2(path, meta, arrays)
+    extra = sorted(n for n in raw if n.startswith("axis_") and int(n[5:]) >= fields["grid"].ndim)
+    if extra:
+        raise ArtifactError(f"{path}: axis arrays {extra[:3]} beyond the grid's {fields['grid'].ndim} axes",
+                            param="solution")
     if fields["grid"].ndim != fields["system"].state_dim:
         raise ArtifactError(f"{path}: a {fields['grid'].ndim}-D grid for the {fields['system'].state_dim}-D system "
                             f"{fields['system'].name!r}", param="solution")
+    if fields["grid"].periodic != tuple(bool(p) for p in fields["system"].periodic):
+        raise ArtifactError(f"{path}: the grid's periodic axes {list(fields['grid'].periodic)} are not the system's "
+                            f"{[bool(p) for p in fields['system'].periodic]}", param="solution")
     if not np.all(np.isfinite(arrays["values"])):
         raise ArtifactError(f"{path}: values hold NaN or infinite numbers", param="solution")
     if arrays["residuals"].ndim != 1:
