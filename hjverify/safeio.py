@@ -130,7 +130,7 @@ def check_npz(path, what: str, param: str | None = None, error=ArtifactError) ->
                                 param=param)
                 with z.open(info) as f:
                     check_npy_header(f, info.file_size, f"{path}: member {info.filename!r}", param, error)
-    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError, ValueError) as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, NotImplementedError) as exc:
         raise error(f"{path}: not a readable archive ({_why(exc)})", param=param) from None
     return names
 
