@@ -212,6 +212,13 @@ class Ledger:
         self.method[idx[ok]] = self._method(name)
 
 
+def in_domain(system, states: np.ndarray) -> np.ndarray:
+    """``[N]`` bool: which rows of the float ``[N, d]`` ``states`` lie in the system's domain (its default grid box;
+    any value along a periodic axis) — the states :func:`certify_states` accepts."""
+    low, high, _ = system.default_domain()
+    return np.all((states >= np.array(low)) & (states <= np.array(high)) | np.array(system.periodic), axis=1)
+
+
 def check_states(system, states) -> np.ndarray:
     """``states`` as float64 ``[N, d]`` inside the system's domain (its default grid box; any finite value along a
     periodic axis), or an InputError naming the first bad row."""
@@ -230,10 +237,10 @@ def check_states(system, states) -> np.ndarray:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise InputError(f"state row {i} is not finite: {s[i].tolist()}", param="states")
-    low, high, _ = system.default_domain()
-    out = ~np.all((s >= np.array(low)) & (s <= np.array(high)) | np.array(system.periodic), axis=1)
+    out = ~in_domain(system, s)
     if out.any():
         i = int(np.flatnonzero(out)[0])
+        low, high, _ = system.default_domain()
         box = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, lo, hi in zip(system.state_names, low, high))
         raise InputError(f"state row {i} {s[i].tolist()} is outside the domain of {system.name} ({box})",
                          param="states")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..certify import SAFE, UNDECIDED, UNSAFE, certify_states, strategy_for
+from ..certify.core import in_domain
 from ..entrypoints import load
 from ..errors import InputError
 from ..safeio import check_interrupt
@@ -137,11 +138,9 @@ def failure_steps(system, record: list, horizon: int, cache=None, limit: int = 3
     if not failed:
         return out
 
-    low, high, _ = system.default_domain()
-
     def safe(states):  # verdicts; a state outside the certifier's domain is undecided
         x = np.array(states, np.float64)
-        inside = np.all((x >= np.array(low)) & (x <= np.array(high)) | np.array(system.periodic), axis=1)
+        inside = in_domain(system, x)
         v = np.full(len(x), UNDECIDED)
         if inside.any():
             v[inside] = certify_states(system, x[inside], horizon, resources=cache, strategy=strategy).verdict
