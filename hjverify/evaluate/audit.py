@@ -210,14 +210,15 @@ def _failure_steps_text(fs: dict | None) -> str:
             f"fallback step {fs['fallback']}, unattributed {fs['unattributed']}")
 
 
-def filter_horizon(solution, gamma: float, horizon, threshold: float) -> dict | None:
+def filter_horizon(margin: np.ndarray, gamma: float, horizon, threshold: float) -> dict | None:
     """The threshold at which the least-restrictive filter on the exact ``Q_γ`` is proven to hold for ``horizon``
-    steps (:func:`.filter.horizon_threshold`, error 0), with ``L`` the largest margin on ``solution``'s nodes: the
-    largest margin where a node sits at the maximum (the built-in systems' default grids, whose odd node counts
-    put a node at the centre), else an underestimate, and the threshold with it. None for an unbounded horizon."""
+    steps (:func:`.filter.horizon_threshold`, error 0), with ``L`` the largest of ``margin`` (a solution's, on its
+    nodes): the largest margin where a node sits at the maximum (the built-in systems' default grids, whose odd
+    node counts put a node at the centre), else an underestimate, and the threshold with it. None for an unbounded
+    horizon."""
     if not isinstance(horizon, int) or isinstance(horizon, bool):
         return None
-    top = max(float(np.max(solution.margin)), 0.0)
+    top = max(float(np.max(margin)), 0.0)
     value = horizon_threshold(gamma, horizon, top)
     return {"value": value, "margin_max_on_nodes": top, "horizon": horizon, "threshold": float(threshold),
             "threshold_at_or_above": bool(threshold >= value)}
@@ -292,13 +293,14 @@ def audit(critic, discounted, undiscounted, certificate, *, rollouts: int = 100,
     if slice_points:
         with stages(f"picture ({slice_points}x{slice_points} certified slice)"):
             picture = verdict_slice(system, critic, slice_points, certificate.horizon, cache)
+    margin = discounted.margin  # computed once: the count inside the constraints and the filter's horizon
     return AuditReport(
         system.name, critic.gamma, thr, certified, loop, agreement, contraction,
         critic=critic.provenance(), truths={k: s.provenance() for k, s in truths.items()},
         allow_unconverged=allow_unconverged,
-        info={"nodes": len(nodes), "nodes_inside_constraints": int(np.sum(discounted.margin >= 0)),
+        info={"nodes": len(nodes), "nodes_inside_constraints": int(np.sum(margin >= 0)),
               "truth_warnings": warnings, "timing": stages.timing(),
-              "filter_horizon": filter_horizon(discounted, critic.gamma, certificate.horizon, thr)},
+              "filter_horizon": filter_horizon(margin, critic.gamma, certificate.horizon, thr)},
         critic_values=v_hat.reshape(grid.shape), solutions=truths, certificate=certificate,
         verdict_slice=picture,
     )
