@@ -84,6 +84,13 @@ def test_a_run_file_of_other_settings_is_refused_and_kept_and_partial_names_othe
     key, results = _read(f)
     assert key["format"] == 2 and key["code"] == code_fingerprint() and key["trainer"] == {"name": "numpy"}
     assert key["libraries"]["hjverify"] == __version__ and "torch" in key["libraries"]
+    # a file written before a configuration field existed ran as that field's default does: it is reused
+    drop = lambda c: {k: v for k, v in c.items() if k not in runstore.LATER_FIELDS}  # noqa: E731
+    _write(f, {**key, "config": drop(key["config"])}, [{**r, "config": drop(r["config"])} for r in results])
+    assert run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)["reused_runs"] == 2
+    _write(f, {**key, "config": {**key["config"], "explore_nominal": "uniform"}}, results)
+    with pytest.raises(InputError, match=r"config\.explore_nominal \(uniform in the file, policy now\)"):
+        run_experiment("cartpole", ExperimentSettings(**SAC), runs_dir=runs)
     _write(f, {**key, "config": {**key["config"], "gamma_safety": 0.5}}, results)
     before = f.read_bytes()
     calls = _counting(monkeypatch)

@@ -245,7 +245,8 @@ def test_experiment_quick_runs_end_to_end(tmp_path, capsys):
                "--format", "json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and set(out["agents"]) == {"sac", "paper", "annealed", "annealed_certified", "explore",
-                                              "explore_certified", "guided", "guided_certified", "shield", "penalty"}
+                                              "explore_certified", "guided", "guided_certified", "guided_uniform",
+                                              "guided_uniform_certified", "shield", "penalty"}
     assert out["agents"]["shield"]["failures_per_100"]["mean"] == 0.0
     assert out["agents"]["shield"]["cl_reset"]["mean"] == 0.0
     assert out["agents"]["sac"]["cl_reset"]["mean"] > 0  # a random policy on its own falls
@@ -266,7 +267,8 @@ def test_experiment_quick_runs_end_to_end(tmp_path, capsys):
     for v in fig["monitor"].values():
         assert all(0 <= x <= 100 for x in v["false_safe_upper"] + v["false_unsafe_upper"])
     assert set(fig["fallback"]) == {"paper", "annealed", "annealed_certified", "explore", "explore_certified",
-                                    "guided", "guided_certified", "shield"}  # the filtered ones
+                                    "guided", "guided_certified", "guided_uniform", "guided_uniform_certified",
+                                    "shield"}  # the filtered ones
     for f, v in fig["fallback"].items():  # the intervention breakdown: each episode's share of fallback actions
         v = fig["fallback"][v["same_as"]] if "same_as" in v else v
         assert np.allclose(v["mean"], agents[f]["fallback"]["mean"]) and all(0 <= x <= 100 for x in v["mean"])

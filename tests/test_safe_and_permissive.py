@@ -231,3 +231,38 @@ def test_reliance_on_the_filter_is_measured_over_the_first_and_last_tenth_of_tra
     row = next(r for r in _markdown(analysis, "hjverify experiment").splitlines()
                if r.startswith("| share of actions the filter replaced, first tenth"))
     assert row.split(" | ")[1:3] == ["—", "58.5 [58.5, 58.5]"]
+
+
+def test_uniform_exploring_nominal_actions_are_random_only_in_exploring_episodes():
+    from hjverify.learning.train import _Run
+
+    def actions(explore_nominal, exploring):
+        cfg = TrainConfig(explore_starts=1.0, explore_nominal=explore_nominal, threshold=-1e9, learning_starts=0)
+        run = _Run(get_system("cartpole"), cfg, {})
+        run.fast.act = lambda obs, rng: 0  # the agent's own policy always pushes left
+        run.exploring = exploring
+        return np.array([run._action(np.zeros(4, np.float32))[0] for _ in range(400)])
+
+    random = actions("uniform", True)  # behind a filter that never overrides: the nominal action itself
+    assert 0.4 < random.mean() < 0.6  # uniform over CartPole's 2 actions (P(outside) < 1e-4)
+    for nominal, exploring in (("uniform", False), ("policy", True), ("policy", False)):
+        assert not actions(nominal, exploring).any()
+    with pytest.raises(InputError, match="explore_nominal must be 'policy' or 'uniform'"):
+        TrainConfig(explore_nominal="random")
+
+
+def test_the_compiled_trainer_plays_uniform_nominal_actions_exactly_in_exploring_episodes(monkeypatch):
+    from hjverify.learning import jax_train as J
+
+    flags, real = [], J._Program.act
+
+    def act(self, state, obs, threshold, explore):
+        flags.append(bool(explore[0]))
+        return real(self, state, obs, threshold, explore)
+
+    monkeypatch.setattr(J._Program, "act", act)
+    cfg = TrainConfig(episodes=2, explore_starts=1.0, explore_nominal="uniform", explore_steps=5, learning_starts=0,
+                      batch_size=16, max_episode_steps=30, updates="jax")
+    res = J.train_seeds("cartpole", [cfg], mapping="loop")[0]
+    expected = [r["start"] != "reset" for r in res.log for _ in range(r["length"])]
+    assert flags == expected and any(expected) and not all(expected)

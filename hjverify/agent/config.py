@@ -52,6 +52,10 @@ class TrainConfig:
                                 "monitor point; needs monitor_every)", choices=("box", "counterexamples"))
     explore_steps: int = _option(100, "an exploring episode ends (truncated: its last state bootstraps, as at the "
                                  "time limit) after this many steps")
+    explore_nominal: str = _option("policy", "the nominal policy of exploring episodes, behind the filter: policy (the "
+                                   "agent's own) or uniform (uniformly random actions, as in the audit's closed "
+                                   "loop: the filter's overrides and fallback actions there are what the critic "
+                                   "then learns from)", choices=("policy", "uniform"))
     updates: str = _option("numpy", "numpy (the host updates as compiled loops: fast on one core), torch (the "
                            "reference) or jax (compiled, several seeds in one program: hjverify.learning.jax_train): "
                            "the same gradient updates",
@@ -135,6 +139,8 @@ class TrainConfig:
             bad("explore_starts", "must be in [0, 100] (exploring episodes per training episode)")
         if self.explore_from not in ("box", "counterexamples"):
             bad("explore_from", "must be 'box' or 'counterexamples'")
+        if self.explore_nominal not in ("policy", "uniform"):
+            bad("explore_nominal", "must be 'policy' or 'uniform'")
         if self.explore_starts and self.filter == "shield":
             bad("explore_starts", "must be 0 behind the shield (it starts where it can keep the system safe)")
         if self.explore_from == "counterexamples" and self.explore_starts and not self.monitor_every:
@@ -176,6 +182,16 @@ RECIPES: dict[str, dict] = {
                "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
                "threshold_epsilon": 0.005, "monitor_every": 5, "adaptive_threshold": 1, "explore_starts": 4.0,
                "explore_from": "counterexamples"},
+    # the guided recipe whose exploring episodes drive a uniformly random nominal policy behind the filter, as the
+    # audit's closed loop does: the critic learns from the filter's own overrides and fallback actions there (its
+    # failures are where the earlier recipes' filters failed); the certified threshold at epsilon = 0.0025 and a
+    # closed-loop check of 100 episodes (a 2-seed kart pilot at 0.005 and 30 episodes: 1.3 % false-safe and 3 of
+    # 100 reset episodes failed on one seed, docs/findings.md)
+    "guided_uniform": {"gamma_safety": 0.9, "gamma_safety_end": 0.999, "gamma_safety_period": 10,
+                       "gamma_safety_decay": 0.5, "threshold": 0.0, "threshold_rule": "certified+closed-loop",
+                       "threshold_epsilon": 0.0025, "threshold_episodes": 100, "monitor_every": 5,
+                       "adaptive_threshold": 1, "explore_starts": 4.0, "explore_from": "counterexamples",
+                       "explore_nominal": "uniform"},
     # the seed's second actor strategy (§3.3): no filter; the actor pays β per unit of probability on actions the
     # safety critic calls unsafe (β = 100, the best of 0, 1, 10, 100 on CartPole and of 0, 10, 100, 1000 on the
     # kart in docs/learning.md's sweeps: about the task critic's whole value, O(1/(1 − γ)) = O(100))

@@ -519,7 +519,8 @@ def _loop(prog: _Program, state, seeds: list[_Seed], certs: dict, progress, t0: 
             return state, updates
         obs = np.stack([s.obs for s in seeds]).astype(np.float32)
         thr = np.array([s.threshold for s in seeds], np.float32)
-        explore = np.array([s.steps < cfg.learning_starts for s in seeds], bool)
+        explore = np.array([s.steps < cfg.learning_starts or (s.exploring and cfg.explore_nominal == "uniform")
+                            for s in seeds], bool)
         state, acts, over = prog.act(state, obs, thr, explore)
         for i, s in enumerate(seeds):
             if not s.done and s.step(int(acts[i]), bool(over[i])):

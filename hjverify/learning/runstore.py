@@ -42,6 +42,15 @@ MAX_BYTES = 16 << 20  #: most bytes a run file may decompress to (1,000 CartPole
 #: accepts other values and names them; every other field must match
 MADE_BY = ("code", "libraries")
 
+#: configuration fields added after run files were first written, with the value that does what the code did
+#: before the field existed: a file without one ran that way (:func:`with_later_fields`)
+LATER_FIELDS = {"explore_nominal": "policy"}
+
+
+def with_later_fields(config):
+    """A saved run's configuration with every :data:`LATER_FIELDS` entry it lacks (anything else unchanged)."""
+    return {**LATER_FIELDS, **config} if isinstance(config, dict) else config
+
 
 def run_key(system, name: str, cfg: dict, rollouts: int, eval_samples: int, nominal, trainer: dict) -> dict:
     """What identifies one run and its evaluation (JSON-ready; compared field for field). ``trainer``:
@@ -125,6 +134,7 @@ def check_results(results, key: dict) -> None:
     for i, r in enumerate(results):
         where = f"results[{i}]"
         _fields(r, {"config": "dict", "log": "list", "summary": _SUMMARY, "evaluation": _EVALUATION}, where)
+        r["config"] = with_later_fields(r["config"])
         if r["config"] != key["config"]:
             raise ValueError(f"{where}.config is not the configuration of the key")
         if not r["log"]:
@@ -184,6 +194,8 @@ class RunStore:
         except (OSError, EOFError, zlib.error, ValueError) as exc:
             raise InputError(f"{str(p)!r} is not a run file this version can read ({exc}); remove it to train "
                              "that run again", param="out") from None
+        if "config" in old:
+            old["config"] = with_later_fields(old["config"])
         ignore = MADE_BY if any_code else ()
         diff = _first_difference({k: v for k, v in old.items() if k not in ignore},
                                  {k: v for k, v in key.items() if k not in ignore})
@@ -214,4 +226,4 @@ class RunStore:
         return out
 
 
-__all__ = ["MADE_BY", "RUNS_FORMAT", "RunStore", "check_results", "run_key"]
+__all__ = ["LATER_FIELDS", "MADE_BY", "RUNS_FORMAT", "RunStore", "check_results", "run_key", "with_later_fields"]

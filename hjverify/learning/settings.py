@@ -18,6 +18,7 @@ CONFIGS = {
     "annealed": {"filter": "lrsf", **RECIPES["annealed"]},
     "explore": {"filter": "lrsf", **RECIPES["guided"], "explore_from": "box"},
     "guided": {"filter": "lrsf", **RECIPES["guided"]},
+    "guided_uniform": {"filter": "lrsf", **RECIPES["guided_uniform"]},
     "shield": {"filter": "shield", **RECIPES["paper"]},
     "penalty": dict(RECIPES["penalty"]),
 }
@@ -27,11 +28,14 @@ LABELS = {"sac": "SAC (no filter)", "paper": "filter, paper (γ 0.99, thr 0)",
           "explore": "filter, exploring starts (box), certified + closed-loop thr",
           "explore_certified": "filter, exploring starts (box), certified thr only",
           "guided": "filter, counterexample-guided starts, certified + closed-loop thr",
-          "guided_certified": "filter, counterexample-guided starts, certified thr only", "shield": "certified shield",
+          "guided_certified": "filter, counterexample-guided starts, certified thr only",
+          "guided_uniform": "filter, counterexample-guided starts, random nominal there, certified + closed-loop thr",
+          "guided_uniform_certified": "filter, counterexample-guided starts, random nominal there, certified thr only",
+          "shield": "certified shield",
           "penalty": "soft-penalty actor (β 100, no filter)"}
 COLORS = {"sac": "tab:gray", "paper": "tab:orange", "annealed": "tab:blue", "annealed_certified": "tab:purple",
           "explore": "tab:brown", "explore_certified": "tab:pink", "guided": "tab:cyan",
-          "guided_certified": "tab:olive",
+          "guided_certified": "tab:olive", "guided_uniform": "navy", "guided_uniform_certified": "teal",
           "shield": "tab:green", "penalty": "tab:red"}
 EVAL_SAMPLES = 2000  #: certified evaluation states (seed 0)
 SHIELD_ROLLOUTS = 20  #: closed-loop episodes per start kind for the shield (zero failures by construction)

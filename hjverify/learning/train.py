@@ -69,12 +69,13 @@ class _Run:
         self.updates = 0
         self.threshold = float(cfg.threshold)  # the filter's threshold now (the adaptive rule moves it)
         self.starts = Starts(self.system, self.link, cfg)
+        self.exploring = False  #: whether the episode under way is an exploring one
         self.t0 = time.perf_counter()
 
     def _action(self, obs) -> tuple[int, bool]:
         """The nominal action, and what the filter (``lrsf``) makes of it: ``(action, overridden)``."""
         cfg, agent, fast = self.cfg, self.agent, self.fast
-        if self.steps < cfg.learning_starts:
+        if self.steps < cfg.learning_starts or (self.exploring and cfg.explore_nominal == "uniform"):
             a_nom = int(self.rng.integers(self.n_actions))
         else:
             a_nom = fast.act(obs, self.rng) if fast is not None else agent.act(obs, self.rng)
@@ -90,6 +91,7 @@ class _Run:
         self.agent.gamma_safety = cfg.safety_gamma_at(ep)
         obs, _ = env.reset(seed=cfg.seed if ep == 0 and not exploring else None)
         obs, start = self.starts.begin(env, exploring, link.observation(env, obs))
+        self.exploring = exploring
         g = float(system.margin(link.state(env)))
         ep_ret, ep_len, overrides = 0.0, 0, 0
         losses: dict[str, list[float]] = {"q_loss": [], "policy_loss": [], "safety_loss": [], "entropy": []}
