@@ -17,6 +17,8 @@ from hjverify.evaluate.critics import Critic, CriticError, grid_critic, load_cri
 from hjverify.evaluate.metrics import boundary_mask, certified_rates, set_metrics
 from hjverify.stats import clopper_pearson, scenario_epsilon
 
+SHARE_GRIDS = True  # every audit here certifies the same CartPole samples and builds the same truths (conftest)
+
 
 @pytest.fixture(scope="module")
 def truths():

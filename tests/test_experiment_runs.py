@@ -19,6 +19,8 @@ from hjverify.learning.runs import code_fingerprint
 from hjverify.learning.settings import ExperimentSettings
 from hjverify.safeio import Terminated, interrupts_at_safe_points
 
+SHARE_GRIDS = True  # the experiments here certify the same evaluation samples (conftest)
+
 QUICK = dict(quick=True, workers=1, configs=("sac", "paper"))
 
 
@@ -192,12 +194,17 @@ def test_a_failed_job_or_sigterm_stops_the_workers_at_once_and_keeps_finished_re
     with pytest.raises(RuntimeError, match="job failed"):
         experiment._run_jobs([("fail", 0.5), ("ok", 60)], 2, None, fn=_job)
     assert time.monotonic() - t0 < 30  # not the 60 s of the job still running
-    t0 = time.monotonic()
-    threading.Timer(8.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    sent = []
+
+    def keep(i, r):  # SIGTERM once the first result is in (however long the workers took to start)
+        kept.append((i, r))
+        sent.append(time.monotonic())
+        threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGTERM)).start()
+        return r
+
     with interrupts_at_safe_points(), pytest.raises(Terminated):
-        experiment._run_jobs([("ok", 0.5), ("ok", 60)], 2, None, fn=_job,
-                             on_result=lambda i, r: kept.append((i, r)) or r)
-    assert kept == [(0, 0.5)] and time.monotonic() - t0 < 30
+        experiment._run_jobs([("ok", 0.5), ("ok", 60)], 2, None, fn=_job, on_result=keep)
+    assert kept == [(0, 0.5)] and time.monotonic() - sent[0] < 20  # not the 60 s job still running
 
 
 def test_partial_reports_the_finished_runs_and_says_so(tmp_path, monkeypatch, capsys):

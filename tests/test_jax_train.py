@@ -17,6 +17,8 @@ from hjverify.learning import jax_train as J
 from hjverify.learning.replay import ReplayBuffer
 from hjverify.learning.train import train
 
+SHARE_GRIDS = True  # the runs here certify the same held-out samples (conftest)
+
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 

@@ -15,6 +15,8 @@ from hjverify.evaluate.filter import least_restrictive
 from hjverify.learning.train import train
 from hjverify.solving.bellman import safety_backup
 
+SHARE_GRIDS = True  # the runs here certify the same held-out samples (conftest)
+
 
 def test_safety_target_on_hand_made_batch():
     gamma = 0.9

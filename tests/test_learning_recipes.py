@@ -23,6 +23,8 @@ from hjverify.learning.replay import ReplayBuffer
 from hjverify.learning.threshold import _fs_upper, certified_threshold
 from hjverify.learning.train import train
 
+SHARE_GRIDS = True  # the runs here certify the same held-out samples (conftest)
+
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 

@@ -24,6 +24,8 @@ from hjverify.systems.env import env_link
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples" / "dubins_car"))
 import hjverify_dubins  # noqa: E402, F401  (registers "dubins")
 
+SHARE_GRIDS = True  # the systems' invariant sets and samples are computed once (conftest)
+
 
 class DiscreteTorque(gym.ActionWrapper):
     """A user's wrapper: Pendulum-v1 driven by three action indices."""

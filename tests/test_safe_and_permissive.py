@@ -18,6 +18,8 @@ from hjverify.learning.train import train
 from hjverify.systems import get_system
 from hjverify.systems.env import env_link
 
+SHARE_GRIDS = True  # the runs here certify the same monitor samples (conftest)
+
 
 @pytest.mark.parametrize("ratio", [0.0, 0.25, 0.5, 1.0, 0.3, 4.0, 0.29, 0.58, 2.3])
 def test_the_plan_adds_the_exploring_episodes_it_is_given_between_the_training_episodes(ratio):

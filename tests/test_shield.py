@@ -8,6 +8,8 @@ import hjverify  # noqa: F401
 from hjverify import InputError
 from hjverify.evaluate.shield import SafetyShield
 
+SHARE_GRIDS = True  # every test builds the same shields: their invariant sets are computed once (conftest)
+
 
 def _run(env, episodes, rng, start=None):
     failures = overrides = steps = guaranteed = 0
