@@ -12,6 +12,8 @@ Configurations (each trained with the same SAC, seeds 0…k−1):
   counterexample-guided) or uniformly (``explore``), and the certified threshold at ε = 0.005
   (:mod:`hjverify.learning.starts`); each certified + closed-loop configuration is also evaluated at its
   certified threshold alone (``<name>_certified``);
+* ``guided_uniform`` — the guided recipe whose exploring episodes drive a uniformly random nominal policy behind
+  the filter (``explore_nominal = "uniform"``), with ε = 0.0025 and a 100-episode closed-loop check;
 * ``shield`` — SAC behind the certified shield (zero failures by construction: the upper bound);
 * ``penalty`` — the seed's soft-penalty actor (§3.3), no filter.
 
