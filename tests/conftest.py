@@ -64,16 +64,3 @@ def _grids_in_tmp(request, tmp_path, monkeypatch):
     monkeypatch.setenv("HJVERIFY_RUNS", str(tmp_path / "runs"))
     monkeypatch.setenv("HJVERIFY_PROGRESS", "none")
 
-
-#: the modules that take longest, in that order (measured with ``--durations``); they are scheduled first, so with
-#: ``--dist loadfile`` the two workers of a 2-core machine finish together instead of one waiting for a long module
-#: that happened to come last alphabetically
-LONGEST_FIRST = ("test_operator_properties", "test_user_systems", "test_shield", "test_safe_and_permissive",
-                 "test_kernels", "test_audit", "test_cluster", "test_experiment_runs", "test_viability",
-                 "test_hostile", "test_jax_train", "test_linked_systems", "test_certify", "test_learning",
-                 "test_learning_recipes", "test_notebook")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: each module's own order is kept
