@@ -18,7 +18,7 @@ from hjverify.solving.solver import SolverSettings, choose_kernel, reference_bac
 from .helpers import SYSTEMS, kernels_for
 
 
-@settings(max_examples=10)
+@settings(max_examples=15)
 @given(st.sampled_from(SYSTEMS), st.integers(0, 2**31 - 1), st.floats(0.1, 0.999))
 def test_fast_kernels_agree_with_reference(name, seed, gamma):
     system = get_system(name)
