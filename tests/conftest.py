@@ -15,13 +15,14 @@ def rng():
 
 @pytest.fixture(scope="session", autouse=True)
 def _compilation_cache(tmp_path_factory):
-    """JAX's persistent compilation cache in this run's temporary folder (shared by the xdist workers): tests that
-    build the same programs (the compiled trainer's updates, the solver's kernels on the same grids) compile them
-    once per run. Nothing outlives the run's temporary folders; the library itself leaves JAX's defaults alone."""
+    """JAX's persistent compilation cache in this process's temporary folder: tests that build the same programs
+    (the compiled trainer's updates, the solver's kernels on the same grids) compile them once per worker. One
+    folder per xdist worker, since JAX writes its entries without a lock and a half-written one read by another
+    process is a warning (an error here). Nothing outlives the run's temporary folders; the library itself leaves
+    JAX's defaults alone."""
     import jax
 
-    base = tmp_path_factory.getbasetemp()
-    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "jax-compilation-cache"
+    folder = tmp_path_factory.getbasetemp() / "jax-compilation-cache"
     folder.mkdir(exist_ok=True)
     old = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
                                                 "jax_persistent_cache_min_entry_size_bytes")}

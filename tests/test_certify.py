@@ -17,8 +17,6 @@ from hjverify.certify import SAFE, UNDECIDED, UNSAFE, certify_states, sample_sta
 from hjverify.certify.intervals import box_image, box_margin
 from hjverify.certify.replay import failed, step_rows, survived, survived_in_env
 
-SHARE_GRIDS = True  # the certifications here share their invariant sets and kernels (conftest)
-
 THETA_MAX = 12 * 2 * math.pi / 360
 
 

@@ -235,25 +235,58 @@ def test_reliance_on_the_filter_is_measured_over_the_first_and_last_tenth_of_tra
     assert row.split(" | ")[1:3] == ["—", "58.5 [58.5, 58.5]"]
 
 
-def test_uniform_exploring_nominal_actions_are_random_only_in_exploring_episodes():
+
+def _steps_exploring(res):
+    """Per step of a run's log, in order: whether the step belongs to an exploring episode."""
+    return [r["start"] != "reset" for r in res.log for _ in range(r["length"])]
+
+
+UNIFORM_RUN = dict(episodes=2, explore_starts=1.0, explore_steps=5, learning_starts=0, batch_size=16,
+                   max_episode_steps=30)
+
+
+@pytest.mark.parametrize("nominal", ["uniform", "policy"])
+def test_the_trainer_plays_uniform_nominal_actions_exactly_in_exploring_episodes(monkeypatch, nominal):
+    from hjverify.agent.fast_updates import NumpyUpdates
+    from hjverify.learning import train as T
+
+    asked, steps, real_act, real_action = [], [], NumpyUpdates.act, T._Run._action
+
+    def act(self, obs, rng):  # the agent's own policy was asked for the nominal action
+        asked.append(True)
+        return real_act(self, obs, rng)
+
+    def action(self, obs):
+        n = len(asked)
+        out = real_action(self, obs)
+        steps.append(len(asked) == n)  # True: the nominal action did not come from the policy
+        return out
+
+    monkeypatch.setattr(NumpyUpdates, "act", act)
+    monkeypatch.setattr(T._Run, "_action", action)
+    res = train("cartpole", TrainConfig(**UNIFORM_RUN, explore_nominal=nominal))
+    exploring = _steps_exploring(res)
+    assert any(exploring) and not all(exploring)
+    assert steps == (exploring if nominal == "uniform" else [False] * len(exploring))
+
+
+def test_uniform_nominal_actions_are_uniform_and_need_exploring_episodes():
     from hjverify.learning.train import _Run
 
-    def actions(explore_nominal, exploring):
-        cfg = TrainConfig(explore_starts=1.0, explore_nominal=explore_nominal, threshold=-1e9, learning_starts=0)
-        run = _Run(get_system("cartpole"), cfg, {})
-        run.fast.act = lambda obs, rng: 0  # the agent's own policy always pushes left
-        run.exploring = exploring
-        return np.array([run._action(np.zeros(4, np.float32))[0] for _ in range(400)])
-
-    random = actions("uniform", True)  # behind a filter that never overrides: the nominal action itself
-    assert 0.4 < random.mean() < 0.6  # uniform over CartPole's 2 actions (P(outside) < 1e-4)
-    for nominal, exploring in (("uniform", False), ("policy", True), ("policy", False)):
-        assert not actions(nominal, exploring).any()
+    cfg = TrainConfig(explore_starts=1.0, explore_nominal="uniform", threshold=-1e9, learning_starts=0)
+    run = _Run(get_system("cartpole"), cfg, {})
+    run.fast.act = lambda obs, rng: 0  # the agent's own policy always pushes left
+    run.exploring = True
+    random = np.array([run._action(np.zeros(4, np.float32))[0] for _ in range(400)])
+    assert 0.4 < random.mean() < 0.6  # uniform over CartPole's 2 actions, behind a filter that never overrides
     with pytest.raises(InputError, match="explore_nominal must be 'policy' or 'uniform'"):
         TrainConfig(explore_nominal="random")
+    with pytest.raises(InputError, match="explore_nominal 'uniform' needs explore_starts > 0"):
+        TrainConfig(explore_nominal="uniform")
 
 
-def test_the_compiled_trainer_plays_uniform_nominal_actions_exactly_in_exploring_episodes(monkeypatch):
+@pytest.mark.parametrize("nominal", ["uniform", "policy"])
+def test_the_compiled_trainer_plays_uniform_nominal_actions_exactly_in_exploring_episodes(monkeypatch, nominal):
     from hjverify.learning import jax_train as J
 
     flags, real = [], J._Program.act
@@ -263,8 +296,8 @@ def test_the_compiled_trainer_plays_uniform_nominal_actions_exactly_in_exploring
         return real(self, state, obs, threshold, explore)
 
     monkeypatch.setattr(J._Program, "act", act)
-    cfg = TrainConfig(episodes=2, explore_starts=1.0, explore_nominal="uniform", explore_steps=5, learning_starts=0,
-                      batch_size=16, max_episode_steps=30, updates="jax")
+    cfg = TrainConfig(**UNIFORM_RUN, explore_nominal=nominal, updates="jax")
     res = J.train_seeds("cartpole", [cfg], mapping="loop")[0]
-    expected = [r["start"] != "reset" for r in res.log for _ in range(r["length"])]
-    assert flags == expected and any(expected) and not all(expected)
+    exploring = _steps_exploring(res)
+    assert any(exploring) and not all(exploring)
+    assert flags == (exploring if nominal == "uniform" else [False] * len(exploring))

@@ -8,8 +8,6 @@ from hjverify.certify.ellipsoid import CARTPOLE_ELLIPSOID, EllipsoidInvariant, p
 from hjverify.certify.viability import INVARIANT, NEVER, Cells, viability_kernel
 from hjverify.io import load_viability_kernel, save_viability_kernel
 
-SHARE_GRIDS = True  # the kernels here are computed once (conftest)
-
 
 def _sample_in_cells(cells, mask, rng, per_cell=4):
     """Points inside (and on the corners of) the cells of ``mask``."""

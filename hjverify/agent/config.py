@@ -141,6 +141,8 @@ class TrainConfig:
             bad("explore_from", "must be 'box' or 'counterexamples'")
         if self.explore_nominal not in ("policy", "uniform"):
             bad("explore_nominal", "must be 'policy' or 'uniform'")
+        if self.explore_nominal == "uniform" and not self.explore_starts:
+            bad("explore_nominal", "'uniform' needs explore_starts > 0 (it is the policy of the exploring episodes)")
         if self.explore_starts and self.filter == "shield":
             bad("explore_starts", "must be 0 behind the shield (it starts where it can keep the system safe)")
         if self.explore_from == "counterexamples" and self.explore_starts and not self.monitor_every:

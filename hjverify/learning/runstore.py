@@ -49,7 +49,9 @@ LATER_FIELDS = {"explore_nominal": "policy"}
 
 def with_later_fields(config):
     """A saved run's configuration with every :data:`LATER_FIELDS` entry it lacks (anything else unchanged)."""
-    return {**LATER_FIELDS, **config} if isinstance(config, dict) else config
+    if not isinstance(config, dict):
+        return config
+    return {**config, **{k: v for k, v in LATER_FIELDS.items() if k not in config}}  # the file's order kept
 
 
 def run_key(system, name: str, cfg: dict, rollouts: int, eval_samples: int, nominal, trainer: dict) -> dict:
