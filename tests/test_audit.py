@@ -278,12 +278,15 @@ def test_foreign_critics_onnx_and_trusted_torch(tmp_path):
         load_critic(bare)
     assert load_critic(bare, "cartpole", 0.9).gamma == 0.9
     # TorchScript and torch.export carry code: refused unless trusted, then loaded with a warning
-    ts = tmp_path / "critic.pt"
-    torch.jit.save(torch.jit.trace(m, torch.zeros(3, 4)), ts)
     ep = torch.export.export(m, (torch.zeros(3, 4),), dynamic_shapes=({0: torch.export.Dim("n")},))
     pt2 = tmp_path / "critic.pt2"
     torch.export.save(ep, pt2)
-    for path, kind in ((ts, "torchscript"), (pt2, "torch-export")):
+    files = [(pt2, "torch-export")]
+    if hasattr(torch.jit, "save"):  # torch 2.16 removed TorchScript (tests/test_hostile.py covers that case)
+        ts = tmp_path / "critic.pt"
+        torch.jit.save(torch.jit.trace(m, torch.zeros(3, 4)), ts)
+        files.append((ts, "torchscript"))
+    for path, kind in files:
         with pytest.raises(CriticError, match="carries code"):
             load_critic(path, "cartpole", 0.9)
         with pytest.warns(TrustedCodeWarning, match="runs the code"):

@@ -125,6 +125,10 @@ class FromFileInSetstate(torch.nn.Module):
         self.training = state[2]
 
 
+HAS_TORCHSCRIPT = hasattr(torch.jit, "save") and hasattr(torch.jit, "script")  # torch 2.16 removed TorchScript
+
+
+@pytest.mark.skipif(not HAS_TORCHSCRIPT, reason=f"torch {torch.__version__} cannot write TorchScript")
 @pytest.mark.parametrize("cls", [FromFileInForward, FromFileInSetstate])
 def test_torchscript_touching_files_is_refused_without_trust(tmp_path, capsys, cls):
     target = tmp_path / "written_by_the_model"
@@ -142,6 +146,24 @@ def test_torchscript_touching_files_is_refused_without_trust(tmp_path, capsys, c
         except CriticError:  # __setstate__ ran, and then the load failed: the file was written all the same
             assert cls is FromFileInSetstate
     assert target.exists()
+
+
+def test_a_torchscript_archive_is_refused_and_trusted_says_when_torch_cannot_read_it(tmp_path, capsys, monkeypatch):
+    # the layout TorchScript writes (a zip with code/ beside data.pkl), made by hand: no torch needed to make it
+    path = tmp_path / "critic.pt"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("critic/code/__torch__.py", "class Critic(Module):\n  pass\n")
+        z.writestr("critic/data.pkl", pickle.dumps(_Mkdir(tmp_path / "pwned")))
+        z.writestr("critic/version", "3\n")
+    with pytest.raises(CriticError, match="torchscript file carries code"):
+        load_critic(path, "cartpole", 0.9)
+    one_line_error(capsys, main(["audit", str(path), "--system", "cartpole", "--gamma", "0.9"]), "refused")
+    monkeypatch.delattr(torch.jit, "load", raising=False)  # what torch >= 2.16 is
+    with pytest.raises(CriticError, match=r"no longer reads TorchScript; export the critic to ONNX"):
+        load_critic(path, "cartpole", 0.9, trust_model=True)
+    rc = main(["audit", str(path), "--system", "cartpole", "--gamma", "0.9", "--trust-model"])
+    one_line_error(capsys, rc, "no longer reads TorchScript")
+    assert not (tmp_path / "pwned").exists()
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -14,7 +14,8 @@ to safety Q-values ``[N, n_actions]``; a state is judged safe iff ``max_a Q(s, a
   (γ < 1), read as the solution format is (checked and hashed, ``allow_pickle=False``).
 * **TorchScript and torch.export programs** (``.pt``, ``.pt2``) carry code: loading them can run it (TorchScript
   can open files; a ``.pt2`` can unpickle objects). They are refused unless the caller says ``trust_model=True``
-  (``--trust-model``), and then a warning says that the file's code will run.
+  (``--trust-model``), and then a warning says that the file's code will run. TorchScript needs a torch that
+  still reads it (before 2.16); with a newer one a trusted TorchScript file is a one-line error.
 """
 
 from __future__ import annotations
@@ -340,6 +341,10 @@ def _trusted_torch_critic(path, digest, kind, system_name, gamma) -> Critic:
     import torch
 
     system = _check_foreign_args(path, system_name, gamma)
+    if kind == "torchscript" and not hasattr(torch.jit, "load"):
+        raise CriticError(f"{path}: a TorchScript file, and torch {torch.__version__} no longer reads TorchScript; "
+                          "export the critic to ONNX (or torch.export, .pt2) with the torch that made it, or load "
+                          "it under torch < 2.16", param="model")
     warnings.warn(f"{path}: loading a {kind} file runs the code it carries (trusted by the caller)",
                   TrustedCodeWarning, stacklevel=3)
     try:
