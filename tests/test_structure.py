@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent / "hjverify"
 
 #: stage -> rank: an import may only go to an equal or lower rank
 RANKS = {
-    "errors": 0, "_json": 0, "horizon": 1, "cluster": 1, "stats": 0, "entrypoints": 1, "progress": 0, "safeio": 1, "options": 1,
+    "errors": 0, "_json": 0, "horizon": 1, "cluster": 1, "stats": 0, "entrypoints": 1, "progress": 0, "cores": 0, "safeio": 1, "options": 1,
     "systems": 2, "solving": 3, "certify": 4, "io": 5, "cache": 6, "plotting": 7, "agent": 8, "evaluate": 9,
     "learning": 10, "bench": 11, "cli": 12, "__main__": 13, "": 14,
 }

@@ -9,9 +9,10 @@ finished is returned.
 from __future__ import annotations
 
 import contextlib
-import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+from ..cores import available
 
 _REFERENCE = [False]
 
@@ -34,16 +35,11 @@ def fast() -> bool:
 
 
 def workers() -> int:
-    """Threads for per-state work: the cores this process may use (``$HJVERIFY_THREADS`` caps them; one on the
-    reference path)."""
+    """Threads for per-state work: the cores this process may use (:func:`hjverify.cores.available`:
+    ``$HJVERIFY_THREADS`` caps them, and so does a share of them; one on the reference path)."""
     if _REFERENCE[0]:
         return 1
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not every platform has affinity
-        n = os.cpu_count() or 1
-    cap = os.environ.get("HJVERIFY_THREADS")
-    return max(1, min(n, int(cap))) if cap and cap.isdigit() else max(1, n)
+    return available()
 
 
 def threaded(fn: Callable, items: Iterable, stop: Callable[[], bool], n_workers: int | None = None):

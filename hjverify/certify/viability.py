@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
+from ..cores import serial_below
 from ..errors import InputError
 from ..horizon import FOREVER
 from ..safeio import check_interrupt
@@ -266,8 +267,10 @@ class _BoxQueries:
         self.sign = np.array([(-1) ** (d - sum(c)) for c in corners], np.int64)[:, None]
 
     def counts(self, sat: np.ndarray) -> np.ndarray:
-        """Marked cells in every image box: ``Σ_c sign_c · SAT[index_c]`` (exact integers), on every core."""
-        return signed_gather_sum(sat.reshape(-1), self.index, self.sign[:, 0])
+        """Marked cells in every image box: ``Σ_c sign_c · SAT[index_c]`` (exact integers), on every core (on
+        one for a few boxes)."""
+        with serial_below(self.index.shape[1]):  # the loop runs over the boxes
+            return signed_gather_sum(sat.reshape(-1), self.index, self.sign[:, 0])
 
 
 @njit(parallel=True, cache=True)

@@ -41,6 +41,7 @@ import numpy as np
 from .._json import dumps
 from ..cache import DiskCache
 from ..cluster import connect, run_jobs
+from ..cores import share_cores
 from ..errors import InputError
 from ..evaluate.critics import grid_critic
 from ..evaluate.report import code_span, escape
@@ -98,8 +99,11 @@ def _shield_reference(system, rollouts: int) -> dict:
             "reset_seeds": [10_000, 10_000 + len(starts) - 1]}
 
 
-def _ignore_sigint() -> None:  # a worker's initializer: Ctrl-C is the main process's to handle
+def _worker_init(workers: int) -> None:
+    """A worker's initializer: Ctrl-C is the main process's to handle, and the compiled loops take this worker's
+    share of the cores (one team per core in each of several processes would spin against the others)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    share_cores(workers)
 
 
 def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn=_run_one,
@@ -114,7 +118,8 @@ def _run_jobs(jobs: list, workers: int, progress, cluster: str | None = None, fn
     if workers <= 1:
         return run_jobs(fn, jobs, None, progress, on_result=on_result)
     results: list = [None] * len(jobs)
-    pool = get_context("spawn").Pool(min(workers, len(jobs)), initializer=_ignore_sigint)
+    n = min(workers, len(jobs))
+    pool = get_context("spawn").Pool(n, initializer=_worker_init, initargs=(n,))
     try:
         pending = {i: pool.apply_async(fn, (j,)) for i, j in enumerate(jobs)}
         while pending:

@@ -4,7 +4,7 @@ XLA on CPU runs the separable stencil's stages as separate passes over memory an
 separate gathers, so the JAX kernels stay several times above the memory floor. These kernels compile the whole
 sweep — successors, interpolation, successor rule, max over actions, backup, residual and safe-set check — into
 one loop per node block, parallel over the blocks (``numba.prange``, one thread per core by default; set
-``NUMBA_NUM_THREADS`` to change it). The JAX kernels remain the path for GPUs and for sharding.
+``NUMBA_NUM_THREADS`` to change it; a grid under :data:`hjverify.cores.SERIAL_BELOW` nodes sweeps on one). The JAX kernels remain the path for GPUs and for sharding.
 
 * ``cpu-separable`` — CartPole's factorised stencil (:mod:`hjverify.solving.kernels.structure`) fused per
   (θ, θ̇) plane: the four corner planes are combined, shifted along ẋ and then along x while the plane stays in
@@ -28,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
+from ...cores import serial_below
 from ...errors import InputError
 from ..grid import Grid
 from ..interpolation import stencil
@@ -369,14 +370,16 @@ class CpuKernel(SweepKernel):
     def apply(self, v, t=None):
         """``T v`` (a new array; ``t`` is accepted for the JAX kernels' signature and ignored)."""
         out = np.empty_like(np.asarray(v, dtype=self.dtype))
-        self._jacobi(np.asarray(v, dtype=self.dtype), out)
+        with serial_below(out.size):
+            self._jacobi(np.asarray(v, dtype=self.dtype), out)
         return out
 
     def make_step(self):
         def step(v):
             v = np.asarray(v, dtype=self.dtype)
             out = np.empty_like(v)
-            change, same = self._jacobi(v, out)
+            with serial_below(v.size):  # a small grid's sweep is less work than waking a team of threads
+                change, same = self._jacobi(v, out)
             return out, float(change), bool(same)
 
         return step
@@ -391,7 +394,8 @@ class CpuKernel(SweepKernel):
             v = np.asarray(v, dtype=self.dtype)
             if not (v.flags.writeable and v.flags.c_contiguous):
                 v = v.copy()
-            change, same = self._gauss_seidel(v, count["k"] % 2 == 1)
+            with serial_below(v.size):
+                change, same = self._gauss_seidel(v, count["k"] % 2 == 1)
             return v, float(change), bool(same)
 
         return step
