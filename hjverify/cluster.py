@@ -13,6 +13,11 @@ Ray's actors or object store. The sharded *solve* stays on ``jax.distributed`` (
 * ``tcp://host:port`` (or any address Dask's ``Client`` accepts) — a running scheduler. Its workers must be able
   to import hjverify (and a user's system module) and should share the cache folder (``$HJVERIFY_GRIDS``), or they
   compute what they need themselves.
+
+On a cluster each job runs on its worker's share of its host's cores (:func:`hjverify.cores.share_cores`): the
+cores of the worker's process divided by the task threads of all workers on that host, as the scheduler listed
+them when the jobs were sent (a worker that joins later counts its own threads) — several workers per host would
+otherwise each run a team of threads per core and spin against each other.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import logging
 import re
 from collections.abc import Callable, Iterator, Sequence
 
+from .cores import share_cores
 from .errors import InputError
 
 INSTALL = 'pip install "hjverify[distributed]" (or: pip install "dask[distributed]")'
@@ -73,10 +79,41 @@ def connect(address: str) -> Iterator[object]:
             yield client
 
 
+def _host(address: str) -> str:
+    from distributed.comm import get_address_host
+
+    return get_address_host(address)
+
+
+def tasks_by_host(client) -> dict[str, int]:
+    """How many tasks the cluster's workers run at once on each host (their threads, summed per host)."""
+    out: dict[str, int] = {}
+    for address, w in client.scheduler_info().get("workers", {}).items():
+        host = _host(address)
+        out[host] = out.get(host, 0) + max(1, int(w.get("nthreads", 1)))
+    return out
+
+
+class OnItsShare:
+    """``fn`` run on a cluster worker once that worker has declared its share of its host's cores (picklable)."""
+
+    def __init__(self, fn: Callable, tasks: dict[str, int]):
+        self.fn, self.tasks = fn, dict(tasks)
+
+    def __call__(self, job):
+        from distributed import get_worker
+
+        worker = get_worker()
+        own = getattr(getattr(worker, "state", None), "nthreads", None) or getattr(worker, "nthreads", 1)
+        n = self.tasks.get(_host(worker.address)) or max(1, int(own))
+        share_cores(n)
+        return self.fn(job)
+
+
 def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int, int], None] | None = None,
              on_result: Callable | None = None) -> list:
     """``[fn(j) for j in jobs]``, in order: in this process (``client`` None) or as tasks on a Dask ``client``
-    (``fn`` and the jobs are pickled to the workers). ``progress(done, total)`` after each finished job; with
+    (``fn`` and the jobs are pickled to the workers, each job run on its worker's share of the cores). ``progress(done, total)`` after each finished job; with
     ``on_result``, job ``i``'s result is ``on_result(i, fn(jobs[i]))``, called as each finishes (to save it). A
     job's exception is raised here; the other tasks are cancelled."""
     jobs = list(jobs)
@@ -89,7 +126,7 @@ def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int,
                 progress(len(out), len(jobs))
         return out
     distributed = _dask()
-    futures = client.map(fn, jobs, pure=False)
+    futures = client.map(OnItsShare(fn, tasks_by_host(client)), jobs, pure=False)
     index = {f.key: i for i, f in enumerate(futures)}
     out: list = [None] * len(jobs)
     try:
@@ -102,4 +139,4 @@ def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int,
     return out
 
 
-__all__ = ["INSTALL", "address_option", "check_address", "connect", "run_jobs"]
+__all__ = ["INSTALL", "OnItsShare", "address_option", "check_address", "connect", "run_jobs", "tasks_by_host"]

@@ -11,7 +11,8 @@ rules:
   225 nodes a sweep was as fast on one thread as on the team when the cores were free);
 * :func:`share_cores` — a process that is one of ``workers`` running side by side (the experiment's training
   processes, ``--workers``) gives its certification threads and the calling thread's loops ``cores // workers``
-  (the pool's tasks run on that thread). The Dask path (``--cluster``) does not declare a share yet.
+  (the pool's tasks run on that thread); on a Dask cluster (``--cluster``) each job declares its worker's share
+  of its host (:mod:`hjverify.cluster`).
 
 Both change numba's setting for the calling thread only (``numba.set_num_threads``), never its maximum;
 :func:`available` is what certification's thread pool (:mod:`hjverify.certify.threads`) sizes itself by.

@@ -11,7 +11,8 @@ from hjverify.cache import DiskCache
 from hjverify.certify import certify_states, sample_states
 from hjverify.certify.chunks import certify_in_chunks, merge_certificates
 from hjverify.cli import main
-from hjverify.cluster import check_address, connect, run_jobs
+from hjverify.cluster import check_address, connect, run_jobs, tasks_by_host
+from hjverify.cores import available
 from hjverify.errors import InputError
 from hjverify.horizon import FOREVER
 from hjverify.io import load_certificate
@@ -95,6 +96,20 @@ def test_jobs_come_back_in_order_and_errors_surface(client):
     assert run_jobs(abs, [-3, 2, -1], client) == [3, 2, 1] == run_jobs(abs, [-3, 2, -1])
     with pytest.raises(TypeError):
         run_jobs(abs, ["not a number"], client)
+
+
+def _threads_seen(_job):
+    import numba
+
+    return numba.get_num_threads(), min(available(), numba.config.NUMBA_NUM_THREADS)
+
+
+def test_each_job_runs_on_its_workers_share_of_the_cores(client):
+    # two one-thread workers on this host: each job gets half the cores (at least one), its loops' threads too
+    assert list(tasks_by_host(client).values()) == [2]
+    share = max(1, available() // 2)
+    seen = run_jobs(_threads_seen, range(4), client)
+    assert all(a == b and b <= share for a, b in seen) and {b for _, b in seen} == {share}
 
 
 @pytest.mark.parametrize("bad", ["local:0", "local", "localhost", "8786", ""])
