@@ -151,7 +151,8 @@ def test_a_run_without_updates_warns_and_a_failed_threshold_check_fails_the_comm
     from hjverify.agent.config import RECIPES
     from hjverify.learning import train as train_module
 
-    res = train("cartpole", TrainConfig(**{**RECIPES["paper"], "episodes": 2, "seed": 3}))
+    small = {"threshold_samples": 60, "monitor_samples": 60}  # held-out samples: their size is not the point here
+    res = train("cartpole", TrainConfig(**{**RECIPES["paper"], **small, "episodes": 2, "seed": 3}))
     assert res.gradient_updates == 0 and res.env_steps < 256
     assert any("no gradient updates" in w for w in res.warnings())
     assert res.threshold_verified is None  # the paper's fixed threshold has no check to fail
@@ -159,13 +160,14 @@ def test_a_run_without_updates_warns_and_a_failed_threshold_check_fails_the_comm
               "tried": []}
     monkeypatch.setattr(train_module, "train", lambda *a, **k: (setattr(res, "threshold_choice", failed), res)[1])
     out = tmp_path / "c.safetensors"
-    rc = main(["train", "cartpole", "--episodes", "2", "--out", str(out), "--format", "json"])
+    samples = ["--threshold-samples", "60", "--monitor-samples", "60"]
+    rc = main(["train", "cartpole", "--episodes", "2", *samples, "--out", str(out), "--format", "json"])
     cap = capsys.readouterr()
     data = json.loads(cap.out)
     assert rc == 1 and out.is_file()  # written for inspection, but the command fails
     assert data["threshold_verified"] is False and data["gradient_updates"] == 0 and len(data["warnings"]) == 2
     assert "WARNING: no gradient updates" in cap.err and "closed-loop check failed" in cap.err
-    assert main(["train", "cartpole", "--episodes", "2", "--out", str(out), "--force",
+    assert main(["train", "cartpole", "--episodes", "2", *samples, "--out", str(out), "--force",
                  "--allow-unverified-threshold"]) == 0
     text = capsys.readouterr().out
     assert "CHECK FAILED, 30 of 30 check episodes failed" in text and "gradient updates" in text

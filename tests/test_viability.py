@@ -67,7 +67,8 @@ def test_ellipsoid_proof_and_its_negative_control():
     s = (z / np.linalg.norm(z, axis=1, keepdims=True) * np.sqrt(1.13) * (1 - 1e-9)) @ np.linalg.inv(E.T).T
     worst = np.min(np.stack([E.value(cp.step(s, a)) for a in (0, 1)]), axis=0)
     assert np.any(worst > 1.13)
-    bigger = prove(cp, c=1.13, max_depth=stats["max_depth"] + 1, max_failures=1)
+    # the same depth budget fails it (small batches: the search reaches that depth after a few thousand boxes)
+    bigger = prove(cp, c=1.13, max_depth=stats["max_depth"] + 1, max_failures=1, batch=1 << 10)
     assert not bigger["ok"] and bigger["failures"] > 0
 
 
