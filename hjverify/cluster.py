@@ -14,10 +14,14 @@ Ray's actors or object store. The sharded *solve* stays on ``jax.distributed`` (
   to import hjverify (and a user's system module) and should share the cache folder (``$HJVERIFY_GRIDS``), or they
   compute what they need themselves.
 
-On a cluster each job runs on its worker's share of its host's cores (:func:`hjverify.cores.share_cores`): the
-cores of the worker's process divided by the task threads of all workers on that host, as the scheduler listed
-them when the jobs were sent (a worker that joins later counts its own threads) — several workers per host would
-otherwise each run a team of threads per core and spin against each other.
+On a cluster each job runs on its worker's share of the cores it shares with other workers
+(:func:`hjverify.cores.cores_shared`, undone when the job ends, so a user's own client and workers are left as
+they were): the cores of the worker's process (its affinity mask) divided by the task threads of the workers on
+the same host with the same mask, as :func:`worker_cores` listed them when the jobs were sent, its own threads
+included (a worker that joined later counts itself). Several workers per host would otherwise each run a team of
+threads per core and spin against each other; workers pinned to cores of their own (a batch system's slices)
+are each alone on theirs and keep them. Masks that overlap without being equal count as separate; where the
+workers' masks cannot be read, the host alone groups them.
 """
 
 from __future__ import annotations
@@ -25,10 +29,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import re
 from collections.abc import Callable, Iterator, Sequence
 
-from .cores import share_cores
+from .cores import cores_shared
 from .errors import InputError
 
 INSTALL = 'pip install "hjverify[distributed]" (or: pip install "dask[distributed]")'
@@ -85,29 +90,47 @@ def _host(address: str) -> str:
     return get_address_host(address)
 
 
-def tasks_by_host(client) -> dict[str, int]:
-    """How many tasks the cluster's workers run at once on each host (their threads, summed per host)."""
-    out: dict[str, int] = {}
-    for address, w in client.scheduler_info().get("workers", {}).items():
-        host = _host(address)
-        out[host] = out.get(host, 0) + max(1, int(w.get("nthreads", 1)))
-    return out
+def _affinity() -> tuple[int, ...] | None:
+    """This process's affinity mask (its cores), or None where the platform has none."""
+    try:
+        return tuple(sorted(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return None
+
+
+def worker_cores(client) -> dict[str, tuple[str, tuple[int, ...] | None, int]]:
+    """``{worker address: (host, affinity mask or None, task threads)}`` for the cluster's workers now (every
+    one, whatever the scheduler's listing limits)."""
+    nthreads = client.nthreads()
+    try:
+        masks = client.run(_affinity)
+    except (OSError, TimeoutError):  # a worker gone meanwhile (a closed connection): the hosts alone group them
+        masks = {}
+    return {a: (_host(a), masks.get(a), max(1, int(n))) for a, n in nthreads.items()}
 
 
 class OnItsShare:
-    """``fn`` run on a cluster worker once that worker has declared its share of its host's cores (picklable)."""
+    """``fn`` run on a cluster worker within its share of the cores it shares with the other workers listed in
+    ``workers`` (:func:`worker_cores`); picklable."""
 
-    def __init__(self, fn: Callable, tasks: dict[str, int]):
-        self.fn, self.tasks = fn, dict(tasks)
+    def __init__(self, fn: Callable, workers: dict):
+        self.fn, self.workers = fn, dict(workers)
+
+    def tasks_beside(self, address: str, host: str, mask, own: int) -> int:
+        """Task threads that run on the cores of the worker at ``address`` (on ``host``, affinity ``mask``,
+        ``own`` threads): its own and those of the other listed workers on that host with the same mask (any
+        on the host where a listed mask is unknown)."""
+        return own + sum(n for a, (h, m, n) in self.workers.items()
+                         if a != address and h == host and (m is None or mask is None or m == mask))
 
     def __call__(self, job):
         from distributed import get_worker
 
         worker = get_worker()
         own = getattr(getattr(worker, "state", None), "nthreads", None) or getattr(worker, "nthreads", 1)
-        n = self.tasks.get(_host(worker.address)) or max(1, int(own))
-        share_cores(n)
-        return self.fn(job)
+        n = self.tasks_beside(worker.address, _host(worker.address), _affinity(), max(1, int(own)))
+        with cores_shared(n):
+            return self.fn(job)
 
 
 def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int, int], None] | None = None,
@@ -126,7 +149,7 @@ def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int,
                 progress(len(out), len(jobs))
         return out
     distributed = _dask()
-    futures = client.map(OnItsShare(fn, tasks_by_host(client)), jobs, pure=False)
+    futures = client.map(OnItsShare(fn, worker_cores(client)), jobs, pure=False)
     index = {f.key: i for i, f in enumerate(futures)}
     out: list = [None] * len(jobs)
     try:
@@ -139,4 +162,4 @@ def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int,
     return out
 
 
-__all__ = ["INSTALL", "OnItsShare", "address_option", "check_address", "connect", "run_jobs", "tasks_by_host"]
+__all__ = ["INSTALL", "OnItsShare", "address_option", "check_address", "connect", "run_jobs", "worker_cores"]

@@ -11,16 +11,20 @@ rules:
   225 nodes a sweep was as fast on one thread as on the team when the cores were free);
 * :func:`share_cores` — a process that is one of ``workers`` running side by side (the experiment's training
   processes, ``--workers``) gives its certification threads and the calling thread's loops ``cores // workers``
-  (the pool's tasks run on that thread); on a Dask cluster (``--cluster``) each job declares its worker's share
-  of its host (:mod:`hjverify.cluster`).
+  (the pool's tasks run on that thread), for the rest of the process's life;
+* :func:`cores_shared` — the same for the calling thread, within a block, restored on the way out (exceptions
+  too): each job on a Dask cluster (``--cluster``) runs inside it with its worker's share (:mod:`hjverify.cluster`),
+  which leaves a user's own client and workers as they were.
 
-Both change numba's setting for the calling thread only (``numba.set_num_threads``), never its maximum;
-:func:`available` is what certification's thread pool (:mod:`hjverify.certify.threads`) sizes itself by.
+They change numba's setting for the calling thread only (``numba.set_num_threads``), never its maximum;
+:func:`available` is what certification's thread pool (:mod:`hjverify.certify.threads`) sizes itself by. A share
+is always of the whole (the affinity mask and ``$HJVERIFY_THREADS``), never of another share.
 """
 
 from __future__ import annotations
 
 import os
+import threading
 from contextlib import contextmanager
 
 #: loops over fewer items than this run on one thread (a judgement between the 225-node grid measured and the
@@ -28,11 +32,11 @@ from contextlib import contextmanager
 SERIAL_BELOW = 4096
 
 _SHARE: list[int | None] = [None]  # set by share_cores: this process is one of several side by side
+_LOCAL = threading.local()  # .share, set by cores_shared: this thread's block is one of several side by side
 
 
-def available() -> int:
-    """Cores this process's parallel work may use: its affinity mask (where the platform has one), at most
-    ``$HJVERIFY_THREADS``, and at most its share once :func:`share_cores` has said it is one of several."""
+def _whole() -> int:
+    """This process's cores: its affinity mask (where the platform has one), at most ``$HJVERIFY_THREADS``."""
     try:
         n = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
@@ -40,9 +44,16 @@ def available() -> int:
     cap = os.environ.get("HJVERIFY_THREADS", "")
     if cap.isascii() and cap.isdigit():  # "0" means one; anything but digits is ignored
         n = min(n, int(cap))
-    if _SHARE[0] is not None:
-        n = min(n, _SHARE[0])
     return max(1, n)
+
+
+def available() -> int:
+    """Cores this process's parallel work may use: its affinity mask (where the platform has one), at most
+    ``$HJVERIFY_THREADS``, and at most its share once :func:`share_cores` has said it is one of several (or, in
+    the calling thread, :func:`cores_shared`, which takes precedence)."""
+    share = getattr(_LOCAL, "share", None)
+    share = _SHARE[0] if share is None else share
+    return max(1, _whole() if share is None else min(_whole(), share))
 
 
 @contextmanager
@@ -65,16 +76,37 @@ def serial_below(n: int, limit: int | None = None):
         numba.set_num_threads(old)
 
 
+def _share_of(workers: int) -> int:
+    return max(1, _whole() // max(1, int(workers)))
+
+
 def share_cores(workers: int) -> int:
     """Declare this process one of ``workers`` side by side: its parallel work (certification's thread pool,
     :func:`available`) and this thread's compiled loops take ``max(1, cores // workers)`` threads (the loops at
-    most numba's maximum). Returns the share."""
+    most numba's maximum), from now on. Returns the share."""
     import numba
 
-    _SHARE[0] = None
-    _SHARE[0] = max(1, available() // max(1, int(workers)))
-    numba.set_num_threads(min(_SHARE[0], numba.config.NUMBA_NUM_THREADS))
-    return _SHARE[0]
+    _SHARE[0] = share = _share_of(workers)  # one assignment: another thread never sees a half-made share
+    numba.set_num_threads(min(share, numba.config.NUMBA_NUM_THREADS))
+    return share
 
 
-__all__ = ["SERIAL_BELOW", "available", "serial_below", "share_cores"]
+@contextmanager
+def cores_shared(workers: int):
+    """Within the block, the calling thread is one of ``workers`` side by side: its parallel work and compiled
+    loops take ``max(1, cores // workers)`` threads (yielded); the thread's previous share and numba setting come
+    back on exit, an exception's too. Other threads and the rest of the process are not touched."""
+    import numba
+
+    share = _share_of(workers)
+    old_share, old_threads = getattr(_LOCAL, "share", None), numba.get_num_threads()
+    _LOCAL.share = share
+    numba.set_num_threads(min(share, numba.config.NUMBA_NUM_THREADS))
+    try:
+        yield share
+    finally:
+        _LOCAL.share = old_share
+        numba.set_num_threads(old_threads)
+
+
+__all__ = ["SERIAL_BELOW", "available", "cores_shared", "serial_below", "share_cores"]

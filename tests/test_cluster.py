@@ -11,7 +11,7 @@ from hjverify.cache import DiskCache
 from hjverify.certify import certify_states, sample_states
 from hjverify.certify.chunks import certify_in_chunks, merge_certificates
 from hjverify.cli import main
-from hjverify.cluster import check_address, connect, run_jobs, tasks_by_host
+from hjverify.cluster import OnItsShare, check_address, connect, run_jobs, worker_cores
 from hjverify.cores import available
 from hjverify.errors import InputError
 from hjverify.horizon import FOREVER
@@ -104,12 +104,39 @@ def _threads_seen(_job):
     return numba.get_num_threads(), min(available(), numba.config.NUMBA_NUM_THREADS)
 
 
-def test_each_job_runs_on_its_workers_share_of_the_cores(client):
-    # two one-thread workers on this host: each job gets half the cores (at least one), its loops' threads too
-    assert list(tasks_by_host(client).values()) == [2]
+def test_each_job_runs_on_its_workers_share_of_the_cores_and_leaves_the_workers_as_they_were(client):
+    # two one-thread workers on this host with the same cores: each job gets half of them, its loops' threads too
+    listed = worker_cores(client)
+    assert len(listed) == 2 and len({(h, m) for h, m, _ in listed.values()}) == 1
+    assert [n for _, _, n in listed.values()] == [1, 1]
     share = max(1, available() // 2)
     seen = run_jobs(_threads_seen, range(4), client)
     assert all(a == b and b <= share for a, b in seen) and {b for _, b in seen} == {share}
+    # afterwards a task of the user's own on the same workers sees what it saw before: the share was undone
+    before = client.gather(client.map(_threads_seen, range(4), pure=False))
+    with pytest.raises(TypeError):
+        run_jobs(_threads_seen_or_fail, [0, "fail", 1], client)  # a failing job's share is undone too
+    assert client.gather(client.map(_threads_seen, range(4), pure=False)) == before
+    assert available() < 2 or all(b > share for _, b in before)  # so a share left behind would show
+
+
+def _threads_seen_or_fail(job):
+    if job == "fail":
+        raise TypeError("a failing job")
+    return _threads_seen(job)
+
+
+def test_the_cores_a_worker_shares_are_those_of_its_host_and_mask():
+    a, b = (0, 1, 2, 3), (4, 5, 6, 7)
+    workers = {"tcp://h1:1": ("h1", a, 1), "tcp://h1:2": ("h1", a, 2), "tcp://h1:3": ("h1", b, 1),
+               "tcp://h2:1": ("h2", a, 4), "tcp://h3:1": ("h3", None, 2)}
+    share = OnItsShare(abs, workers)
+    assert share.tasks_beside("tcp://h1:1", "h1", a, 1) == 3  # itself and the 2-thread worker on the same cores
+    assert share.tasks_beside("tcp://h1:3", "h1", b, 1) == 1  # pinned to cores of its own: alone on them
+    assert share.tasks_beside("tcp://h1:9", "h1", a, 8) == 11  # joined later: the listed ones and itself
+    assert share.tasks_beside("tcp://h9:1", "h9", a, 2) == 2  # a host not listed: its own threads
+    assert share.tasks_beside("tcp://h3:2", "h3", a, 1) == 3  # a listed mask unknown: the host groups them
+    assert share.tasks_beside("tcp://h2:1", "h2", a, 4) == 4  # its own entry is not counted twice
 
 
 @pytest.mark.parametrize("bad", ["local:0", "local", "localhost", "8786", ""])

@@ -1,6 +1,7 @@
 """The compiled loops' threads: small loops on one, side-by-side processes on their share, and the same numbers."""
 
 import signal
+import threading
 
 import numba
 import numpy as np
@@ -10,7 +11,7 @@ import hjverify.cores
 from hjverify import Grid, get_system, solve
 from hjverify.certify.threads import workers
 from hjverify.certify.viability import Cells, viability_kernel
-from hjverify.cores import SERIAL_BELOW, available, serial_below, share_cores
+from hjverify.cores import SERIAL_BELOW, available, cores_shared, serial_below, share_cores
 
 TEAM = numba.config.NUMBA_NUM_THREADS >= 2 and available() >= 2
 needs_team = pytest.mark.skipif(not TEAM, reason="one core or one numba thread here: nothing to tell apart")
@@ -67,6 +68,35 @@ def test_share_cores_gives_each_worker_its_share(restore_threads, monkeypatch):
     for junk in ("many", "-1", " 2", "\u00b2"):  # not a count: ignored, never an error
         monkeypatch.setenv("HJVERIFY_THREADS", junk)
         assert available() == whole
+
+
+@needs_team
+def test_a_share_within_a_block_is_this_threads_and_is_undone(restore_threads):
+    whole, top = available(), numba.get_num_threads()
+    seen = {}
+
+    def other():  # another thread, while the block is open: the whole, as before
+        seen["other"] = available(), numba.get_num_threads()
+
+    with cores_shared(2) as share:
+        assert share == max(1, whole // 2) == available() == workers() < whole
+        assert numba.get_num_threads() == min(share, numba.config.NUMBA_NUM_THREADS)
+        t = threading.Thread(target=other)
+        t.start()
+        t.join()
+        with cores_shared(1) as inner:  # nested: a share of the whole, not of the share; then the outer one again
+            assert inner == whole == available()
+        assert available() == share
+    assert seen["other"] == (whole, numba.config.NUMBA_NUM_THREADS)
+    assert available() == whole and numba.get_num_threads() == top and hjverify.cores._SHARE[0] is None
+    with pytest.raises(KeyError), cores_shared(64):
+        assert available() == 1
+        raise KeyError  # undone on the way out of an exception too
+    assert available() == whole and numba.get_num_threads() == top
+    share_cores(2)  # the process's share, then a block's: the block's holds inside it, the process's after
+    with cores_shared(1):
+        assert available() == whole
+    assert available() == max(1, whole // 2)
 
 
 def _threads_in_worker(_job):
