@@ -379,3 +379,50 @@ def test_register_makes_the_environment_and_the_shield_reads_a_bare_time_limit(t
     assert bare.spec is None or bare.spec.max_episode_steps in (None, 17)
     assert SafetyShield(bare, system="line-env-r").horizon == 17
     assert SafetyShield(gym.make("userline/LineR-v0", max_episode_steps=9), system="line-env-r").horizon == 9
+
+
+MISTAKES = {  # a line of LINE replaced by another, and what the one-line error must say
+    "three labels for two actions": ('action_labels = ("left", "right")', 'action_labels = ("left", "right", "up")',
+                                     r"actions has shape \[2, 1\] for 3 action_labels"),
+    "actions a vector": ("return np.array([[-self.params.push], [self.params.push]])",
+                         "return np.array([-self.params.push, self.params.push])", r"actions has shape \[2\]"),
+    "step without xp": ("def step(self, state, action, xp=np):", "def step(self, state, action):",
+                        r"unexpected keyword argument 'xp'"),
+    "margin keeps a dimension": ("return 1.0 - xp.abs(state[..., 0])", "return 1.0 - xp.abs(state[..., :1])",
+                                 r"margin of 64 states has shape \[64, 1\], not \[64\]"),
+    "margin a number": ("return 1.0 - xp.abs(state[..., 0])", "return 1.0", r"margin of 64 states has shape \[\]"),
+    "NaN in the margin": ("return 1.0 - xp.abs(state[..., 0])", "return 1.0 - xp.abs(state[..., 0]) + 0 * xp.log("
+                          "state[..., 0])", r"margin is not finite at state"),
+    "NaN in the step": ("state[..., 1] + 1.0 * p.dt * u]", "state[..., 1] + 1.0 * p.dt * u + 0 * xp.sqrt("
+                        "state[..., 0])]", r"step gives non-finite values from state .* under action 0"),
+    "step in place": ("u = p.push if int(action) == 1 else -p.push", "u = p.push if int(action) == 1 else -p.push"
+                      "\n        state[..., 1] += 0.0 * u + 1e-3", r"step writes into the states it is given"),
+    "params a dict": ("self.params = params or LineParams()", "self.params = params or {'dt': 0.1, 'push': 1.0}",
+                      r"params must be a \(frozen\) dataclass"),
+    "low above high": ('StateVar("x", "m", -1.2, 1.2, 25)', 'StateVar("x", "m", 1.2, -1.2, 25)',
+                       r"needs finite bounds with low <= high"),
+    "a Python if on the states": ("return 1.0 - xp.abs(state[..., 0])",
+                                  "return 1.0 if state[..., 0] > 0 else -1.0", r"raised ValueError: The truth value"),
+}
+
+
+@pytest.mark.parametrize("mistake", sorted(MISTAKES))
+def test_a_system_that_breaks_the_contract_is_a_one_line_error_when_it_is_loaded(tmp_path, monkeypatch, mistake):
+    old, new, message = MISTAKES[mistake]
+    text = LINE.format(name="line-m", gain="1.0")
+    assert old in text
+    module = "line_m_" + re.sub(r"\W", "_", mistake)  # a module of its own: imports are cached by name
+    (tmp_path / f"{module}.py").write_text(text.replace(old, new))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(InputError, match=message) as err:
+        get_system(f"{module}:Line")
+    assert "\n" not in str(err.value) and "How to add a system" in str(err.value)
+    rc, out, err_text = _run(["solve", f"{module}:Line", "--out", "v.npz"], tmp_path)  # the command line too
+    assert rc == 2 and "breaks the System contract" in err_text and "Traceback" not in err_text
+    assert not (tmp_path / "v.npz").exists()
+
+
+def test_no_witness_survives_through_a_state_that_is_not_a_number():
+    di = get_system("double-integrator")  # a margin through which NaN passes as NaN: NaN < 0 is false
+    starts = np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, np.inf]])
+    assert survived(di, starts, np.zeros((3, 4), np.int64)).tolist() == [4, -1, -1]

@@ -23,8 +23,10 @@ def step_rows(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
 
 
 def failed(system, states: np.ndarray) -> np.ndarray:
-    """``g < 0``: the states the environment terminates."""
-    return np.asarray(system.margin(states, xp=np)) < 0
+    """``g < 0``: the states the environment terminates; a state with a coordinate or margin that is not a
+    finite number counts too (no witness survives through one: NaN < 0 is false)."""
+    with np.errstate(invalid="ignore"):
+        return ~(np.asarray(system.margin(states, xp=np)) >= 0) | ~np.isfinite(states).all(axis=-1)
 
 
 def survived(system, states: np.ndarray, actions: np.ndarray) -> np.ndarray:

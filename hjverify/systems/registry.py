@@ -12,7 +12,10 @@ A system is reached by
 
 from __future__ import annotations
 
+import dataclasses
 import math
+
+import numpy as np
 
 from ..entrypoints import is_reference, load
 from ..errors import InputError
@@ -109,7 +112,7 @@ def get_system(name: str, params: dict | None = None) -> System:
     overrides) if given."""
     factory = system_class(name)
     if not params:
-        return factory()
+        return check_contract(_construct(factory, name), name)
     defaults = factory().params
     cls = type(defaults)
     if not isinstance(params, dict):
@@ -120,9 +123,87 @@ def get_system(name: str, params: dict | None = None) -> System:
     for key, value in params.items():
         _check_parameter(name, key, value, getattr(defaults, key, None))
     try:
-        return factory(cls(**params))
+        system = factory(cls(**params))
     except (TypeError, ValueError) as exc:
         raise InputError(f"bad parameters for system {name!r}: {exc}", param="params") from None
+    return check_contract(system, name)
+
+
+CONTRACT = "docs/architecture.md, 'How to add a system'"  #: where the System contract is written down
+
+
+def _construct(factory, name: str) -> System:
+    try:
+        return factory()
+    except TypeError as exc:  # an abstract method left out, or an __init__ that needs arguments
+        raise InputError(f"system {name!r} cannot be made: {exc} (the contract: {CONTRACT})", param="system") from None
+
+
+def _contract_error(name: str, what: str) -> InputError:
+    return InputError(f"system {name!r} breaks the System contract: {what} (see {CONTRACT})", param="system")
+
+
+def _evaluate(system, states: np.ndarray, n_actions: int):
+    """``(margin, [(successors, whether step wrote into its input)] per action)`` on ``states``."""
+    import warnings
+
+    with warnings.catch_warnings(), np.errstate(all="ignore"):  # a NaN is reported below, not warned about
+        warnings.simplefilter("ignore", RuntimeWarning)
+        g = np.asarray(system.margin(states.copy(), xp=np), dtype=np.float64)
+        steps = []
+        for a in range(n_actions):
+            given = states.copy()
+            steps.append((np.asarray(system.step(given, a, xp=np), dtype=np.float64),
+                          not np.array_equal(given, states)))
+    return g, steps
+
+
+def check_contract(system: System, name: str | None = None, n: int = 64) -> System:
+    """``system`` if it keeps the parts of the System contract a few evaluations can check, else an InputError
+    naming the part broken: one label per row of ``actions`` (``[n_actions, action_dim]``), the parameters a
+    dataclass; on ``n`` states drawn in the sample box (seed 0), ``margin(states, xp=np)`` of shape
+    ``[n]``, finite, and ``step(states, a, xp=np)`` for every action of shape ``[n, d]``, finite from the states
+    inside the constraints, without writing into ``states``. A system that breaks them would give wrong answers
+    quietly (an action left out of the search, a witness through NaN) or a traceback much later."""
+    name = name or getattr(system, "name", type(system).__name__)
+    if not dataclasses.is_dataclass(getattr(system, "params", None)):
+        raise _contract_error(name, "params must be a (frozen) dataclass instance")
+    try:
+        labels, actions = tuple(system.action_labels), np.asarray(system.actions, dtype=np.float64)
+        d, (low, high) = system.state_dim, system.sample_box()
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise _contract_error(name, f"{type(exc).__name__}: {exc}") from None
+    if not labels or actions.ndim != 2 or actions.shape[0] != len(labels):
+        raise _contract_error(name, f"actions has shape {list(actions.shape)} for {len(labels)} action_labels; "
+                                    "it must be [n_actions, action_dim] with one label per row")
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    if low.shape != (d,) or high.shape != (d,) or not (np.isfinite(low).all() and np.isfinite(high).all()
+                                                       and np.all(high >= low)):
+        raise _contract_error(name, f"the sample box is {low.tolist()} to {high.tolist()}; each state variable "
+                                    "needs finite bounds with low <= high")
+    states = np.random.default_rng(0).uniform(low, high, size=(n, d))
+    try:
+        g, steps = _evaluate(system, states, len(labels))
+    except InputError:
+        raise
+    except (TypeError, ValueError, AttributeError, IndexError, ArithmeticError) as exc:
+        raise _contract_error(name, f"step(states, action, xp=np) or margin(states, xp=np) on [{n}, {d}] "
+                                    f"states raised {type(exc).__name__}: {exc}") from None
+    if g.shape != (n,):
+        raise _contract_error(name, f"margin of {n} states has shape {list(g.shape)}, not [{n}]")
+    for a, (nxt, wrote) in enumerate(steps):
+        if nxt.shape != (n, d):
+            raise _contract_error(name, f"step of {n} states under action {a} has shape {list(nxt.shape)}, "
+                                        f"not [{n}, {d}]")
+        if wrote:
+            raise _contract_error(name, "step writes into the states it is given; return a new array")
+        bad = ~np.isfinite(nxt).all(axis=1) & (g >= 0)
+        if bad.any():
+            raise _contract_error(name, f"step gives non-finite values from state {states[bad][0].tolist()} "
+                                        f"(inside the constraints) under action {a}")
+    if not np.isfinite(g).all():
+        raise _contract_error(name, f"margin is not finite at state {states[~np.isfinite(g)][0].tolist()}")
+    return system
 
 
 def _check_parameter(name: str, key: str, value, default) -> None:
@@ -138,5 +219,5 @@ def _check_parameter(name: str, key: str, value, default) -> None:
                          f"{value!r}", param="params")
 
 
-__all__ = ["ENTRY_POINT_GROUP", "available", "get_system", "loaded_classes", "register", "register_env",
+__all__ = ["ENTRY_POINT_GROUP", "available", "check_contract", "get_system", "loaded_classes", "register", "register_env",
            "system_class", "trainable"]
