@@ -183,6 +183,15 @@ def test_a_checkpoint_on_other_physics_is_audited_there_only_when_asked(checkpoi
         run_audit(load_critic(other), AuditSettings(samples=5, rollouts=0, slice_points=0))
 
 
+def test_a_checkpoint_trained_on_other_code_of_its_system_is_refused_by_the_audit(checkpoint, tmp_path, capsys):
+    other = _rewrite(checkpoint, tmp_path / "code.safetensors",
+                     lambda m: m["system"].update(fingerprint="sha256:0123456789abcdef"))
+    assert load_critic(other).system.name == "cartpole"  # loading (a filter, an export) is fine
+    one_line_error(capsys, main(["audit", str(other), "--samples", "20"]), "other code of system 'cartpole'")
+    with pytest.raises(CriticError, match="train it again on the current system"):
+        load_critic(other, params={"tau": get_system("cartpole").params.tau})
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Item 12: the compiled sine and cosine rules hold for any angle
 

@@ -426,3 +426,32 @@ def test_no_witness_survives_through_a_state_that_is_not_a_number():
     di = get_system("double-integrator")  # a margin through which NaN passes as NaN: NaN < 0 is false
     starts = np.array([[0.0, 0.0], [np.nan, 0.0], [0.0, np.inf]])
     assert survived(di, starts, np.zeros((3, 4), np.int64)).tolist() == [4, -1, -1]
+
+
+def test_a_built_in_name_is_not_taken_and_a_file_gets_the_form_that_names_it(tmp_path, monkeypatch):
+    (tmp_path / "line_cp.py").write_text(LINE.format(name="cartpole", gain="1.0"))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(InputError, match="'cartpole' is hjverify's built-in CartPole; give your system another"):
+        get_system("line_cp:Line")
+    assert get_system("cartpole").__class__.__module__ == "hjverify.systems.cartpole"
+    for given in ("line_cp.py", "./line_cp.py", "line_cp.py:Line", f"{tmp_path}/line_cp.py:Line"):
+        with pytest.raises(InputError, match=r"without \.py or folders: 'line_cp:YourClass'"):
+            get_system(given)
+
+
+def test_an_environment_the_default_link_cannot_read_says_to_give_a_link():
+    import gymnasium as gym
+
+    from hjverify.systems.env import EnvLink
+
+    class NoState(gym.Env):  # keeps its state under another name
+        action_space = gym.spaces.Discrete(2)
+
+    with pytest.raises(InputError, match=r"keeps no \.state.*System\.env_link = 'module:Class'"):
+        EnvLink(get_system("double-integrator")).state(NoState())
+
+    class Typo(get_system("double-integrator").__class__):
+        env_id, env_entry_point = "usertypo/Nowhere-v0", "hjverify.systems.double_integrator:NoSuchEnv"
+
+    with pytest.raises(InputError, match=r"cannot make the environment 'usertypo/Nowhere-v0'.*NoSuchEnv"):
+        EnvLink(Typo()).make()

@@ -219,16 +219,22 @@ def _with_params(crit: Critic, params: dict | None) -> Critic:
 
 
 def other_physics(crit: Critic, params: dict | None = None) -> str | None:
-    """Where a checkpoint's recorded system parameters differ from ``params`` (default: the system's defaults),
-    the refusal in words; else None."""
+    """Where a checkpoint was trained on other code of its system (another fingerprint) or its recorded system
+    parameters differ from ``params`` (default: the system's defaults), the refusal in words; else None."""
     desc = crit.metadata.get("system")
     if crit.kind != "hjverify-checkpoint" or not isinstance(desc, dict):
         return None
     name, theirs = desc["name"], desc["params"]
     try:
-        want = get_system(name, params).describe()["params"]
+        system = get_system(name, params)
     except ValueError as exc:
         raise CriticError(str(exc), param="params") from None
+    recorded, current = desc.get("fingerprint"), system.fingerprint()
+    if isinstance(recorded, str) and current is not None and recorded != current:
+        return (f"{crit.path}: the checkpoint was trained on other code of system {name!r} (fingerprint "
+                f"{recorded}, the code now gives {current}); audit it with the code it was trained on, or train "
+                "it again on the current system")
+    want = system.describe()["params"]
     diff = {k: v for k, v in theirs.items() if want.get(k) != v}
     if not diff:
         return None

@@ -40,11 +40,24 @@ class EnvLink:
         """``gymnasium.make(System.env_id)`` with its own time limit, or ``max_episode_steps``."""
         register_env(type(self.system))
         kw = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
-        return gym.make(self.system.env_id, render_mode=render_mode, **kw)
+        try:
+            return gym.make(self.system.env_id, render_mode=render_mode, **kw)
+        except (ImportError, AttributeError, gym.error.Error) as exc:  # a wrong entry point, an unknown id
+            entry = getattr(type(self.system), "env_entry_point", None)
+            raise InputError(f"cannot make the environment {self.system.env_id!r} of system {self.system.name!r}"
+                             f"{f' (entry point {entry!r})' if entry else ''}: {type(exc).__name__}: {exc}",
+                             param="system") from None
 
     def state(self, env) -> np.ndarray:
         """The environment's exact state as a float64 vector in the system's layout."""
-        return np.array(env.unwrapped.state, dtype=np.float64).reshape(self.system.state_dim)
+        try:
+            state = env.unwrapped.state
+        except AttributeError:
+            raise InputError(f"the environment of system {self.system.name!r} ({type(env.unwrapped).__name__}) "
+                             "keeps no .state, which the default link reads; give the system a link of its own "
+                             "(System.env_link = 'module:Class', an EnvLink subclass: systems/pendulum.py is an "
+                             "example)", param="system") from None
+        return np.array(state, dtype=np.float64).reshape(self.system.state_dim)
 
     def set_state(self, env, state) -> np.ndarray:
         """Put a freshly reset environment into ``state``; returns what the learner sees there."""

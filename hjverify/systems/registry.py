@@ -31,11 +31,13 @@ def register(system, reference: str | None = None) -> None:
     """Make a system available as ``get_system(name)`` and on the command line.
 
     ``register(MySystem)`` registers the class under ``MySystem.name``; ``register("name", "module:Class")`` records
-    the reference and imports it on first use. Registering a name again replaces the earlier entry.
+    the reference and imports it on first use. Registering a name again replaces the earlier entry, except a
+    built-in system's name, which another class cannot take (an InputError).
     """
     if isinstance(system, str):
         if reference is None or not is_reference(reference):
             raise InputError(f"register({system!r}, ...) needs a 'module:Class' reference", param="system")
+        _check_not_built_in(system, reference)
         _REGISTRY[system] = reference
         return
     if not (isinstance(system, type) and issubclass(system, System)):
@@ -45,8 +47,27 @@ def register(system, reference: str | None = None) -> None:
     if not isinstance(name, str) or not name:
         raise InputError(f"{system.__qualname__} has no class attribute 'name'; give it one (e.g. name = 'dubins')",
                          param="system")
+    _check_not_built_in(name, system)
     _REGISTRY[name] = system
     register_env(system)  # gym.make(env_id) works from here on
+
+
+def _check_not_built_in(name: str, new) -> None:
+    """A built-in system's name is not given to another class (its artifacts and caches are named by it)."""
+    prev = _REGISTRY.get(name)
+    if isinstance(prev, type) and prev.__module__.startswith(f"{__package__}.") and prev is not new:
+        raise InputError(f"the system name {name!r} is hjverify's built-in {prev.__qualname__}; give your "
+                         f"system another name (its class attribute name = ...)", param="system")
+
+
+def _file_hint(name: str) -> str:
+    """For a system named by its file: the 'module:Class' form that names it."""
+    module = name.split(":", 1)[0]
+    if module.endswith(".py") or "/" in module or "\\" in module:
+        stem = module.replace("\\", "/").rsplit("/", 1)[-1].removesuffix(".py")
+        return (f" (a file is named as 'module:Class' without .py or folders: '{stem}:YourClass', run from the "
+                "file's folder or with it on PYTHONPATH)")
+    return ""
 
 
 def register_env(cls) -> None:
@@ -79,6 +100,8 @@ def available() -> list[str]:
 def system_class(name: str) -> type[System]:
     """The class registered under ``name``, or that a ``"module:Class"`` reference names (then registered)."""
     if is_reference(name):
+        if _file_hint(name):
+            raise InputError(f"system {name!r} is not a 'module:Class' reference{_file_hint(name)}", param="system")
         cls = load(name, "system", param="system")
         if not (isinstance(cls, type) and issubclass(cls, System)):
             raise InputError(f"system {name!r} is not a hjverify.systems.System subclass", param="system")
@@ -87,7 +110,7 @@ def system_class(name: str) -> type[System]:
     _read_entry_points()
     if name not in _REGISTRY:
         raise InputError(f"unknown system {name!r}; choose one of: {', '.join(available())}, or give "
-                         "'module:Class' of your own System subclass", param="system")
+                         f"'module:Class' of your own System subclass{_file_hint(name)}", param="system")
     entry = _REGISTRY[name]
     if isinstance(entry, str):
         cls = load(entry, f"system {name!r}", param="system")
@@ -168,6 +191,17 @@ def check_contract(system: System, name: str | None = None, n: int = 64) -> Syst
     name = name or getattr(system, "name", type(system).__name__)
     if not dataclasses.is_dataclass(getattr(system, "params", None)):
         raise _contract_error(name, "params must be a (frozen) dataclass instance")
+    key = (type(system), repr(system.params), n)
+    if key not in _CHECKED:  # once per class and parameters: the same evaluations give the same answer
+        _check_evaluations(system, name, n)
+        _CHECKED.add(key)
+    return system
+
+
+_CHECKED: set = set()  #: (class, parameters, n) whose contract check passed
+
+
+def _check_evaluations(system: System, name: str, n: int) -> None:
     try:
         labels, actions = tuple(system.action_labels), np.asarray(system.actions, dtype=np.float64)
         d, (low, high) = system.state_dim, system.sample_box()
@@ -203,7 +237,6 @@ def check_contract(system: System, name: str | None = None, n: int = 64) -> Syst
                                         f"(inside the constraints) under action {a}")
     if not np.isfinite(g).all():
         raise _contract_error(name, f"margin is not finite at state {states[~np.isfinite(g)][0].tolist()}")
-    return system
 
 
 def _check_parameter(name: str, key: str, value, default) -> None:
