@@ -29,11 +29,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import re
 from collections.abc import Callable, Iterator, Sequence
 
-from .cores import cores_shared
+from .cores import affinity, cores_shared
 from .errors import InputError
 
 INSTALL = 'pip install "hjverify[distributed]" (or: pip install "dask[distributed]")'
@@ -90,20 +89,12 @@ def _host(address: str) -> str:
     return get_address_host(address)
 
 
-def _affinity() -> tuple[int, ...] | None:
-    """This process's affinity mask (its cores), or None where the platform has none."""
-    try:
-        return tuple(sorted(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return None
-
-
 def worker_cores(client) -> dict[str, tuple[str, tuple[int, ...] | None, int]]:
     """``{worker address: (host, affinity mask or None, task threads)}`` for the cluster's workers now (every
     one, whatever the scheduler's listing limits)."""
     nthreads = client.nthreads()
     try:
-        masks = client.run(_affinity)
+        masks = client.run(affinity)
     except (OSError, TimeoutError):  # a worker gone meanwhile (a closed connection): the hosts alone group them
         masks = {}
     return {a: (_host(a), masks.get(a), max(1, int(n))) for a, n in nthreads.items()}
@@ -128,7 +119,7 @@ class OnItsShare:
 
         worker = get_worker()
         own = getattr(getattr(worker, "state", None), "nthreads", None) or getattr(worker, "nthreads", 1)
-        n = self.tasks_beside(worker.address, _host(worker.address), _affinity(), max(1, int(own)))
+        n = self.tasks_beside(worker.address, _host(worker.address), affinity(), max(1, int(own)))
         with cores_shared(n):
             return self.fn(job)
 
@@ -136,9 +127,10 @@ class OnItsShare:
 def run_jobs(fn: Callable, jobs: Sequence, client=None, progress: Callable[[int, int], None] | None = None,
              on_result: Callable | None = None) -> list:
     """``[fn(j) for j in jobs]``, in order: in this process (``client`` None) or as tasks on a Dask ``client``
-    (``fn`` and the jobs are pickled to the workers, each job run on its worker's share of the cores). ``progress(done, total)`` after each finished job; with
-    ``on_result``, job ``i``'s result is ``on_result(i, fn(jobs[i]))``, called as each finishes (to save it). A
-    job's exception is raised here; the other tasks are cancelled."""
+    (``fn`` and the jobs are pickled to the workers, each job run on its worker's share of the cores).
+    ``progress(done, total)`` after each finished job; with ``on_result``, job ``i``'s result is
+    ``on_result(i, fn(jobs[i]))``, called as each finishes (to save it). A job's exception is raised here; the
+    other tasks are cancelled."""
     jobs = list(jobs)
     keep = on_result or (lambda i, r: r)
     if client is None:

@@ -4,7 +4,7 @@ numba runs a ``prange`` loop on a team of threads (one per core by default; ``NU
 most). Its OpenMP threads wait for work by spinning, so when more runnable threads than cores want a core —
 two processes each with a team of one per core, or a busy machine — a loop of little work waits on threads that
 are not running, and small loops run slower by orders of magnitude: 141 sweeps of a 225-node grid took 10.8–24.2 s
-on a team of two beside two busy processes on two cores, 0.02–0.03 s on one thread (docs/performance.md). Two
+on a team of two beside two busy processes on two cores, 0.02–0.03 s on one thread (docs/performance.md). Three
 rules:
 
 * :func:`serial_below` — a loop over fewer than :data:`SERIAL_BELOW` items runs on the calling thread alone (at
@@ -35,12 +35,18 @@ _SHARE: list[int | None] = [None]  # set by share_cores: this process is one of 
 _LOCAL = threading.local()  # .share, set by cores_shared: this thread's block is one of several side by side
 
 
+def affinity() -> tuple[int, ...] | None:
+    """The cores this process may run on (its affinity mask, sorted), or None where the platform has none."""
+    try:
+        return tuple(sorted(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return None
+
+
 def _whole() -> int:
     """This process's cores: its affinity mask (where the platform has one), at most ``$HJVERIFY_THREADS``."""
-    try:
-        n = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        n = os.cpu_count() or 1
+    mask = affinity()
+    n = len(mask) if mask is not None else os.cpu_count() or 1
     cap = os.environ.get("HJVERIFY_THREADS", "")
     if cap.isascii() and cap.isdigit():  # "0" means one; anything but digits is ignored
         n = min(n, int(cap))
@@ -53,7 +59,8 @@ def available() -> int:
     the calling thread, :func:`cores_shared`, which takes precedence)."""
     share = getattr(_LOCAL, "share", None)
     share = _SHARE[0] if share is None else share
-    return max(1, _whole() if share is None else min(_whole(), share))
+    whole = _whole()
+    return whole if share is None else max(1, min(whole, share))
 
 
 @contextmanager
@@ -109,4 +116,4 @@ def cores_shared(workers: int):
         numba.set_num_threads(old_threads)
 
 
-__all__ = ["SERIAL_BELOW", "available", "cores_shared", "serial_below", "share_cores"]
+__all__ = ["SERIAL_BELOW", "affinity", "available", "cores_shared", "serial_below", "share_cores"]

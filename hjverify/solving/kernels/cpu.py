@@ -4,7 +4,8 @@ XLA on CPU runs the separable stencil's stages as separate passes over memory an
 separate gathers, so the JAX kernels stay several times above the memory floor. These kernels compile the whole
 sweep — successors, interpolation, successor rule, max over actions, backup, residual and safe-set check — into
 one loop per node block, parallel over the blocks (``numba.prange``, one thread per core by default; set
-``NUMBA_NUM_THREADS`` to change it; a grid under :data:`hjverify.cores.SERIAL_BELOW` nodes sweeps on one). The JAX kernels remain the path for GPUs and for sharding.
+``NUMBA_NUM_THREADS`` to change it; a grid under :data:`hjverify.cores.SERIAL_BELOW` nodes sweeps on one). The
+JAX kernels remain the path for GPUs and for sharding.
 
 * ``cpu-separable`` — CartPole's factorised stencil (:mod:`hjverify.solving.kernels.structure`) fused per
   (θ, θ̇) plane: the four corner planes are combined, shifted along ẋ and then along x while the plane stays in
