@@ -231,13 +231,20 @@ def test_threaded_refutation_gives_the_serial_certificate(monkeypatch):
 
 
 def test_grouping_rows_equals_numpys_unique():
-    from hjverify.certify.search import group_rows
+    """Both paths (columns packed into one key, and rows too wide to pack, up to the merge's ±2**62 cells)."""
+    from hjverify.certify.search import sorted_groups
 
     rng = np.random.default_rng(3)
-    for _ in range(50):
+    for i in range(60):
         n, k = int(rng.integers(1, 3000)), int(rng.integers(1, 6))
-        key = rng.integers(-4, 4, size=(n, k)).astype(np.int64) * rng.choice([1, 10**12], size=(1, k))
-        np.testing.assert_array_equal(group_rows(key), np.unique(key, axis=0, return_inverse=True)[1].reshape(-1))
+        big = [1, 10**12, 2**62] if i % 2 else [1, 10**3]
+        key = rng.integers(-4, 4, size=(n, k)).astype(np.int64) * rng.choice(big, size=(1, k))
+        order, starts = sorted_groups(key)
+        rows, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        np.testing.assert_array_equal(key[order][starts], rows)  # the groups, in lexicographic order
+        np.testing.assert_array_equal(np.sort(order), np.arange(n))  # a permutation
+        labels = np.cumsum(np.isin(np.arange(n), starts)) - 1
+        np.testing.assert_array_equal(labels, inv.reshape(-1)[order])  # each row in its group
 
 
 def test_cartpoles_refutation_shortcuts_give_the_answers_of_the_full_runs():
@@ -267,3 +274,25 @@ def test_cartpoles_refutation_shortcuts_give_the_answers_of_the_full_runs():
         for s in states[:12]:
             serial = refute_adaptive(strategy.c, s, grid, 256, 300, max_runs=30)
             assert refute_adaptive(strategy.c, s, grid, 256, 300, max_runs=30, pool=pool) == serial
+
+
+def test_the_enumeration_reports_its_steps_while_it_runs(monkeypatch):
+    """A long stage tells how far it is: "enumeration, step t of H" with the states still open, refutations
+    found so far counted, before the stage records them."""
+    from hjverify.certify import core
+    from hjverify.certify.strategy import GenericStrategy
+
+    class EnumerationOnly(GenericStrategy):
+        def stages(self, ledger):
+            return [self.enumeration_stage(256)]
+
+    monkeypatch.setattr(core, "PROGRESS_EVERY", 0.0)
+    di = get_system("double-integrator")
+    states = np.array([[0.0, 0.0], [0.9, 1.9], [-0.9, -1.9], [0.5, 0.0]])
+    seen = []
+    cert = certify_states(di, states, 12, strategy=EnumerationOnly(di), progress=lambda s, n: seen.append((s, n)))
+    within = [(s, n) for s, n in seen if s.startswith("enumeration, step")]
+    assert [s for s, _ in within] == [f"enumeration, step {t} of 12" for t in range(1, len(within) + 1)]
+    assert within and within[-1][1] == int(np.sum(cert.verdict == UNDECIDED))  # the last count is the outcome
+    assert cert.verdict[1] == UNSAFE and cert.verdict[2] == UNSAFE and [n for _, n in within] == sorted(
+        (n for _, n in within), reverse=True)

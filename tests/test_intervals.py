@@ -454,8 +454,9 @@ def test_no_silent_conversion_to_an_array_or_a_number():
                  lambda v: np.add.reduce(v), lambda v: np.add(v, 1.0, out=np.zeros(()))):
         with pytest.raises(TypeError):
             conv(x)
-    with pytest.raises(TypeError, match="np.sum"):
+    with pytest.raises(TypeError, match="np.sum") as err:
         np.sum(x)
+    assert all(f in str(err.value) for f in ("clip", "where", "sin", "exp", "arctan2"))  # what does work
     with pytest.raises(TypeError):
         np.asarray(x > 0)
 
@@ -551,3 +552,25 @@ def test_clip_with_an_open_side():
     x = Interval(np.array([-2.0, 0.5]), np.array([3.0, 0.7]))
     assert ix.clip(x, None, 1.0).lo.tolist() == [-2.0, 0.5] and ix.clip(x, None, 1.0).hi.tolist() == [1.0, 0.7]
     assert np.clip(x, 0.0, None).lo.tolist() == [0.0, 0.5] and np.clip(x, 0.0, None).hi.tolist() == [3.0, 0.7]
+
+
+@given(a=st.floats(allow_nan=False, allow_infinity=False), b=st.floats(allow_nan=False, allow_infinity=False),
+       sign=st.sampled_from([1.0, -1.0]))
+def test_a_sum_is_kept_exact_where_it_is_and_bounds_the_real_sum(a, b, sign):
+    """The bounds of [a, a] ± [b, b] against the exact rational sum: below and above it always, equal to the float
+    sum where that is exact (TwoSum), one ulp out at most otherwise; x + 0.0 is x."""
+    from fractions import Fraction
+
+    with np.errstate(over="ignore"):
+        s = np.float64(a) + np.float64(sign * b)
+        box = Interval(a, a) + b if sign > 0 else Interval(a, a) - b
+    lo, hi = float(box.lo), float(box.hi)
+    if not np.isfinite(s):  # an overflow: the bounds reach past the largest float on its side
+        assert (lo >= np.finfo(float).max and hi == np.inf) or (lo == -np.inf and hi <= -np.finfo(float).max)
+        return
+    exact = Fraction(a) + Fraction(sign * b)
+    assert Fraction(lo) <= exact <= Fraction(hi)
+    assert lo <= s <= hi and np.nextafter(s, -np.inf) <= lo and hi <= np.nextafter(s, np.inf)
+    if Fraction(float(s)) == exact:
+        assert lo == hi == s
+    assert float((Interval(a, a) + 0.0).lo) == a == float((Interval(a, a) - 0.0).hi)

@@ -398,7 +398,9 @@ MISTAKES = {  # a line of LINE replaced by another, and what the one-line error 
     "step in place": ("u = p.push if int(action) == 1 else -p.push", "u = p.push if int(action) == 1 else -p.push"
                       "\n        state[..., 1] += 0.0 * u + 1e-3", r"step writes into the states it is given"),
     "params a dict": ("self.params = params or LineParams()", "self.params = params or {'dt': 0.1, 'push': 1.0}",
-                      r"params must be a \(frozen\) dataclass"),
+                      r"params must be an instance of a frozen dataclass"),
+    "params not frozen": ("@dataclass(frozen=True)\nclass LineParams", "@dataclass\nclass LineParams",
+                          r"params \(LineParams\) must be a frozen dataclass: declare it @dataclass\(frozen=True\)"),
     "low above high": ('StateVar("x", "m", -1.2, 1.2, 25)', 'StateVar("x", "m", 1.2, -1.2, 25)',
                        r"needs finite bounds with low <= high"),
     "a Python if on the states": ("return 1.0 - xp.abs(state[..., 0])",

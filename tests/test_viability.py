@@ -91,3 +91,65 @@ def test_ellipsoid_rule_keeps_states_inside_for_long(rng):
 def test_ellipsoid_refuses_a_malformed_matrix(bad):
     with pytest.raises(ValueError, match="upper-triangular"):
         prove(get_system("cartpole"), **bad)
+
+
+def test_the_cells_that_cover_a_box_are_found_exactly_at_the_faces(rng):
+    """index_range along ordinary axes: cells first..last cover the box (their float edges enclose it) and none
+    is spare: a box that ends exactly on a face needs no cell beyond it; beyond the grid stays beyond it."""
+    cells = Cells((-1.2, 0.0), (1.2, 3.0), (24, 7))
+    e = cells.edges
+    faces = [rng.choice(e[k], size=4000) for k in range(2)]
+    off = [rng.uniform(-0.3, 0.3, size=4000) * (k + 1) for k in range(2)]
+    lo = np.stack([np.where(rng.uniform(size=4000) < 0.5, faces[k], faces[k] + off[k]) for k in range(2)], 1)
+    hi = lo + np.where(rng.uniform(size=(4000, 2)) < 0.3, 0.0, rng.uniform(0, 0.5, size=(4000, 2)))
+    hi = np.where(rng.uniform(size=(4000, 2)) < 0.3, np.array([rng.choice(e[0]), rng.choice(e[1])]), hi)
+    hi = np.maximum(hi, lo)
+    first, last = cells.index_range(lo, hi)
+    for k in range(2):
+        n, ek = cells.shape[k], e[k]
+        inside = (lo[:, k] >= ek[0]) & (hi[:, k] <= ek[-1])
+        f, la = first[inside, k], last[inside, k]
+        assert np.all((0 <= f) & (f <= la) & (la < n))
+        assert np.all(ek[f] <= lo[inside, k]) and np.all(hi[inside, k] <= ek[la + 1])  # they cover the box
+        assert np.all((f == n - 1) | (lo[inside, k] < ek[f + 1]))  # the first is needed
+        assert np.all((la == f) | (hi[inside, k] > ek[la]))  # the last is needed (a point on a face: one cell)
+        assert np.all(first[lo[:, k] < ek[0], k] < 0) and np.all(last[hi[:, k] > ek[-1], k] >= n)
+    f, la = cells.index_range(np.array([[np.nan, 0.5]]), np.array([[0.1, np.nan]]))
+    assert f[0, 0] < 0 and la[0, 1] >= cells.shape[1]  # not a number: the whole axis, beyond both ends
+
+
+def test_a_coordinate_that_an_action_leaves_unchanged_keeps_its_cells():
+    """A boat on a pond: across it, x never changes; it drifts down (y +) or rows up (y −). Every cell on which
+    the margin holds can be kept: drift or row maps it into itself and a neighbour above or below. A bound one
+    ulp out on x, or an image counted in the cells beyond a face it ends on, would erode the kernel from the
+    banks to nothing."""
+    from dataclasses import dataclass
+
+    from hjverify.systems import PlotSpec, StateVar, System
+
+    @dataclass(frozen=True)
+    class PondParams:
+        dt: float = 0.1
+
+    class Pond(System):
+        name = "pond-test"
+        action_labels = ("drift", "row")
+        plot = PlotSpec(axes=(0, 1))
+        params = PondParams()
+        state_vars = (StateVar("x", "m", -1.2, 1.2, 25), StateVar("y", "m", -1.2, 1.2, 25))
+        actions = np.array([[0.0], [1.0]])
+
+        def step(self, state, action, xp=np):
+            v = 0.5 if int(action) == 0 else -0.5
+            return xp.stack([state[..., 0] + 0.0, state[..., 1] + self.params.dt * v], axis=-1)
+
+        def margin(self, state, xp=np):
+            return xp.minimum(1.0 - xp.abs(state[..., 0]), 1.0 - xp.abs(state[..., 1]))
+
+    pond = Pond()
+    cells = Cells.for_system(pond, (24, 24))
+    k = viability_kernel(pond, cells)
+    safe = cells.boxes(0, cells.size)
+    certainly = (np.all(np.abs(safe[0]) <= 1.0, axis=1) & np.all(np.abs(safe[1]) <= 1.0, axis=1)).reshape(24, 24)
+    assert k.inner_converged and certainly.sum() == 400
+    np.testing.assert_array_equal(k.inner_level == INVARIANT, certainly)

@@ -121,6 +121,9 @@ class Certificate:
                   if self.horizon is FOREVER and not self.info.get("invariant_set") else [])]
 
 
+PROGRESS_EVERY = 0.5  #: seconds between progress reports within a stage
+
+
 class Ledger:
     """The verdicts being built: every strategy stage records into it; witnesses are replayed on entry."""
 
@@ -137,6 +140,8 @@ class Ledger:
         self.methods: list[str] = []
         self.info: dict = {}
         self.rejected = 0  #: witnesses a finder proposed that did not survive replay (should stay 0)
+        self.progress = None  #: ``progress(stage, open_states)`` (see :func:`certify_states`), or None
+        self._told = -math.inf
 
     def open(self) -> np.ndarray:
         """Indices of the states still undecided."""
@@ -151,6 +156,15 @@ class Ledger:
         """The time limit has passed (a stage checks between chunks of its work; Ctrl-C / SIGTERM raise here)."""
         check_interrupt()
         return time.perf_counter() > self.deadline
+
+    def tell(self, stage: str, settled: int = 0) -> None:
+        """Report progress within a long stage (at most twice a second): ``settled`` of the open states decided
+        by it so far, not yet recorded."""
+        now = time.monotonic()
+        if self.progress is None or now - self._told < PROGRESS_EVERY:
+            return
+        self._told = now
+        self.progress(stage, len(self.open()) - settled)
 
     def _method(self, name: str) -> int:
         if name not in self.methods:
@@ -272,7 +286,8 @@ def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | 
 
     ``strategy`` defaults to the system's own (:func:`~hjverify.certify.strategy.strategy_for`), built with
     ``resources`` (default: computed in memory, once per process; pass :class:`hjverify.cache.DiskCache` to reuse
-    files under ``grids/``). ``progress(stage, open_states)`` is called after each stage.
+    files under ``grids/``). ``progress(stage, open_states)`` is called after each stage, and within the long
+    ones (the searches, the enumeration) at most twice a second.
     """
     t0 = time.perf_counter()
     settings = settings or CertifySettings()
@@ -282,6 +297,7 @@ def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | 
                  "certify fewer states at a time (split the states file)", param="states")
     states = check_states(system, states)
     ledger = Ledger(system, states, horizon, settings)
+    ledger.progress = progress
     dead = np.flatnonzero(failed(system, states))
     ledger.refuted(dead, 0, "failed at the start")
     strategy = strategy if strategy is not None else strategy_for(system, resources)

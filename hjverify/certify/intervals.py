@@ -25,7 +25,9 @@ line ``[-inf, inf]`` wherever the float value may be NaN. By induction over the 
 * ``+ − × ÷``, squares: the bounds are computed from the operands' bounds with round-to-nearest, which is
   monotone, so the computed lower bound is ``fl(exact lower bound)``; moving it down by one ulp
   (``np.nextafter``) makes it ≤ the exact lower bound, and, by monotonicity of rounding, ≤ ``fl(x op y)`` for
-  every pair of operands in the operand intervals (the same argument upwards for the upper bound). Division by an
+  every pair of operands in the operand intervals (the same argument upwards for the upper bound). A sum's bound
+  is not moved where TwoSum shows its rounding error to be 0 or on the safe side (the exact sum is then beyond
+  the float one, which is ≤ ``fl(x + y)`` by monotonicity). Division by an
   interval that contains 0 gives the whole line. ``sqrt`` is correctly rounded and monotone: the same argument.
 * ``floor``, ``ceil``, ``trunc``, ``rint``, ``sign``, ``abs``, ``minimum``, ``maximum``, ``fmin``, ``fmax``,
   ``clip``, ``where``: exact and monotone (or exact on bounds), so the bounds are the function at the ends, with
@@ -119,6 +121,23 @@ def _widen(lo, hi, rel: float = 0.0):
         lo = lo - np.abs(lo) * rel
         hi = hi + np.abs(hi) * rel
     return _down(lo), _up(hi)
+
+
+def _sum_bounds(a_lo, b_lo, a_hi, b_hi):
+    """Outward bounds of the real sums ``a_lo + b_lo`` (a lower bound) and ``a_hi + b_hi`` (an upper bound): the
+    float sum itself where it is exact or errs on the safe side, else one ulp out. The rounding error of a float
+    sum is itself a float, found exactly by Knuth's TwoSum (round to nearest, no overflow); a holding action's
+    ``x + 0.0`` then stays ``x``, so its box does not creep into the neighbouring cells."""
+    lo, hi = a_lo + b_lo, a_hi + b_hi
+    return (np.where(_two_sum_error(a_lo, b_lo, lo) >= 0, lo, _down(lo)),
+            np.where(_two_sum_error(a_hi, b_hi, hi) <= 0, hi, _up(hi)))
+
+
+def _two_sum_error(a, b, s):
+    """``(a + b) − s`` exactly, for ``s = fl(a + b)`` finite; NaN where ``s`` is not finite (``s − bb`` is then
+    ``inf − inf`` or NaN), so both tests above fail and the bound is widened."""
+    bb = s - a
+    return (a - (s - bb)) + (b - bb)
 
 
 def _widen_rel(lo, hi, rel: float = TRANSCENDENTAL_RELATIVE):
@@ -371,20 +390,20 @@ class Interval:
 
     def __add__(self, other):
         olo, ohi = _bounds(other)
-        with np.errstate(invalid="ignore"):
-            return _finish(*_widen(self.lo + olo, self.hi + ohi))
+        with np.errstate(invalid="ignore", over="ignore"):
+            return _finish(*_sum_bounds(self.lo, olo, self.hi, ohi))
 
     __radd__ = __add__
 
     def __sub__(self, other):
         olo, ohi = _bounds(other)
-        with np.errstate(invalid="ignore"):
-            return _finish(*_widen(self.lo - ohi, self.hi - olo))
+        with np.errstate(invalid="ignore", over="ignore"):
+            return _finish(*_sum_bounds(self.lo, -ohi, self.hi, -olo))
 
     def __rsub__(self, other):
         olo, ohi = _bounds(other)
-        with np.errstate(invalid="ignore"):
-            return _finish(*_widen(olo - self.hi, ohi - self.lo))
+        with np.errstate(invalid="ignore", over="ignore"):
+            return _finish(*_sum_bounds(olo, -self.hi, ohi, -self.lo))
 
     def __mul__(self, other):
         if other is self:  # x * x is one variable squared: never below 0 (the product of two boxes would be)
@@ -568,7 +587,8 @@ def _array_function(func, args, kwargs):
         return getattr(ix, name)(*args, **kwargs)
     raise NotEnclosableError(
         f"numpy function np.{name} was applied to an Interval (or a Tri) and has no interval version in hjverify; "
-        f"write the dynamics against xp. Supported numpy functions: {', '.join(sorted(_ARRAY_FUNCTIONS))}")
+        f"write the dynamics against xp. Supported numpy functions: {', '.join(sorted(_ARRAY_FUNCTIONS))}, and "
+        f"the ufuncs {', '.join(sorted(_UFUNCS))}")
 
 
 _ARRAY_FUNCTIONS = ("clip", "where", "stack", "concatenate", "zeros_like", "ones_like", "full_like", "shape", "ndim")

@@ -145,40 +145,50 @@ def beam_search(system, starts: np.ndarray, horizon: int, width: int, score, inv
     return out, done_at
 
 
-def group_rows(key: np.ndarray) -> np.ndarray:
-    """For integer rows ``key`` ``[N, k]``, the label of each row's group, groups numbered in lexicographic order
-    of their rows: ``np.unique(key, axis=0, return_inverse=True)[1]``, three times faster (no structured sort)."""
-    order = np.lexsort(key.T[::-1])
-    sk = key[order]
-    new = np.ones(len(key), bool)
-    new[1:] = np.any(sk[1:] != sk[:-1], axis=1)
-    inv = np.empty(len(key), np.int64)
-    inv[order] = np.cumsum(new) - 1
-    return inv
+def sorted_groups(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For integer rows ``key`` ``[N, k]``: ``(order, starts)``, the rows' permutation into lexicographic order
+    and where each group of equal rows begins in it. The columns are packed into one int64 when their ranges
+    allow (one 1-D sort), else sorted as rows (``np.lexsort``)."""
+    if not len(key):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    low = key.min(axis=0)
+    span = [int(a) - int(b) for a, b in zip(key.max(axis=0).tolist(), low.tolist())]  # Python integers: exact
+    width = 1
+    for r in span:
+        width *= r + 1
+    if width < 2**62:
+        packed = np.zeros(len(key), np.int64)
+        for c, r in enumerate(span):
+            packed = packed * (r + 1) + (key[:, c] - low[c])
+        order = np.argsort(packed, kind="stable")
+        sk = packed[order]
+        new = np.ones(len(key), bool)
+        new[1:] = sk[1:] != sk[:-1]
+    else:
+        order = np.lexsort(key.T[::-1])
+        sk = key[order]
+        new = np.ones(len(key), bool)
+        new[1:] = np.any(sk[1:] != sk[:-1], axis=1)
+    return order, np.flatnonzero(new)
 
 
-def _merge(lo, hi, owner, budget: int, scale: np.ndarray):
-    """Merge boxes of the same owner into hulls, on a quantisation grid that coarsens until every owner has at
-    most ``budget`` boxes (sound: hulls contain what they replace)."""
-    q = scale.copy()
-    while True:
-        counts = np.bincount(owner)
-        if counts.max(initial=0) <= budget:
-            return lo, hi, owner
+def _merge(lo, hi, owner, budget: int, scale: np.ndarray, level: int = 0):
+    """Merge boxes of the same owner into hulls, on a quantisation grid of cells ``scale * 2**level`` that
+    coarsens until every owner has at most ``budget`` boxes (sound: hulls contain what they replace). Returns
+    the boxes, their owners and the last level merged at (the caller's next merge starts one level finer: the
+    frontier's spread changes slowly, and the levels below it would each cost a sort for no merge)."""
+    used = level
+    while np.bincount(owner).max(initial=0) > budget:
+        q = scale * 2.0**level
         with np.errstate(invalid="ignore", over="ignore"):  # unbounded boxes: any cell, the hull is still sound
             mid = np.nan_to_num((lo + hi) / (2 * q), nan=0.0, posinf=2.0**62, neginf=-(2.0**62))
             key_cells = np.floor(np.clip(mid, -(2.0**62), 2.0**62)).astype(np.int64)
-        key = np.concatenate([owner[:, None], key_cells], axis=1)
-        inv = group_rows(key)
-        m = inv.max() + 1
-        nlo = np.full((m, lo.shape[1]), np.inf)
-        nhi = np.full((m, lo.shape[1]), -np.inf)
-        np.minimum.at(nlo, inv, lo)
-        np.maximum.at(nhi, inv, hi)
-        nowner = np.zeros(m, np.int64)
-        nowner[inv] = owner
-        lo, hi, owner = nlo, nhi, nowner
-        q = q * 2.0
+        order, starts = sorted_groups(np.concatenate([owner[:, None], key_cells], axis=1))
+        lo = np.minimum.reduceat(lo[order], starts, axis=0)
+        hi = np.maximum.reduceat(hi[order], starts, axis=0)
+        owner = owner[order][starts]
+        used, level = level, level + 1
+    return lo, hi, owner, used
 
 
 #: relative tolerance (of the domain's width) within which a box that maps into itself counts as a fixed box
@@ -186,14 +196,15 @@ SELF_MAP_TOLERANCE = 1e-9
 
 
 def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int, max_boxes: int = 1 << 18, *,
-                          deadline: float = float("inf")):
+                          deadline: float = float("inf"), on_step=None):
     """For each start, the step by which every action sequence has failed (−1: not proven within ``horizon``, or
     not before ``deadline``, a ``time.perf_counter`` time).
 
     ``budget`` boxes per start are kept before merging; all starts are propagated together, at most
     ``max_boxes`` boxes in all. A start one of whose boxes (not failed) is mapped into itself by some action is
     given up on: the abstraction keeps that box for ever, so it would run to the horizon for no proof (giving up
-    claims nothing, so it is sound).
+    claims nothing, so it is sound). ``on_step(t, refuted)``, if given, is called after each step with how many
+    starts are refuted so far.
     """
     low, high, _ = system.default_domain()
     scale = (np.asarray(high) - np.asarray(low)) * 1e-6  # first quantisation: a millionth of the box
@@ -206,6 +217,7 @@ def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int,
     owner = np.arange(n)
     per_start = max(1, min(int(budget), max_boxes // max(n, 1)))
     gave_up = np.zeros(n, bool)  # owners dropped for a fixed box: never refuted by their absence
+    level = 0  # the merge's quantisation level, carried from step to step
     for t in range(1, horizon + 1):
         check_interrupt()
         if time.perf_counter() > deadline:
@@ -230,7 +242,9 @@ def refute_by_enumeration(system, starts: np.ndarray, horizon: int, budget: int,
         lo, hi, owner = lo[keep], hi[keep], owner[keep]
         newly = np.flatnonzero(~alive & (result < 0) & ~gave_up)  # every box of the start has failed: proven
         result[newly] = t
+        if on_step is not None:
+            on_step(t, int(np.count_nonzero(result >= 0)))
         if not len(owner):
             break
-        lo, hi, owner = _merge(lo, hi, owner, per_start, scale)
+        lo, hi, owner, level = _merge(lo, hi, owner, per_start, scale, max(0, level - 1))
     return result

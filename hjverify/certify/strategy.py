@@ -243,7 +243,11 @@ class Strategy(ABC):
         def enumeration(ledger):
             idx = ledger.open()
             horizon = steps(ledger.horizon, self.prefix_steps)
-            k = refute_by_enumeration(self.system, ledger.states[idx], horizon, budget, deadline=ledger.deadline)
+            def step(t, settled):
+                ledger.tell(f"enumeration, step {t} of {horizon}", settled)
+
+            k = refute_by_enumeration(self.system, ledger.states[idx], horizon, budget, deadline=ledger.deadline,
+                                      on_step=step)
             ledger.refuted(idx[k >= 0], k[k >= 0], f"interval enumeration (budget {budget})")
 
         return enumeration

@@ -1,8 +1,9 @@
 """Sound viability kernels on cells: the set-valued counterpart of the value grid.
 
 The grid box is cut into closed cells. For every cell ``C`` and action ``a``, :func:`hjverify.intervals.box_image`
-gives a box ``F(C, a)`` that contains the environment's float successor of every state of ``C``; the cells it
-overlaps are found with a margin of 1e-9 cells, so a box touching a face counts the cells on both sides.
+gives a box ``F(C, a)`` that contains the environment's float successor of every state of ``C``; the cells that
+cover it are found by exact comparison with the cells' float edges (a box that ends on a face needs only the cells
+on its side: a face belongs to both closed cells), and along periodic axes with a margin of 1e-9 cells.
 
 * **Inner kernel** (states proven safe). ``K_0`` = cells on which ``g ≥ 0`` everywhere; ``K_{j+1}`` = the cells of
   ``K_j`` with an action whose image lies inside the grid box and overlaps only cells of ``K_j``. A state in a
@@ -106,13 +107,22 @@ class Cells:
         return lo, hi
 
     def index_range(self, lo: np.ndarray, hi: np.ndarray):
-        """Cells overlapped by boxes ``[lo, hi]`` (``[M, d]``): ``(first, last)`` index per axis, not clipped to
-        the grid; a box within 1e-9 cells of a face also counts the cell beyond it."""
+        """The cells whose closed boxes cover boxes ``[lo, hi]`` (``[M, d]``): ``(first, last)`` index per axis,
+        not clipped to the grid (below 0, or ``n`` and above: beyond it). Along an ordinary axis the bounds are
+        compared with the cells' own float edges, exactly: a box that ends on a face needs no cell beyond it (the
+        face belongs to both closed cells). Along a periodic axis (wrapped, rounded arithmetic) a box within 1e-9
+        cells of a face also counts the cell beyond it."""
         low, n = np.asarray(self.low), np.asarray(self.shape)
         width = (np.asarray(self.high) - low) / n
         with np.errstate(invalid="ignore", over="ignore"):
             first = np.floor((lo - low) / width - _EDGE_MARGIN)
             last = np.floor((hi - low) / width + _EDGE_MARGIN)
+        for k, e in enumerate(self.edges):
+            if not self.periodic[k]:
+                first[:, k] = np.where(lo[:, k] == e[-1], n[k] - 1, np.searchsorted(e, lo[:, k], "right") - 1)
+                last[:, k] = np.where(hi[:, k] == e[0], 0, np.searchsorted(e, hi[:, k], "left") - 1)
+                last[:, k] = np.maximum(last[:, k], first[:, k])  # a point on a face: the cell above it
+                first[np.isnan(lo[:, k]), k], last[np.isnan(hi[:, k]), k] = -np.inf, np.inf
         big = 2 * int(n.max()) + 2  # anything beyond the grid, kept finite
         if any(self.periodic):  # wrap: first in [0, n), last − first < n (or every cell), in a doubled index space
             per = np.asarray(self.periodic)

@@ -223,16 +223,17 @@ def cmd_certify(args) -> int:
     horizon = hz.parse(args.horizon)
     settings = CertifySettings(**field_values(args, CertifySettings))
     out = fresh(args, args.out or default_certificate_path(system.name, hz.resolve(horizon, system), label))
+    cache = DiskCache(on_compute=announce_compute)  # the set-up (kernels, heuristic) may take minutes: say so
     with Bar("certify", total=len(states), unit="state") as bar, args.stages(f"certify ({len(states)} states)"):
         def progress(stage, n_open):
             bar.set(len(states) - n_open, stage=stage, undecided=n_open)
 
         if args.cluster:
             with connect(args.cluster) as client:
-                cert = certify_in_chunks(system, states, horizon, settings, resources=DiskCache(), chunk=args.chunk,
+                cert = certify_in_chunks(system, states, horizon, settings, resources=cache, chunk=args.chunk,
                                          client=client, progress=(lambda d, t: bar.set(d)) if bar.show else None)
         else:
-            cert = certify_states(system, states, horizon, settings, resources=DiskCache(),
+            cert = certify_states(system, states, horizon, settings, resources=cache,
                                   progress=progress if bar.show else None)
     with args.stages("save"):
         save_certificate(cert, out)

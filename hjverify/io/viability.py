@@ -20,7 +20,8 @@ from .solution import load_system
 
 FORMAT, VERSION = "hjverify.viability-kernel", 1
 _FORMATS = {FORMAT: (VERSION,), "hjverify.cells": (1,)}  #: what is read
-ROUNDING = {"transcendental_relative": TRANSCENDENTAL_RELATIVE, "arithmetic": "one ulp outward (np.nextafter)"}
+ROUNDING = {"transcendental_relative": TRANSCENDENTAL_RELATIVE, "arithmetic": "one ulp outward (np.nextafter); "
+            "a sum's bound kept where TwoSum shows it exact or erring outward"}
 
 
 def save_viability_kernel(kernel: ViabilityKernel, path: str | os.PathLike) -> Path:

@@ -184,13 +184,18 @@ def _evaluate(system, states: np.ndarray, n_actions: int):
 def check_contract(system: System, name: str | None = None, n: int = 64) -> System:
     """``system`` if it keeps the parts of the System contract a few evaluations can check, else an InputError
     naming the part broken: one label per row of ``actions`` (``[n_actions, action_dim]``), the parameters a
-    dataclass; on ``n`` states drawn in the sample box (seed 0), ``margin(states, xp=np)`` of shape
+    frozen dataclass; on ``n`` states drawn in the sample box (seed 0), ``margin(states, xp=np)`` of shape
     ``[n]``, finite, and ``step(states, a, xp=np)`` for every action of shape ``[n, d]``, finite from the states
     inside the constraints, without writing into ``states``. A system that breaks them would give wrong answers
     quietly (an action left out of the search, a witness through NaN) or a traceback much later."""
     name = name or getattr(system, "name", type(system).__name__)
-    if not dataclasses.is_dataclass(getattr(system, "params", None)):
-        raise _contract_error(name, "params must be a (frozen) dataclass instance")
+    params = getattr(system, "params", None)
+    if not dataclasses.is_dataclass(params) or isinstance(params, type):
+        raise _contract_error(name, "params must be an instance of a frozen dataclass (@dataclass(frozen=True))")
+    if not type(params).__dataclass_params__.frozen:
+        raise _contract_error(name, f"params ({type(params).__name__}) must be a frozen dataclass: declare it "
+                                    "@dataclass(frozen=True) (solutions and certificates are keyed by the "
+                                    "parameters, which must not change under them)")
     key = (type(system), repr(system.params), n)
     if key not in _CHECKED:  # once per class and parameters: the same evaluations give the same answer
         _check_evaluations(system, name, n)
