@@ -574,3 +574,27 @@ def test_a_sum_is_kept_exact_where_it_is_and_bounds_the_real_sum(a, b, sign):
     if Fraction(float(s)) == exact:
         assert lo == hi == s
     assert float((Interval(a, a) + 0.0).lo) == a == float((Interval(a, a) - 0.0).hi)
+
+
+def test_booleans_stay_booleans_as_numpy_keeps_them():
+    """numpy computes bool op bool in booleans (True + True is True, maximum is "or"): a condition must not turn
+    into an Interval of 0/1 on the way (a where with boolean branches, a stack, a maximum), or a later "+ True"
+    would count 2 where the float program has True."""
+    x = Interval(np.array([0.25, -1.0]), np.array([0.75, 1.0]))
+    c = x > 0.0  # certain in the first element, undecided in the second
+    m = ix.where(c, True, False)
+    assert isinstance(m, Tri) and m.certain.tolist() == [True, False] and m.possible.tolist() == [True, True]
+    for make in (lambda: (m + True) * 1.0 + x, lambda: ix.add(c, True), lambda: ix.stack([c])[0] + True,
+                 lambda: ix.maximum(c, False) + True, lambda: ix.exp(c), lambda: ix.square(c)):
+        with pytest.raises(NotEnclosableError):
+            make()
+    both = ix.maximum(c, x < -2.0)  # "or" of the two conditions
+    assert isinstance(both, Tri) and both.certain.tolist() == [True, False] and both.possible.tolist() == [True, True]
+    assert ix.maximum(np.array([True, False]), False).dtype == bool  # plain booleans: numpy's own answer
+    assert isinstance(ix.stack([c, c]), Tri) and ix.zeros_like(c).dtype == bool
+    r = ix.divide(c, True)  # numpy's bool / bool is float64 division: arithmetic, kept
+    assert np.all(r.lo <= [1.0, 0.0]) and np.all(r.hi >= [1.0, 1.0]) and np.allclose(r.lo, [1, 0], atol=1e-15)
+    w = ix.where(c, 1.0, 0.0) + True  # a number branch: numeric, as in numpy
+    assert w.lo.tolist() == [2.0, 1.0] and w.hi.tolist() == [2.0, 2.0]
+    with pytest.raises(NotEnclosableError, match="float64"):
+        x + (np.longdouble(1) + np.longdouble(2) ** -60)  # numpy would add in extended precision

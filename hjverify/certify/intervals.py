@@ -29,6 +29,11 @@ line ``[-inf, inf]`` wherever the float value may be NaN. By induction over the 
   is not moved where TwoSum shows its rounding error to be 0 or on the safe side (the exact sum is then beyond
   the float one, which is ≤ ``fl(x + y)`` by monotonicity). Division by an
   interval that contains 0 gives the whole line. ``sqrt`` is correctly rounded and monotone: the same argument.
+* **Booleans stay booleans.** A comparison gives a :class:`Tri`. Where every operand of an operation is a
+  boolean, numpy computes in booleans (``True + True`` is ``True``, ``maximum`` is "or") or in float16, not in
+  float64 0/1: ``where`` with boolean branches, ``stack``, ``concatenate``, ``minimum``/``maximum`` (and, or) then
+  give a Tri, plain booleans get numpy's own answer, a float64 result (``divide``) is the 0/1 arithmetic, and any
+  other such operation is refused. A constant of another float precision (``longdouble``) is refused.
 * ``floor``, ``ceil``, ``trunc``, ``rint``, ``sign``, ``abs``, ``minimum``, ``maximum``, ``fmin``, ``fmax``,
   ``clip``, ``where``: exact and monotone (or exact on bounds), so the bounds are the function at the ends, with
   no rounding (``abs`` and ``square`` add their minimum 0 when the box straddles 0).
@@ -191,6 +196,10 @@ class Tri:
     def shape(self):
         return np.broadcast_shapes(self.certain.shape, self.possible.shape)
 
+    def __getitem__(self, idx):
+        shape = self.shape
+        return Tri(np.broadcast_to(self.certain, shape)[idx], np.broadcast_to(self.possible, shape)[idx])
+
     def __repr__(self):
         return f"Tri(certain={self.certain!r}, possible={self.possible!r})"
 
@@ -292,6 +301,10 @@ def _bounds(x):
         return x.lo, x.hi
     if isinstance(x, Tri):
         return x.certain.astype(np.float64), x.possible.astype(np.float64)
+    kind = np.asarray(x).dtype
+    if kind.kind == "c" or (kind.kind == "f" and kind.itemsize > 8):
+        raise NotEnclosableError(f"a {kind} constant met an Interval: the intervals enclose float64 programs, and "
+                                 "numpy would compute this one in another precision; use float64 constants")
     a = np.asarray(x, dtype=np.float64)
     return a, a
 
@@ -622,25 +635,40 @@ class _Namespace:
 
     @staticmethod
     def zeros_like(x, dtype=None):
+        if _bool_like(x) and dtype in (None, bool):  # numpy's zeros_like of a boolean is boolean
+            return np.zeros(x.shape if isinstance(x, Tri) else np.shape(x), bool)
         return Interval(np.zeros(np.shape(x.lo) if isinstance(x, Interval) else np.shape(x)))
 
     @staticmethod
     def ones_like(x, dtype=None):
+        if _bool_like(x) and dtype in (None, bool):
+            return np.ones(x.shape if isinstance(x, Tri) else np.shape(x), bool)
         return Interval(np.ones(np.shape(x.lo) if isinstance(x, Interval) else np.shape(x)))
 
     @staticmethod
     def full_like(x, fill_value, dtype=None):
-        shape = np.shape(x.lo) if isinstance(x, Interval) else np.shape(x)
+        shape = np.shape(x.lo) if isinstance(x, Interval) else x.shape if isinstance(x, Tri) else np.shape(x)
+        if _bool_like(x) and dtype in (None, bool):
+            if isinstance(fill_value, Interval | Tri):
+                raise NotEnclosableError("full_like of a boolean with an interval fill value: numpy would cast it "
+                                         "to a boolean; give a number (or a float64 prototype)")
+            return np.full(shape, fill_value, bool)
         f = _iv(fill_value)
         return Interval(np.broadcast_to(f.lo, shape), np.broadcast_to(f.hi, shape))
 
     @staticmethod
     def stack(parts, axis=0):
+        parts = list(parts)
+        if _only_booleans(parts):  # numpy stacks booleans as booleans
+            return _join_booleans(np.stack, parts, axis)
         bounds = [_bounds(p) for p in parts]
         return Interval(np.stack([b[0] for b in bounds], axis=axis), np.stack([b[1] for b in bounds], axis=axis))
 
     @staticmethod
     def concatenate(parts, axis=0):
+        parts = list(parts)
+        if _only_booleans(parts):
+            return _join_booleans(np.concatenate, parts, axis)
         bounds = [_bounds(p) for p in parts]
         return Interval(np.concatenate([b[0] for b in bounds], axis=axis),
                         np.concatenate([b[1] for b in bounds], axis=axis))
@@ -1030,6 +1058,81 @@ class _Namespace:
         return Interval(lo, hi)
 
 
+def _bool_like(x) -> bool:
+    """A boolean value of the float program: a Tri, a bool, or a boolean array."""
+    return isinstance(x, Tri | bool | np.bool_) or (isinstance(x, np.ndarray) and x.dtype == bool)
+
+
+def _only_booleans(args) -> bool:
+    args = [a for a in args if a is not None]
+    return bool(args) and all(_bool_like(a) for a in args)
+
+
+#: on booleans, numpy's minimum and maximum are "and" and "or"
+_BOOLEAN_AS = {"minimum": Tri.__and__, "fmin": Tri.__and__, "maximum": Tri.__or__, "fmax": Tri.__or__}
+
+
+def _on_booleans(name: str, fn):
+    """``fn`` of the interval namespace, made to answer as numpy does where every operand is a boolean: numpy then
+    computes in booleans (``True + True`` is ``True``, ``maximum`` is "or") or in a low precision, not in float64
+    0/1, so an Interval of 0/1 would stand for a value the float program does not compute. Plain booleans are
+    numpy's own call (exact); with a Tri, minimum/maximum are the Tri's "and"/"or", a float64 result (``divide``)
+    is the 0/1 arithmetic, and anything else is refused."""
+
+    def call(*args, **kwargs):
+        if not _only_booleans(args):
+            return fn(*args, **kwargs)
+        if not any(isinstance(a, Tri) for a in args):
+            return getattr(np, name)(*args, **kwargs)
+        if name in _BOOLEAN_AS and len(args) == 2 and not kwargs:
+            return _BOOLEAN_AS[name](Tri.of(args[0]), args[1])
+        with np.errstate(all="ignore"):
+            try:
+                kind = getattr(np, name)(*[np.ones(1, bool) for a in args if a is not None]).dtype
+            except TypeError as exc:
+                raise NotEnclosableError(f"np.{name} of booleans (interval comparisons): numpy refuses it ({exc})") from None
+        if kind != np.float64:
+            raise NotEnclosableError(
+                f"np.{name} of booleans (interval comparisons) gives {kind} in numpy, not float64 arithmetic; "
+                "turn the condition into a number first (cond * 1.0), or combine conditions with & | ~")
+        return fn(*args, **kwargs)
+
+    call.__name__, call.__doc__ = fn.__name__, fn.__doc__
+    return call
+
+
+def _join_booleans(join, parts, axis):
+    """``np.stack``/``np.concatenate`` of booleans: a Tri (numpy's own where no part is a Tri)."""
+    if not any(isinstance(p, Tri) for p in parts):
+        return join(parts, axis=axis)
+    tris = [Tri.of(p) for p in parts]
+    shapes = [t.shape for t in tris]
+    return Tri(join([np.broadcast_to(t.certain, sh) for t, sh in zip(tris, shapes)], axis=axis),
+               join([np.broadcast_to(t.possible, sh) for t, sh in zip(tris, shapes)], axis=axis))
+
+
+def _where_booleans(cond, a, b):
+    """``where`` with two boolean branches: a boolean (a Tri, or numpy's own where nothing is a Tri)."""
+    if not any(isinstance(v, Tri) for v in (cond, a, b)):
+        return np.where(cond, a, b)
+    c, ta, tb = Tri.of(cond), Tri.of(a), Tri.of(b)
+    certain = np.where(c.certain, ta.certain, np.where(c.possible, ta.certain & tb.certain, tb.certain))
+    possible = np.where(c.certain, ta.possible, np.where(c.possible, ta.possible | tb.possible, tb.possible))
+    return Tri(certain, possible)
+
+
+def _install_boolean_rules(ns) -> None:
+    skip = {"greater", "greater_equal", "less", "less_equal", "equal", "not_equal", "logical_and", "logical_or",
+            "logical_not", "logical_xor", "where"}
+    for name in sorted(set(_UFUNCS.values()) | {"clip"}):
+        if name not in skip and hasattr(np, name):
+            fn = getattr(ns, name)
+            setattr(ns, name, staticmethod(_on_booleans(name, fn)))
+    where = ns.where
+    ns.where = staticmethod(lambda cond, a, b: _where_booleans(cond, a, b) if _only_booleans([a, b])
+                            else where(cond, a, b))
+
+
 _SUPPORTED = sorted(n for n in dir(_Namespace) if not n.startswith("_"))
 
 #: numpy ufunc name -> the ``ix`` function an Interval operand dispatches to (``Interval.__array_ufunc__``)
@@ -1042,6 +1145,8 @@ _UFUNCS = {n: n for n in (
     "fmod", "floor_divide", "minimum", "maximum", "fmin", "fmax")}
 _UFUNCS.update(true_divide="divide", radians="deg2rad", degrees="rad2deg", float_power="power")
 
+
+_install_boolean_rules(_Namespace)
 
 #: the interval array namespace: pass as ``xp`` to a system's ``step`` or ``margin``
 ix = _Namespace()
