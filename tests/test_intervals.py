@@ -401,7 +401,7 @@ def test_helpers_and_constants():
     assert ix.pi == np.pi and ix.e == np.e and ix.inf == np.inf
     assert ix.asarray(x) is x
     a = ix.asarray([1, 2])
-    assert isinstance(a, np.ndarray) and a.dtype == np.float64
+    assert isinstance(a, np.ndarray) and a.dtype == np.asarray([1, 2]).dtype  # the float program's own array
     for f, v in ((ix.zeros_like, 0.0), (ix.ones_like, 1.0), (lambda y: ix.full_like(y, 7.5), 7.5)):
         z = f(x)
         assert isinstance(z, Interval) and z.shape == (2,) and (z.lo == v).all() and (z.hi == v).all()
@@ -598,3 +598,54 @@ def test_booleans_stay_booleans_as_numpy_keeps_them():
     assert w.lo.tolist() == [2.0, 1.0] and w.hi.tolist() == [2.0, 2.0]
     with pytest.raises(NotEnclosableError, match="float64"):
         x + (np.longdouble(1) + np.longdouble(2) ** -60)  # numpy would add in extended precision
+
+
+def _agrees_with_numpy(f, lo, hi):
+    """``f(ix, box)`` against ``f(np, point)`` at points of the box: an Interval contains numpy's value, a Tri
+    allows numpy's boolean, a plain value equals numpy's (value and dtype); refusing is an answer too."""
+    try:
+        out = f(ix, Interval(np.array([lo]), np.array([hi])))
+    except NotEnclosableError:
+        return True
+    for p in np.linspace(lo, hi, 9):
+        with np.errstate(all="ignore"):
+            v = np.asarray(f(np, np.array([p])))
+        if isinstance(out, Interval):
+            ok = v.dtype == np.float64 and np.all((out.lo <= v) & (v <= out.hi))
+        elif isinstance(out, Tri):
+            ok = v.dtype == bool and np.all(np.where(v, out.possible, ~out.certain))
+        else:
+            ok = np.asarray(out).dtype == v.dtype and np.array_equal(np.asarray(out), v)
+        if not ok:
+            return False
+    return True
+
+
+DTYPE_TRAPS = {  # an independent review's counterexamples: numpy computes these in booleans, integers or float32
+    "condition == condition": lambda xp, x: xp.where((x > 0) == (x > 0), 1.0, 0.0),
+    "condition != condition": lambda xp, x: xp.where((x > 0) != (x > 1), 1.0, 0.0),
+    "condition & 2": lambda xp, x: ((x > 0) & 2) * 1.0 + x,
+    "~False ^ condition": lambda xp, x: ((~False) ^ (x > 0)) * 1.0,
+    "abs of a condition": lambda xp, x: (xp.abs(x > 0) + True) * 1.0 + x,
+    "ones_like as bool": lambda xp, x: (xp.ones_like(x, dtype=bool) + True) * 1.0 + x,
+    "asarray(True)": lambda xp, x: (xp.asarray(True) + True) * 1.0 + x,
+    "where with list branches": lambda xp, x: (xp.where(x > 0, [True], [False]) + True) * 1.0 + x,
+    "radians of True": lambda xp, x: xp.radians(True) + x,
+    "condition times uint8": lambda xp, x: (x > 0) * np.uint8(1) - 2,
+    "where int8 branches": lambda xp, x: xp.where(x > 0, np.int8(100), np.int8(0)) + np.int8(100),
+    "condition times big ints": lambda xp, x: (x > 0) * 2**62 * 3,
+    "power of an int condition": lambda xp, x: ((x > 0) * 3) ** 40,
+    "zeros_like as uint8": lambda xp, x: xp.zeros_like(x, dtype=np.uint8) - 1,
+    "asarray of int8": lambda xp, x: xp.asarray(np.array([100], np.int8)) * 2 + x,
+    "condition plus 2**53 + 3": lambda xp, x: (x > 0) + (2**53 + 3),
+    "condition times float32": lambda xp, x: (x > 0) * np.float32(1) + np.float32(1e-8),
+    "condition plus float16": lambda xp, x: (x > 0) + np.float16(0.001),
+    "condition times a float": lambda xp, x: (x > 0) * 1.0 + x,  # float64 arithmetic: kept, and right
+    "where float branches": lambda xp, x: xp.where(x > 1.5, 2.0, -1.0) * x,
+}
+
+
+@pytest.mark.parametrize("trap", sorted(DTYPE_TRAPS))
+def test_what_numpy_computes_in_another_dtype_is_refused_or_right(trap):
+    for lo, hi in ((1.0, 2.0), (-2.0, -1.0), (-1.0, 1.0)):
+        assert _agrees_with_numpy(DTYPE_TRAPS[trap], lo, hi), (trap, lo, hi)

@@ -189,8 +189,20 @@ class Tri:
             return x
         if isinstance(x, Interval):
             raise NotEnclosableError("an Interval used as a condition: compare it (x > 0, ...) to get a condition")
+        if not _bool_like(x):  # numpy's & | ^ on an integer are bitwise on the integer, not on a condition
+            raise NotEnclosableError(f"a condition combined with {x!r}, which is not a boolean: numpy would compute "
+                                     "bitwise on integers; compare first (x > 0), or use True / False")
         b = np.asarray(x, bool)
         return Tri(b, b)
+
+    __hash__ = object.__hash__
+
+    def __eq__(self, other):
+        """``==`` of two conditions: numpy's bool == bool ("not xor")."""
+        return ~(self ^ other)
+
+    def __ne__(self, other):
+        return self ^ other
 
     @property
     def shape(self):
@@ -242,9 +254,16 @@ class Tri:
 
     # -- arithmetic with numbers: numpy's bool-to-number promotion (0 or 1), e.g. ``(x > 0) * 1.0`` --------------
     def _number(self, other, op: str):
-        if isinstance(other, Tri | bool | np.bool_) or (isinstance(other, np.ndarray) and other.dtype == bool):
+        """The condition as 0/1 for ``self op other``, where numpy computes that in float64 (a Tri times 1.0, or
+        plus an Interval); a boolean, integer or low-precision result is refused (numpy's bool + bool is "or",
+        an integer wraps)."""
+        if _bool_like(other):
             raise NotEnclosableError(f"a Tri {op} a boolean: numpy's bool {op} bool is a logical operation, not "
                                      "arithmetic; use &, |, ~ on comparisons, or multiply by a float")
+        if not isinstance(other, Interval):
+            kind = _program_dtype(_OPERATORS[op], self, other)
+            if kind != np.float64:
+                raise _not_float64(f"a condition {op} {type(other).__name__}", kind)
         return Interval(*_bounds(self))
 
     def __mul__(self, other):
@@ -293,6 +312,36 @@ _TRI_UFUNCS = {
     "logical_not": lambda a: ~Tri.of(a),
     "invert": lambda a: ~Tri.of(a),
 }
+
+
+def _proxy(x):
+    """What the float program holds in place of ``x``, for numpy's type promotion: an Interval is a float64 array,
+    a Tri a boolean array, a Python scalar stays one (numpy promotes it weakly), anything else a one-element array
+    of its dtype."""
+    if isinstance(x, Interval):
+        return np.zeros(1)
+    if isinstance(x, Tri):
+        return np.zeros(1, bool)
+    if x is None or isinstance(x, bool | int | float | complex):
+        return x
+    return np.zeros(1, np.asarray(x).dtype)
+
+
+def _program_dtype(fn, *args):
+    """The dtype of ``fn`` (a numpy function) on the float program's values, or None if numpy refuses them."""
+    with np.errstate(all="ignore"):
+        try:
+            return np.asarray(fn(*[_proxy(a) for a in args])).dtype
+        except (TypeError, ValueError):
+            return None
+
+
+def _not_float64(what: str, kind) -> NotEnclosableError:
+    got = "refuses it" if kind is None else f"computes it in {kind}"
+    return NotEnclosableError(
+        f"{what}: numpy {got}, not in float64, and the intervals enclose float64 arithmetic (an integer or boolean "
+        "can wrap or act logically, a float32 rounds otherwise); make it float64: a condition times 1.0, float "
+        "constants (1.0, not 1 or np.float32(1))")
 
 
 def _bounds(x):
@@ -628,47 +677,38 @@ class _Namespace:
     # -- conversion and construction --------------------------------------------------------------------------
     @staticmethod
     def asarray(x, dtype=None):
-        """An Interval or Tri as it is; anything else as a float64 numpy array (or ``dtype``)."""
+        """An Interval or Tri as it is; anything else as numpy's own array (of its dtype, or ``dtype``)."""
         if isinstance(x, Interval | Tri):
+            if dtype is not None and np.dtype(dtype) != (np.float64 if isinstance(x, Interval) else bool):
+                raise _not_float64(f"asarray of an {type(x).__name__} as {np.dtype(dtype)}", np.dtype(dtype))
             return x
-        return np.asarray(x, dtype=np.float64 if dtype is None else dtype)
+        return np.asarray(x, dtype=dtype)
 
     @staticmethod
     def zeros_like(x, dtype=None):
-        if _bool_like(x) and dtype in (None, bool):  # numpy's zeros_like of a boolean is boolean
-            return np.zeros(x.shape if isinstance(x, Tri) else np.shape(x), bool)
-        return Interval(np.zeros(np.shape(x.lo) if isinstance(x, Interval) else np.shape(x)))
+        return _like(x, 0.0, dtype)
 
     @staticmethod
     def ones_like(x, dtype=None):
-        if _bool_like(x) and dtype in (None, bool):
-            return np.ones(x.shape if isinstance(x, Tri) else np.shape(x), bool)
-        return Interval(np.ones(np.shape(x.lo) if isinstance(x, Interval) else np.shape(x)))
+        return _like(x, 1.0, dtype)
 
     @staticmethod
     def full_like(x, fill_value, dtype=None):
-        shape = np.shape(x.lo) if isinstance(x, Interval) else x.shape if isinstance(x, Tri) else np.shape(x)
-        if _bool_like(x) and dtype in (None, bool):
-            if isinstance(fill_value, Interval | Tri):
-                raise NotEnclosableError("full_like of a boolean with an interval fill value: numpy would cast it "
-                                         "to a boolean; give a number (or a float64 prototype)")
-            return np.full(shape, fill_value, bool)
-        f = _iv(fill_value)
-        return Interval(np.broadcast_to(f.lo, shape), np.broadcast_to(f.hi, shape))
+        return _like(x, fill_value, dtype)
 
     @staticmethod
     def stack(parts, axis=0):
         parts = list(parts)
-        if _only_booleans(parts):  # numpy stacks booleans as booleans
-            return _join_booleans(np.stack, parts, axis)
+        if not any(isinstance(p, Interval) for p in parts):
+            return _join_as_the_float_program(np.stack, parts, axis)
         bounds = [_bounds(p) for p in parts]
         return Interval(np.stack([b[0] for b in bounds], axis=axis), np.stack([b[1] for b in bounds], axis=axis))
 
     @staticmethod
     def concatenate(parts, axis=0):
         parts = list(parts)
-        if _only_booleans(parts):
-            return _join_booleans(np.concatenate, parts, axis)
+        if not any(isinstance(p, Interval) for p in parts):
+            return _join_as_the_float_program(np.concatenate, parts, axis)
         bounds = [_bounds(p) for p in parts]
         return Interval(np.concatenate([b[0] for b in bounds], axis=axis),
                         np.concatenate([b[1] for b in bounds], axis=axis))
@@ -1059,52 +1099,74 @@ class _Namespace:
 
 
 def _bool_like(x) -> bool:
-    """A boolean value of the float program: a Tri, a bool, or a boolean array."""
-    return isinstance(x, Tri | bool | np.bool_) or (isinstance(x, np.ndarray) and x.dtype == bool)
-
-
-def _only_booleans(args) -> bool:
-    args = [a for a in args if a is not None]
-    return bool(args) and all(_bool_like(a) for a in args)
+    """A boolean value of the float program: a Tri, a bool, a boolean array (or a list of booleans)."""
+    if isinstance(x, Tri | bool | np.bool_):
+        return True
+    if isinstance(x, list | tuple):
+        return len(x) > 0 and all(_bool_like(v) for v in x)
+    return isinstance(x, np.ndarray) and x.dtype == bool
 
 
 #: on booleans, numpy's minimum and maximum are "and" and "or"
 _BOOLEAN_AS = {"minimum": Tri.__and__, "fmin": Tri.__and__, "maximum": Tri.__or__, "fmax": Tri.__or__}
 
+#: Python operators and the numpy functions they are (for the dtype of a Tri's arithmetic)
+_OPERATORS = {"+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide, "add": np.add,
+              "subtract": np.subtract, "multiply": np.multiply, "divide": np.divide}
 
-def _on_booleans(name: str, fn):
-    """``fn`` of the interval namespace, made to answer as numpy does where every operand is a boolean: numpy then
-    computes in booleans (``True + True`` is ``True``, ``maximum`` is "or") or in a low precision, not in float64
-    0/1, so an Interval of 0/1 would stand for a value the float program does not compute. Plain booleans are
-    numpy's own call (exact); with a Tri, minimum/maximum are the Tri's "and"/"or", a float64 result (``divide``)
-    is the 0/1 arithmetic, and anything else is refused."""
+
+def _as_the_float_program(name: str, fn):
+    """``fn`` of the interval namespace, made to answer in the float program's dtype where no operand is an
+    Interval (with one, numpy computes in float64, or :func:`_bounds` refuses the constant). numpy computes
+    booleans in booleans (``True + True`` is ``True``, ``maximum`` is "or"), integers in integers (which wrap),
+    float32 in float32: an Interval of the float64 values would stand for a value the float program does not
+    compute. So: a float64 result is ``fn``'s; plain values (no Tri) get numpy's own answer, the float program's
+    exactly; with a Tri, minimum/maximum of booleans are the Tri's "and"/"or", and anything else is refused."""
+    np_fn = np.clip if name == "clip" else getattr(np, name)
 
     def call(*args, **kwargs):
-        if not _only_booleans(args):
+        if any(isinstance(a, Interval) for a in (*args, *kwargs.values())):
             return fn(*args, **kwargs)
-        if not any(isinstance(a, Tri) for a in args):
-            return getattr(np, name)(*args, **kwargs)
-        if name in _BOOLEAN_AS and len(args) == 2 and not kwargs:
+        kind = _program_dtype(np_fn, *args, *kwargs.values())
+        if kind == np.float64:
+            return fn(*args, **kwargs)
+        if not any(isinstance(a, Tri) for a in (*args, *kwargs.values())):
+            return np_fn(*args, *kwargs.values())
+        if kind == np.dtype(bool) and name in _BOOLEAN_AS and len(args) == 2 and not kwargs:
             return _BOOLEAN_AS[name](Tri.of(args[0]), args[1])
-        with np.errstate(all="ignore"):
-            try:
-                kind = getattr(np, name)(*[np.ones(1, bool) for a in args if a is not None]).dtype
-            except TypeError as exc:
-                raise NotEnclosableError(f"np.{name} of booleans (interval comparisons): numpy refuses it ({exc})") from None
-        if kind != np.float64:
-            raise NotEnclosableError(
-                f"np.{name} of booleans (interval comparisons) gives {kind} in numpy, not float64 arithmetic; "
-                "turn the condition into a number first (cond * 1.0), or combine conditions with & | ~")
-        return fn(*args, **kwargs)
+        raise _not_float64(f"np.{name} of a condition", kind)
 
     call.__name__, call.__doc__ = fn.__name__, fn.__doc__
     return call
 
 
-def _join_booleans(join, parts, axis):
-    """``np.stack``/``np.concatenate`` of booleans: a Tri (numpy's own where no part is a Tri)."""
+def _like(x, fill, dtype):
+    """``np.full_like(x, fill, dtype)`` as the float program has it: an Interval where that is float64 (an
+    Interval prototype, or float64 asked for), else numpy's own array (a boolean prototype gives booleans, an
+    integer one integers); an interval fill value in another dtype is refused."""
+    shape = np.shape(x.lo) if isinstance(x, Interval) else x.shape if isinstance(x, Tri) else np.shape(x)
+    kind = np.dtype(dtype) if dtype is not None else (
+        np.dtype(np.float64) if isinstance(x, Interval) else np.dtype(bool) if isinstance(x, Tri)
+        else np.asarray(x).dtype)
+    if kind == np.float64:
+        f = _iv(fill)
+        return Interval(np.broadcast_to(f.lo, shape), np.broadcast_to(f.hi, shape))
+    if isinstance(fill, Interval | Tri):
+        raise _not_float64(f"a fill value cast to {kind}", kind)
+    return np.full(shape, fill, kind)
+
+
+def _join_as_the_float_program(join, parts, axis):
+    """``np.stack``/``np.concatenate`` of parts none of which is an Interval, in the float program's dtype: float64
+    parts as an Interval, plain parts as numpy's own, booleans with a Tri as a Tri; anything else is refused."""
+    kind = _program_dtype(lambda *p: np.concatenate([np.ravel(q) for q in p]), *parts)
+    if kind == np.float64:
+        bounds = [_bounds(p) for p in parts]
+        return Interval(join([b[0] for b in bounds], axis=axis), join([b[1] for b in bounds], axis=axis))
     if not any(isinstance(p, Tri) for p in parts):
         return join(parts, axis=axis)
+    if kind != np.dtype(bool):
+        raise _not_float64("stacking a condition with values that are not float64", kind)
     tris = [Tri.of(p) for p in parts]
     shapes = [t.shape for t in tris]
     return Tri(join([np.broadcast_to(t.certain, sh) for t, sh in zip(tris, shapes)], axis=axis),
@@ -1121,16 +1183,34 @@ def _where_booleans(cond, a, b):
     return Tri(certain, possible)
 
 
-def _install_boolean_rules(ns) -> None:
+def _where_as_the_float_program(where):
+    def call(cond, a, b):
+        if isinstance(a, Interval) or isinstance(b, Interval):
+            return where(cond, a, b)
+        kind = _program_dtype(np.where, cond, a, b)
+        if kind == np.float64:
+            return where(cond, a, b)
+        if not any(isinstance(v, Tri) for v in (cond, a, b)):
+            return np.where(cond, a, b)
+        if kind == np.dtype(bool):
+            return _where_booleans(cond, a, b)
+        raise _not_float64("where with branches that are not float64", kind)
+
+    call.__doc__ = where.__doc__
+    return call
+
+
+def _install_dtype_rules(ns) -> None:
+    """Every numpy-ufunc function of the namespace (and clip, where), but comparisons and logical operations
+    (exact on booleans), answers in the float program's dtype (:func:`_as_the_float_program`)."""
     skip = {"greater", "greater_equal", "less", "less_equal", "equal", "not_equal", "logical_and", "logical_or",
-            "logical_not", "logical_xor", "where"}
-    for name in sorted(set(_UFUNCS.values()) | {"clip"}):
-        if name not in skip and hasattr(np, name):
-            fn = getattr(ns, name)
-            setattr(ns, name, staticmethod(_on_booleans(name, fn)))
-    where = ns.where
-    ns.where = staticmethod(lambda cond, a, b: _where_booleans(cond, a, b) if _only_booleans([a, b])
-                            else where(cond, a, b))
+            "logical_not", "logical_xor"}
+    for name in dir(ns):
+        if name.startswith("_") or name in skip:
+            continue
+        if name == "clip" or isinstance(getattr(np, name, None), np.ufunc):
+            setattr(ns, name, staticmethod(_as_the_float_program(name, getattr(ns, name))))
+    ns.where = staticmethod(_where_as_the_float_program(ns.where))
 
 
 _SUPPORTED = sorted(n for n in dir(_Namespace) if not n.startswith("_"))
@@ -1146,7 +1226,7 @@ _UFUNCS = {n: n for n in (
 _UFUNCS.update(true_divide="divide", radians="deg2rad", degrees="rad2deg", float_power="power")
 
 
-_install_boolean_rules(_Namespace)
+_install_dtype_rules(_Namespace)
 
 #: the interval array namespace: pass as ``xp`` to a system's ``step`` or ``margin``
 ix = _Namespace()
