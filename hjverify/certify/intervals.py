@@ -29,11 +29,14 @@ line ``[-inf, inf]`` wherever the float value may be NaN. By induction over the 
   is not moved where TwoSum shows its rounding error to be 0 or on the safe side (the exact sum is then beyond
   the float one, which is ≤ ``fl(x + y)`` by monotonicity). Division by an
   interval that contains 0 gives the whole line. ``sqrt`` is correctly rounded and monotone: the same argument.
-* **Booleans stay booleans.** A comparison gives a :class:`Tri`. Where every operand of an operation is a
-  boolean, numpy computes in booleans (``True + True`` is ``True``, ``maximum`` is "or") or in float16, not in
-  float64 0/1: ``where`` with boolean branches, ``stack``, ``concatenate``, ``minimum``/``maximum`` (and, or) then
-  give a Tri, plain booleans get numpy's own answer, a float64 result (``divide``) is the 0/1 arithmetic, and any
-  other such operation is refused. A constant of another float precision (``longdouble``) is refused.
+* **The float program's dtype.** An Interval stands for a float64 value. With an Interval operand numpy computes
+  in float64 (a ``longdouble`` or complex constant, which it would not, is refused). Where no operand is an
+  Interval, numpy's own result dtype (found on one-element stand-ins: a Tri is a boolean array) decides: float64
+  is interval arithmetic on the values; plain values get numpy's own answer (the float program's, exactly);
+  booleans with a Tri stay a Tri (``where`` with boolean branches, ``stack``, ``concatenate``, ``minimum`` /
+  ``maximum`` as "and" / "or", ``==`` / ``!=``), since numpy computes ``True + True`` as ``True``; any other
+  dtype with a Tri (integers, which wrap; float32 and float16, which round otherwise) is refused, and ``&``,
+  ``|``, ``^`` of a condition with an integer (bitwise in numpy) are refused.
 * ``floor``, ``ceil``, ``trunc``, ``rint``, ``sign``, ``abs``, ``minimum``, ``maximum``, ``fmin``, ``fmax``,
   ``clip``, ``where``: exact and monotone (or exact on bounds), so the bounds are the function at the ends, with
   no rounding (``abs`` and ``square`` add their minimum 0 when the box straddles 0).
