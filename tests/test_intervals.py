@@ -640,6 +640,16 @@ DTYPE_TRAPS = {  # an independent review's counterexamples: numpy computes these
     "condition plus 2**53 + 3": lambda xp, x: (x > 0) + (2**53 + 3),
     "condition times float32": lambda xp, x: (x > 0) * np.float32(1) + np.float32(1e-8),
     "condition plus float16": lambda xp, x: (x > 0) + np.float16(0.001),
+    "power by a longdouble": lambda xp, x: (x ** (np.longdouble(1) + np.longdouble(2) ** -60)) > 3.0,
+    "mod by a longdouble": lambda xp, x: x % (np.longdouble(1) / 3),
+    "fmax with a longdouble": lambda xp, x: xp.fmax(x, np.longdouble(2) + np.longdouble(2) ** -62),
+    "power by a complex": lambda xp, x: x ** np.complex128(2),
+    "NaN compared with -inf": lambda xp, x: xp.where(xp.sqrt(x) >= -np.inf, 1.0, 0.0),
+    "NaN compared with inf": lambda xp, x: xp.where(xp.log(x) <= np.inf, 1.0, 0.0),
+    "clip of a float by float32": lambda xp, x: xp.clip(0.1, np.float32(0), x),
+    "clip by keywords": lambda xp, x: xp.clip(np.int64(5), max=3, min=1) + x,
+    "an object constant": lambda xp, x: x + np.array([np.float32(0.1)], dtype=object),
+    "a string branch": lambda xp, x: xp.where(x > 0, x, "3"),
     "condition times a float": lambda xp, x: (x > 0) * 1.0 + x,  # float64 arithmetic: kept, and right
     "where float branches": lambda xp, x: xp.where(x > 1.5, 2.0, -1.0) * x,
 }
@@ -649,3 +659,12 @@ DTYPE_TRAPS = {  # an independent review's counterexamples: numpy computes these
 def test_what_numpy_computes_in_another_dtype_is_refused_or_right(trap):
     for lo, hi in ((1.0, 2.0), (-2.0, -1.0), (-1.0, 1.0)):
         assert _agrees_with_numpy(DTYPE_TRAPS[trap], lo, hi), (trap, lo, hi)
+
+
+def test_a_0d_interval_or_condition_is_not_iterable_as_numpy_s_is_not():
+    x = Interval(np.array([1.0, 2.0]), np.array([1.5, 2.5]))
+    with pytest.raises(TypeError):
+        sum(x[0])  # numpy: iteration over a 0-d array
+    with pytest.raises(TypeError):
+        list((x > 0)[0])
+    assert [float(v.lo) for v in x] == [1.0, 2.0] and len(x > 1.2) == 2

@@ -36,7 +36,8 @@ line ``[-inf, inf]`` wherever the float value may be NaN. By induction over the 
   booleans with a Tri stay a Tri (``where`` with boolean branches, ``stack``, ``concatenate``, ``minimum`` /
   ``maximum`` as "and" / "or", ``==`` / ``!=``), since numpy computes ``True + True`` as ``True``; any other
   dtype with a Tri (integers, which wrap; float32 and float16, which round otherwise) is refused, and ``&``,
-  ``|``, ``^`` of a condition with an integer (bitwise in numpy) are refused.
+  ``|``, ``^`` of a condition with an integer (bitwise in numpy) are refused. A comparison with a value that
+  may be NaN (the whole line) is never certain: NaN compares false.
 * ``floor``, ``ceil``, ``trunc``, ``rint``, ``sign``, ``abs``, ``minimum``, ``maximum``, ``fmin``, ``fmax``,
   ``clip``, ``where``: exact and monotone (or exact on bounds), so the bounds are the function at the ends, with
   no rounding (``abs`` and ``square`` add their minimum 0 when the box straddles 0).
@@ -215,6 +216,16 @@ class Tri:
         shape = self.shape
         return Tri(np.broadcast_to(self.certain, shape)[idx], np.broadcast_to(self.possible, shape)[idx])
 
+    def __len__(self):
+        if not self.shape:
+            raise TypeError("len() of a 0-d Tri")
+        return self.shape[0]
+
+    def __iter__(self):
+        if not self.shape:
+            raise TypeError("iteration over a 0-d Tri")
+        return (self[i] for i in range(self.shape[0]))
+
     def __repr__(self):
         return f"Tri(certain={self.certain!r}, possible={self.possible!r})"
 
@@ -347,17 +358,26 @@ def _not_float64(what: str, kind) -> NotEnclosableError:
         "constants (1.0, not 1 or np.float32(1))")
 
 
+def _float64(x) -> np.ndarray:
+    """A constant as float64, as numpy converts it beside a float64 operand: booleans, integers and floats up to
+    64 bits; another dtype (longdouble, complex, object, strings, times) numpy would compute in otherwise, and it
+    is refused."""
+    if isinstance(x, np.ndarray) and x.dtype == np.float64:
+        return x
+    a = np.asarray(x)
+    if a.dtype.kind not in "biuf" or a.dtype.itemsize > 8:
+        raise NotEnclosableError(f"a {a.dtype} constant met an Interval: the intervals enclose float64 programs, "
+                                 "and numpy would compute this one otherwise; use float64 constants")
+    return a.astype(np.float64)
+
+
 def _bounds(x):
     """``(lo, hi)`` of an Interval, a Tri (as 0/1: numpy's bool-to-float) or a plain number / array."""
     if isinstance(x, Interval):
         return x.lo, x.hi
     if isinstance(x, Tri):
         return x.certain.astype(np.float64), x.possible.astype(np.float64)
-    kind = np.asarray(x).dtype
-    if kind.kind == "c" or (kind.kind == "f" and kind.itemsize > 8):
-        raise NotEnclosableError(f"a {kind} constant met an Interval: the intervals enclose float64 programs, and "
-                                 "numpy would compute this one in another precision; use float64 constants")
-    a = np.asarray(x, dtype=np.float64)
+    a = _float64(x)
     return a, a
 
 
@@ -374,8 +394,8 @@ class Interval:
     __hash__ = object.__hash__  # identity, as before ``==`` returned a Tri
 
     def __init__(self, lo, hi=None):
-        lo = np.asarray(lo, dtype=np.float64)
-        hi = lo if hi is None else np.asarray(hi, dtype=np.float64)
+        lo = _float64(lo)
+        hi = lo if hi is None else _float64(hi)
         if np.isnan(lo).any() or np.isnan(hi).any():  # a NaN bound: the value may be anything (the whole line)
             nan = np.isnan(lo) | np.isnan(hi)
             lo, hi = np.where(nan, -_INF, lo), np.where(nan, _INF, hi)
@@ -395,6 +415,11 @@ class Interval:
 
     def __len__(self):
         return len(self.lo)
+
+    def __iter__(self):  # as numpy: rows of the first axis; a 0-d one is not iterable
+        if self.ndim == 0:
+            raise TypeError("iteration over a 0-d Interval")
+        return (self[i] for i in range(len(self)))
 
     @property
     def width(self):
@@ -525,25 +550,27 @@ class Interval:
         return ix.mod(other, self)  # raises: the divisor is an interval
 
     # -- comparisons ----------------------------------------------------------------------------------------
-    def __ge__(self, other):
+    # a value that may be NaN (the whole line) compares false there, so no comparison with it is certain
+    def _compare(self, other, certain, possible) -> Tri:
         olo, ohi = _bounds(other)
-        return Tri(self.lo >= ohi, self.hi >= olo)
+        nan = _nan_like(self.lo, self.hi) | _nan_like(olo, ohi)
+        return Tri(certain(olo, ohi) & ~nan, possible(olo, ohi))
+
+    def __ge__(self, other):
+        return self._compare(other, lambda olo, ohi: self.lo >= ohi, lambda olo, ohi: self.hi >= olo)
 
     def __gt__(self, other):
-        olo, ohi = _bounds(other)
-        return Tri(self.lo > ohi, self.hi > olo)
+        return self._compare(other, lambda olo, ohi: self.lo > ohi, lambda olo, ohi: self.hi > olo)
 
     def __le__(self, other):
-        olo, ohi = _bounds(other)
-        return Tri(self.hi <= olo, self.lo <= ohi)
+        return self._compare(other, lambda olo, ohi: self.hi <= olo, lambda olo, ohi: self.lo <= ohi)
 
     def __lt__(self, other):
-        olo, ohi = _bounds(other)
-        return Tri(self.hi < olo, self.lo < ohi)
+        return self._compare(other, lambda olo, ohi: self.hi < olo, lambda olo, ohi: self.lo < ohi)
 
     def __eq__(self, other):
-        olo, ohi = _bounds(other)
-        return Tri((self.lo == self.hi) & (olo == ohi) & (self.lo == olo), (self.lo <= ohi) & (olo <= self.hi))
+        return self._compare(other, lambda olo, ohi: (self.lo == self.hi) & (olo == ohi) & (self.lo == olo),
+                             lambda olo, ohi: (self.lo <= ohi) & (olo <= self.hi))
 
     def __ne__(self, other):
         return ~(self == other)
@@ -596,7 +623,7 @@ def _square(x: Interval) -> Interval:
 
 def _power_const(x: Interval, p) -> Interval:
     """``x ** p`` for a constant exponent (scalar or array)."""
-    p = np.asarray(p, dtype=np.float64)
+    p = _float64(p)
     lo, hi = x.lo, x.hi
     with np.errstate(all="ignore"):
         a, b = np.power(lo, p), np.power(hi, p)
@@ -634,7 +661,7 @@ def _const_divisor(m, op: str):
         raise NotEnclosableError(
             f"{op} by an interval divisor is not supported by the interval namespace (only a constant divisor: a "
             "number or a numpy array); rewrite it with a constant, e.g. x % (2 * np.pi)")
-    return np.asarray(m, dtype=np.float64)
+    return _float64(m)
 
 
 def _array_function(func, args, kwargs):
@@ -754,6 +781,7 @@ class _Namespace:
     @staticmethod
     def power(x, p):
         """``x ** p``: integer exponents of either sign, real exponents (base ≥ 0), interval exponents."""
+        p = Interval(*_bounds(p)) if isinstance(p, Tri) else p if isinstance(p, Interval) else _float64(p)
         if not isinstance(p, Interval):
             if np.ndim(p) == 0 and p == 2:
                 return _square(_iv(x))  # the original Interval ** 2, exactly
@@ -1087,8 +1115,10 @@ class _Namespace:
 
     @classmethod
     def clip(cls, x, lo, hi):
-        """``np.clip``: ``minimum(maximum(x, lo), hi)``; ``None`` leaves that side open."""
-        out = _iv(x) if lo is None else cls.maximum(x, lo)
+        """``np.clip``: ``minimum(maximum(x, lo), hi)``; ``None`` leaves that side open. (Reached where the float
+        program's result is float64: ``x`` is then a float64 value, as numpy makes it.)"""
+        x = x if isinstance(x, Interval) else Interval(*_bounds(x))
+        out = x if lo is None else cls.maximum(x, lo)
         return out if hi is None else cls.minimum(out, hi)
 
     @staticmethod
@@ -1118,6 +1148,24 @@ _OPERATORS = {"+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide, "
               "subtract": np.subtract, "multiply": np.multiply, "divide": np.divide}
 
 
+_CLIP_NAMES = (("x", "a"), ("lo", "a_min", "min"), ("hi", "a_max", "max"))
+
+
+def _positional(name: str, args, kwargs) -> tuple:
+    """``clip``'s keywords (numpy's ``a_min``/``min``, ``a_max``/``max``, or ``lo``/``hi``) in their places; any
+    other function's keywords (``out=``, ``dtype=``, ``where=``) are refused."""
+    if name != "clip":
+        raise NotEnclosableError(f"np.{name} with keywords ({', '.join(kwargs)}) is not supported on intervals; "
+                                 "call it with its operands only")
+    out = list(args) + [None] * (3 - len(args))
+    for k, v in kwargs.items():
+        place = [i for i, names in enumerate(_CLIP_NAMES) if k in names]
+        if not place:
+            raise NotEnclosableError(f"clip has no keyword {k!r} on intervals (it takes a_min/min and a_max/max)")
+        out[place[0]] = v
+    return tuple(out)
+
+
 def _as_the_float_program(name: str, fn):
     """``fn`` of the interval namespace, made to answer in the float program's dtype where no operand is an
     Interval (with one, numpy computes in float64, or :func:`_bounds` refuses the constant). numpy computes
@@ -1128,6 +1176,8 @@ def _as_the_float_program(name: str, fn):
     np_fn = np.clip if name == "clip" else getattr(np, name)
 
     def call(*args, **kwargs):
+        if kwargs:
+            args, kwargs = _positional(name, args, kwargs), {}
         if any(isinstance(a, Interval) for a in (*args, *kwargs.values())):
             return fn(*args, **kwargs)
         kind = _program_dtype(np_fn, *args, *kwargs.values())
