@@ -1166,6 +1166,19 @@ def _positional(name: str, args, kwargs) -> tuple:
     return tuple(out)
 
 
+def _in_program_dtype(kind, values, numeric, plain, boolean, what: str):
+    """The answer of an operation none of whose ``values`` is an Interval, by numpy's result dtype ``kind``:
+    ``numeric()`` (interval arithmetic) for float64; ``plain()`` (numpy's own, the float program's exactly) where no
+    value is a Tri; ``boolean()`` (a Tri; None: there is none) for booleans; refused otherwise."""
+    if kind == np.float64:
+        return numeric()
+    if not any(isinstance(v, Tri) for v in values):
+        return plain()
+    if kind == np.dtype(bool) and boolean is not None:
+        return boolean()
+    raise _not_float64(what, kind)
+
+
 def _as_the_float_program(name: str, fn):
     """``fn`` of the interval namespace, made to answer in the float program's dtype where no operand is an
     Interval (with one, numpy computes in float64, or :func:`_bounds` refuses the constant). numpy computes
@@ -1176,18 +1189,13 @@ def _as_the_float_program(name: str, fn):
     np_fn = np.clip if name == "clip" else getattr(np, name)
 
     def call(*args, **kwargs):
-        if kwargs:
-            args, kwargs = _positional(name, args, kwargs), {}
-        if any(isinstance(a, Interval) for a in (*args, *kwargs.values())):
-            return fn(*args, **kwargs)
-        kind = _program_dtype(np_fn, *args, *kwargs.values())
-        if kind == np.float64:
-            return fn(*args, **kwargs)
-        if not any(isinstance(a, Tri) for a in (*args, *kwargs.values())):
-            return np_fn(*args, *kwargs.values())
-        if kind == np.dtype(bool) and name in _BOOLEAN_AS and len(args) == 2 and not kwargs:
-            return _BOOLEAN_AS[name](Tri.of(args[0]), args[1])
-        raise _not_float64(f"np.{name} of a condition", kind)
+        args = _positional(name, args, kwargs) if kwargs else args
+        if any(isinstance(a, Interval) for a in args):
+            return fn(*args)
+        boolean = ((lambda: _BOOLEAN_AS[name](Tri.of(args[0]), args[1]))
+                   if name in _BOOLEAN_AS and len(args) == 2 else None)
+        return _in_program_dtype(_program_dtype(np_fn, *args), args, lambda: fn(*args), lambda: np_fn(*args),
+                                 boolean, f"np.{name} of a condition")
 
     call.__name__, call.__doc__ = fn.__name__, fn.__doc__
     return call
@@ -1212,24 +1220,22 @@ def _like(x, fill, dtype):
 def _join_as_the_float_program(join, parts, axis):
     """``np.stack``/``np.concatenate`` of parts none of which is an Interval, in the float program's dtype: float64
     parts as an Interval, plain parts as numpy's own, booleans with a Tri as a Tri; anything else is refused."""
-    kind = _program_dtype(lambda *p: np.concatenate([np.ravel(q) for q in p]), *parts)
-    if kind == np.float64:
+    def numeric():
         bounds = [_bounds(p) for p in parts]
         return Interval(join([b[0] for b in bounds], axis=axis), join([b[1] for b in bounds], axis=axis))
-    if not any(isinstance(p, Tri) for p in parts):
-        return join(parts, axis=axis)
-    if kind != np.dtype(bool):
-        raise _not_float64("stacking a condition with values that are not float64", kind)
-    tris = [Tri.of(p) for p in parts]
-    shapes = [t.shape for t in tris]
-    return Tri(join([np.broadcast_to(t.certain, sh) for t, sh in zip(tris, shapes)], axis=axis),
-               join([np.broadcast_to(t.possible, sh) for t, sh in zip(tris, shapes)], axis=axis))
+
+    def boolean():
+        tris = [Tri.of(p) for p in parts]
+        return Tri(join([np.broadcast_to(t.certain, t.shape) for t in tris], axis=axis),
+                   join([np.broadcast_to(t.possible, t.shape) for t in tris], axis=axis))
+
+    kind = _program_dtype(lambda *p: np.concatenate([np.ravel(q) for q in p]), *parts)
+    return _in_program_dtype(kind, parts, numeric, lambda: join(parts, axis=axis), boolean,
+                             "stacking a condition with values that are not float64")
 
 
 def _where_booleans(cond, a, b):
-    """``where`` with two boolean branches: a boolean (a Tri, or numpy's own where nothing is a Tri)."""
-    if not any(isinstance(v, Tri) for v in (cond, a, b)):
-        return np.where(cond, a, b)
+    """``where`` with two boolean branches and a Tri among its operands: a Tri."""
     c, ta, tb = Tri.of(cond), Tri.of(a), Tri.of(b)
     certain = np.where(c.certain, ta.certain, np.where(c.possible, ta.certain & tb.certain, tb.certain))
     possible = np.where(c.certain, ta.possible, np.where(c.possible, ta.possible | tb.possible, tb.possible))
@@ -1240,14 +1246,9 @@ def _where_as_the_float_program(where):
     def call(cond, a, b):
         if isinstance(a, Interval) or isinstance(b, Interval):
             return where(cond, a, b)
-        kind = _program_dtype(np.where, cond, a, b)
-        if kind == np.float64:
-            return where(cond, a, b)
-        if not any(isinstance(v, Tri) for v in (cond, a, b)):
-            return np.where(cond, a, b)
-        if kind == np.dtype(bool):
-            return _where_booleans(cond, a, b)
-        raise _not_float64("where with branches that are not float64", kind)
+        return _in_program_dtype(_program_dtype(np.where, cond, a, b), (cond, a, b), lambda: where(cond, a, b),
+                                 lambda: np.where(cond, a, b), lambda: _where_booleans(cond, a, b),
+                                 "where with branches that are not float64")
 
     call.__doc__ = where.__doc__
     return call
