@@ -286,8 +286,8 @@ def certify_states(system, states, horizon=EPISODE, settings: CertifySettings | 
 
     ``strategy`` defaults to the system's own (:func:`~hjverify.certify.strategy.strategy_for`), built with
     ``resources`` (default: computed in memory, once per process; pass :class:`hjverify.cache.DiskCache` to reuse
-    files under ``grids/``). ``progress(stage, open_states)`` is called after each stage, and within the long
-    ones (the searches, the enumeration) at most twice a second.
+    files under ``grids/``). ``progress(stage, open_states)`` is called after each stage, and within the
+    interval enumeration (each step, at most twice a second).
     """
     t0 = time.perf_counter()
     settings = settings or CertifySettings()
